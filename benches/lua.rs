@@ -1,0 +1,96 @@
+//! Lua node costs: the vortex force field over 1M particles in Lua and in Rust (same batches,
+//! same rayon pool), and the per-call overhead of a graph-level `evaluate`.
+//!
+//! `cargo bench --bench lua -- --warm-up-time 1 --measurement-time 3`
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use floe::script::{CallContext, HostRng, Limits, LuaNode, ScriptValue, BATCH};
+use glam::Vec3;
+use rayon::prelude::*;
+use std::collections::BTreeMap;
+use std::hint::black_box;
+use std::path::Path;
+
+const N: usize = 1_000_000;
+
+/// lua/vortex_force.lua with its default parameters, in Rust.
+fn vortex(p: Vec3, v: Vec3) -> Vec3 {
+    let (center, strength, core, pull, lift, drag) =
+        (Vec3::ZERO, 2.0f32, 0.1f32, 0.5f32, 0.3f32, 0.1f32);
+    let (rx, rz) = (p.x - center.x, p.z - center.z);
+    let s = strength / (rx * rx + rz * rz + core * core);
+    Vec3::new(
+        -rz * s - pull * rx - drag * v.x,
+        lift - drag * v.y,
+        rx * s - pull * rz - drag * v.z,
+    )
+}
+
+fn particles() -> (Vec<Vec3>, Vec<Vec3>) {
+    let mut rng = HostRng::new(42);
+    let mut r = || (rng.next_f64() * 4.0 - 2.0) as f32;
+    let p: Vec<Vec3> = (0..N).map(|_| Vec3::new(r(), r(), r())).collect();
+    let v: Vec<Vec3> = (0..N).map(|_| Vec3::new(r(), r(), r())).collect();
+    (p, v)
+}
+
+fn kernel(c: &mut Criterion) {
+    let node = LuaNode::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("lua/vortex_force.lua"))
+        .expect("example loads");
+    let (pos, vel) = particles();
+    let mut out = vec![Vec3::ZERO; N];
+    let ctx = CallContext::new("vortex", 0, 0.0);
+    let params = BTreeMap::new();
+    let mut g = c.benchmark_group("lua/kernel");
+    g.throughput(Throughput::Elements(N as u64));
+    g.sample_size(10);
+    g.bench_function("force_field", |b| {
+        b.iter(|| {
+            node.apply_force(&ctx, &params, &pos, &vel, 0.5, &mut out)
+                .expect("kernel runs")
+        })
+    });
+    g.bench_function("force_field_rust", |b| {
+        b.iter(|| {
+            out.par_chunks_mut(BATCH)
+                .enumerate()
+                .for_each(|(k, chunk)| {
+                    let base = k * BATCH;
+                    for (i, o) in chunk.iter_mut().enumerate() {
+                        *o = vortex(pos[base + i], vel[base + i]);
+                    }
+                });
+            black_box(&out);
+        })
+    });
+    g.finish();
+}
+
+fn evaluate(c: &mut Criterion) {
+    let node = LuaNode::from_source(
+        "overhead.lua",
+        r#"return {
+  name = "scale",
+  inputs = { { name = "x", type = "float", default = 0 } },
+  params = { { name = "k", type = "float", default = 2, range = { -10, 10 } } },
+  outputs = { { name = "y", type = "float" } },
+  evaluate = function(i, p, ctx) return { y = i.x * p.k } end,
+}"#,
+        Limits::default(),
+    )
+    .expect("node loads");
+    let ctx = CallContext::new("scale1", 0, 0.0);
+    let inputs: BTreeMap<String, ScriptValue> = [("x".to_string(), ScriptValue::Float(1.5))].into();
+    let params: BTreeMap<String, ScriptValue> = [("k".to_string(), ScriptValue::Float(3.0))].into();
+    let mut g = c.benchmark_group("lua/evaluate");
+    g.bench_function(BenchmarkId::from_parameter("overhead"), |b| {
+        b.iter(|| {
+            node.evaluate(&ctx, black_box(&inputs), &params)
+                .expect("evaluate runs")
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, kernel, evaluate);
+criterion_main!(benches);

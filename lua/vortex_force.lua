@@ -1,0 +1,41 @@
+-- vortex_force: a swirling force field around a vertical axis (a per-particle kernel).
+--
+-- For a particle at p with velocity v, with r = p - center projected onto the xz plane:
+--   a = strength * (up x r) / (|r|^2 + core^2)   -- swirl, finite at the axis
+--     - pull * r                                 -- draws particles towards the axis
+--     + lift * up                                -- rises along the axis
+--     - drag * v                                 -- damps the velocity
+-- Use it on a particles stream as a body force (accel in m/s^2).
+return {
+  name = "vortex_force",
+  category = "forces",
+  doc = "Swirling force around a vertical axis through `center`, with pull, lift and drag.",
+  inputs = {
+    { name = "particles", type = "particles", doc = "The particles the force acts on." },
+  },
+  outputs = {
+    { name = "particles", type = "particles", doc = "The particles with the force added to their acceleration." },
+  },
+  params = {
+    { name = "center", type = "vec3", default = vec3(0, 0, 0), doc = "A point on the vortex axis (m)." },
+    { name = "strength", type = "float", default = 2.0, range = { -100, 100 }, doc = "Swirl strength (m^3/s^2); negative turns clockwise." },
+    { name = "core", type = "float", default = 0.1, range = { 0.001, 10 }, doc = "Core radius (m): the swirl stays finite inside it." },
+    { name = "pull", type = "float", default = 0.5, range = { 0, 100 }, doc = "Pull towards the axis (1/s^2)." },
+    { name = "lift", type = "float", default = 0.3, range = { -100, 100 }, doc = "Acceleration along the axis (m/s^2)." },
+    { name = "drag", type = "float", default = 0.1, range = { 0, 100 }, doc = "Linear drag (1/s)." },
+  },
+  kernel = {
+    kind = "force",
+    -- Components come in as plain numbers and go out as three numbers: no allocation per
+    -- particle. `p` holds the parameters.
+    fn = function(px: number, py: number, pz: number, vx: number, vy: number, vz: number, t: number, p)
+      local c = p.center
+      local rx, rz = px - c.x, pz - c.z
+      local s = p.strength / (rx * rx + rz * rz + p.core * p.core)
+      local pull, drag = p.pull, p.drag
+      return -rz * s - pull * rx - drag * vx,
+        p.lift - drag * vy,
+        rx * s - pull * rz - drag * vz
+    end,
+  },
+}
