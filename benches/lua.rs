@@ -50,6 +50,48 @@ fn kernel(c: &mut Criterion) {
                 .expect("kernel runs")
         })
     });
+    // The same field in the `fn` form, reading parameters from the table per particle.
+    let per_element = LuaNode::from_source(
+        "fn_params.lua",
+        r#"return { name = "v", params = {
+    { name = "center", type = "vec3", default = vec3(0, 0, 0) },
+    { name = "strength", type = "float", default = 2.0 }, { name = "core", type = "float", default = 0.1 },
+    { name = "pull", type = "float", default = 0.5 }, { name = "lift", type = "float", default = 0.3 },
+    { name = "drag", type = "float", default = 0.1 } },
+  kernel = { kind = "force",
+  fn = function(px: number, py: number, pz: number, vx: number, vy: number, vz: number, t: number, p)
+    local c = p.center
+    local rx, rz = px - c.x, pz - c.z
+    local s = p.strength / (rx * rx + rz * rz + p.core * p.core)
+    return -rz * s - p.pull * rx - p.drag * vx, p.lift - p.drag * vy, rx * s - p.pull * rz - p.drag * vz
+  end } }"#,
+        Limits::default(),
+    )
+    .expect("loads");
+    g.bench_function("force_field_fn_params", |b| {
+        b.iter(|| {
+            per_element
+                .apply_force(&ctx, &params, &pos, &vel, 0.5, &mut out)
+                .expect("kernel runs")
+        })
+    });
+    // The data path alone: buffers in and out, the driver loop, one call per particle.
+    let empty = LuaNode::from_source(
+        "empty.lua",
+        r#"return { name = "v", kernel = { kind = "force",
+  fn = function(px: number, py: number, pz: number, vx: number, vy: number, vz: number, t: number, p)
+    return px, py, pz
+  end } }"#,
+        Limits::default(),
+    )
+    .expect("loads");
+    g.bench_function("force_field_empty", |b| {
+        b.iter(|| {
+            empty
+                .apply_force(&ctx, &params, &pos, &vel, 0.5, &mut out)
+                .expect("kernel runs")
+        })
+    });
     g.bench_function("force_field_rust", |b| {
         b.iter(|| {
             out.par_chunks_mut(BATCH)

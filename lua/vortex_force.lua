@@ -26,16 +26,20 @@ return {
   },
   kernel = {
     kind = "force",
-    -- Components come in as plain numbers and go out as three numbers: no allocation per
-    -- particle. `p` holds the parameters.
-    fn = function(px: number, py: number, pz: number, vx: number, vy: number, vz: number, t: number, p)
-      local c = p.center
-      local rx, rz = px - c.x, pz - c.z
-      local s = p.strength / (rx * rx + rz * rz + p.core * p.core)
-      local pull, drag = p.pull, p.drag
-      return -rz * s - pull * rx - drag * vx,
-        p.lift - drag * vy,
-        rx * s - pull * rz - drag * vz
+    -- `make` runs once per batch of particles and returns the per-particle function, so the
+    -- parameters are read once into upvalues instead of once per particle. The function gets
+    -- components as plain numbers and returns three numbers: no allocation per particle.
+    make = function(p)
+      local cx, cz = p.center.x, p.center.z
+      local strength, core2 = p.strength, p.core * p.core
+      local pull, lift, drag = p.pull, p.lift, p.drag
+      return function(px: number, py: number, pz: number, vx: number, vy: number, vz: number, t: number)
+        local rx, rz = px - cx, pz - cz
+        local s = strength / (rx * rx + rz * rz + core2)
+        return -rz * s - pull * rx - drag * vx,
+          lift - drag * vy,
+          rx * s - pull * rz - drag * vz
+      end
     end,
   },
 }

@@ -416,6 +416,13 @@ fn bad_declarations_are_rejected() {
         "unknown kernel kind \"splash\"",
     );
     assert_decl(
+        decl_err(
+            "return { name = \"n\", kernel = { kind = \"force\", fn = print, make = print } }",
+        ),
+        Some(1),
+        "both 'fn' and 'make'",
+    );
+    assert_decl(
         decl_err("return { name = \"n\", kernel = { kind = \"force\" } }"),
         Some(1),
         "kernel.fn must be a function",
@@ -984,6 +991,26 @@ fn kernel_errors_name_the_kernel_line_and_node() {
         .unwrap_err();
     assert!(
         matches!(&err, ScriptError::Runtime { line: Some(2), message, .. } if message.contains("COARSEN")),
+        "{err}"
+    );
+}
+
+#[test]
+fn kernel_make_must_return_a_function() {
+    let n = node("return { name = \"m\", kernel = { kind = \"velocity\",\n make = function(p) return 3 end } }");
+    let (pos, _) = test_particles(4, 1);
+    let mut out = vec![Vec3::ZERO; 4];
+    let err = n
+        .apply_velocity(
+            &CallContext::new("mk", 0, 0.0),
+            &BTreeMap::new(),
+            &pos,
+            0.0,
+            &mut out,
+        )
+        .unwrap_err();
+    assert!(
+        matches!(&err, ScriptError::Runtime { line: Some(2), message, .. } if message.contains("kernel.make must return")),
         "{err}"
     );
 }

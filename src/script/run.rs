@@ -141,7 +141,7 @@ impl NodeState {
             .raw_get::<Option<Table>>("kernel")
             .ok()
             .flatten()
-            .and_then(|k| get(&k, "fn"));
+            .and_then(|k| get(&k, "fn").or_else(|| get(&k, "make")));
         Ok(NodeState {
             lua,
             evaluate,
@@ -410,8 +410,10 @@ impl LuaNode {
                 |scratch, bufs| {
                     write_vec3(scratch, &bufs[0], &pos[r.clone()]);
                     bufs[3].write_bytes(0, &level[r.clone()]);
-                    scratch.clear();
-                    scratch.extend(sdf[r.clone()].iter().flat_map(|x| x.to_le_bytes()));
+                    scratch.resize(4 * r.len(), 0);
+                    for (b, x) in scratch.chunks_exact_mut(4).zip(&sdf[r.clone()]) {
+                        b.copy_from_slice(&x.to_le_bytes());
+                    }
                     bufs[2].write_bytes(0, scratch);
                 },
             )?;
@@ -488,6 +490,25 @@ impl LuaNode {
         lua.set_app_data(HostRng::new(mix_seed(ctx.frame_seed(), batch as u64)));
         let f = st.kernel.clone().expect("kernel was checked at load");
         arm_budget(budget);
+        let f = if self.kernel_factory {
+            match f.call::<Value>(p.clone()).map_err(conv)? {
+                Value::Function(k) => k,
+                other => {
+                    return Err(ScriptError::Runtime {
+                        node: ctx.node_id.clone(),
+                        file: self.file.clone(),
+                        line: self.kernel_line,
+                        message: format!(
+                            "kernel.make must return the per-element function, it returned {}",
+                            super::types::describe(&other)
+                        ),
+                    })
+                }
+            }
+        } else {
+            f
+        };
+        let kernel_line = f.info().line_defined.map(|l| l as u32);
         driver.call::<()>((f, n, t, p)).map_err(|e| {
             let err = conv(e);
             // An error located in the driver is the kernel returning the wrong values: say so,
@@ -518,7 +539,7 @@ impl LuaNode {
                     ScriptError::Runtime {
                         node,
                         file,
-                        line: self.kernel_line,
+                        line: kernel_line,
                         message: format!("{what}: {detail}"),
                     }
                 }
@@ -623,12 +644,12 @@ impl LuaNode {
 }
 
 fn write_vec3(scratch: &mut Vec<u8>, buf: &Buffer, v: &[Vec3]) {
-    scratch.clear();
-    scratch.extend(
-        v.iter()
-            .flat_map(|p| p.to_array())
-            .flat_map(f32::to_le_bytes),
-    );
+    scratch.resize(12 * v.len(), 0);
+    for (b, p) in scratch.chunks_exact_mut(12).zip(v) {
+        b[0..4].copy_from_slice(&p.x.to_le_bytes());
+        b[4..8].copy_from_slice(&p.y.to_le_bytes());
+        b[8..12].copy_from_slice(&p.z.to_le_bytes());
+    }
     buf.write_bytes(0, scratch);
 }
 

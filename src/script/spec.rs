@@ -29,7 +29,8 @@ pub struct PortSpec {
 /// The per-element function a node declares in `kernel = { kind = ..., fn = ... }`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum KernelKind {
-    /// `fn(px, py, pz, vx, vy, vz, t, params) -> ax, ay, az`, per particle.
+    /// `fn(px, py, pz, vx, vy, vz, t, params) -> ax, ay, az`, per particle. Every kind may
+    /// instead give `make(params) -> fn`, called once per batch.
     Force,
     /// `fn(px, py, pz, t, params) -> vx, vy, vz`, per particle (emitters).
     Velocity,
@@ -73,6 +74,9 @@ pub struct LuaNode {
     pub kernel: Option<KernelKind>,
     /// Line where the kernel function is defined (for errors about its return values).
     pub kernel_line: Option<u32>,
+    /// The kernel is given as `make(params) -> fn` (parameters become upvalues, read once per
+    /// batch) instead of `fn(..., params)`.
+    pub kernel_factory: bool,
     pub limits: Limits,
     pub(crate) source: Arc<str>,
     /// Identifies this load in the per-thread state caches.
@@ -208,6 +212,7 @@ impl LuaNode {
                 ))
             }
         };
+        let mut kernel_factory = false;
         let (kernel, kernel_line) = match table
             .raw_get::<Value>("kernel")
             .map_err(|e| decl_err(None, e.to_string()))?
@@ -239,15 +244,30 @@ impl LuaNode {
                         ))
                     }
                 };
-                let f = match k
-                    .raw_get::<Value>("fn")
-                    .map_err(|e| decl_err(None, e.to_string()))?
-                {
-                    Value::Function(f) => f,
-                    other => {
+                let get = |key: &str| {
+                    k.raw_get::<Value>(key)
+                        .map_err(|e| decl_err(None, e.to_string()))
+                };
+                let f = match (get("fn")?, get("make")?) {
+                    (Value::Function(f), Value::Nil) => f,
+                    (Value::Nil, Value::Function(f)) => {
+                        kernel_factory = true;
+                        f
+                    }
+                    (Value::Function(_), Value::Function(_)) => {
                         return Err(decl_err(
                             find("kernel"),
-                            format!("kernel.fn must be a function, found {}", describe(&other)),
+                            "the kernel declares both 'fn' and 'make'; give one".into(),
+                        ))
+                    }
+                    (f, m) => {
+                        return Err(decl_err(
+                            find("kernel"),
+                            format!(
+                                "kernel.fn must be a function (or kernel.make a function returning it), found fn = {}, make = {}",
+                                describe(&f),
+                                describe(&m)
+                            ),
                         ))
                     }
                 };
@@ -294,6 +314,7 @@ impl LuaNode {
             has_evaluate,
             kernel,
             kernel_line,
+            kernel_factory,
             limits,
             source: source.into(),
             uid: NEXT_UID.fetch_add(1, Ordering::Relaxed),
