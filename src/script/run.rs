@@ -70,8 +70,7 @@ const DRIVER_FILE: &str = "floe kernel driver";
 /// The Lua side of each kernel kind: read a batch from buffers, call `f` per element with
 /// plain numbers, write the results back. `buffer.*` calls compile to fast calls.
 const DRIVERS: &str = r#"
-local P, V, S, L, O = ...
-local force = function(f, n, t, p)
+local force = function(f, n: number, t: number, p, P: buffer, V: buffer, S: buffer, L: buffer, O: buffer)
   for i = 0, n - 1 do
     local o = 12 * i
     local ax, ay, az = f(buffer.readf32(P, o), buffer.readf32(P, o + 4), buffer.readf32(P, o + 8),
@@ -81,7 +80,7 @@ local force = function(f, n, t, p)
     buffer.writef32(O, o + 8, az)
   end
 end
-local velocity = function(f, n, t, p)
+local velocity = function(f, n: number, t: number, p, P: buffer, V: buffer, S: buffer, L: buffer, O: buffer)
   for i = 0, n - 1 do
     local o = 12 * i
     local vx, vy, vz = f(buffer.readf32(P, o), buffer.readf32(P, o + 4), buffer.readf32(P, o + 8), t, p)
@@ -90,7 +89,7 @@ local velocity = function(f, n, t, p)
     buffer.writef32(O, o + 8, vz)
   end
 end
-local refine = function(f, n, t, p)
+local refine = function(f, n: number, t: number, p, P: buffer, V: buffer, S: buffer, L: buffer, O: buffer)
   for i = 0, n - 1 do
     local o = 12 * i
     local d = f(buffer.readf32(P, o), buffer.readf32(P, o + 4), buffer.readf32(P, o + 8),
@@ -142,6 +141,16 @@ impl NodeState {
             .ok()
             .flatten()
             .and_then(|k| get(&k, "fn").or_else(|| get(&k, "make")));
+        // The file is run again in each worker's state; a description that came out differently
+        // than at load time (it is code, after all) is an error, not a panic later.
+        if evaluate.is_some() != node.has_evaluate || kernel.is_some() != node.kernel.is_some() {
+            return Err(ScriptError::Runtime {
+                node: ctx.node_id.clone(),
+                file: node.file.clone(),
+                line: None,
+                message: "the node description differs from the one validated at load time".into(),
+            });
+        }
         Ok(NodeState {
             lua,
             evaluate,
@@ -169,10 +178,7 @@ impl NodeState {
                 .lua
                 .load(DRIVERS)
                 .set_name(format!("={DRIVER_FILE}"))
-                .call({
-                    let [p, v, s, l, o] = bufs.clone();
-                    (p, v, s, l, o)
-                })?;
+                .call(())?;
             self.driver = Some(match kind {
                 KernelKind::Force => force,
                 KernelKind::Velocity => velocity,
@@ -246,7 +252,7 @@ impl LuaNode {
             let f = st
                 .evaluate
                 .clone()
-                .expect("has_evaluate was checked at load");
+                .expect("NodeState::new checked it against has_evaluate");
             arm_budget(budget);
             let out: Value = f.call((tin, tpar, tctx)).map_err(conv)?;
             let Value::Table(out) = out else {
@@ -488,7 +494,10 @@ impl LuaNode {
                 .map_err(conv)?;
         }
         lua.set_app_data(HostRng::new(mix_seed(ctx.frame_seed(), batch as u64)));
-        let f = st.kernel.clone().expect("kernel was checked at load");
+        let f = st
+            .kernel
+            .clone()
+            .expect("NodeState::new checked it against the declaration");
         arm_budget(budget);
         let f = if self.kernel_factory {
             match f.call::<Value>(p.clone()).map_err(conv)? {
@@ -509,43 +518,48 @@ impl LuaNode {
             f
         };
         let kernel_line = f.info().line_defined.map(|l| l as u32);
-        driver.call::<()>((f, n, t, p)).map_err(|e| {
-            let err = conv(e);
-            // An error located in the driver is the kernel returning the wrong values: say so,
-            // at the kernel's line.
-            match err {
-                ScriptError::Runtime {
-                    node,
-                    file,
-                    message,
-                    ..
-                } if line_in(&message, DRIVER_FILE).is_some()
-                    || message.starts_with("refine kernel must") =>
-                {
-                    let what = match kind {
-                        KernelKind::Force => {
-                            "a force kernel must return three numbers (ax, ay, az)"
-                        }
-                        KernelKind::Velocity => {
-                            "a velocity kernel must return three numbers (vx, vy, vz)"
-                        }
-                        KernelKind::Refine => "a refine kernel must return COARSEN, KEEP or REFINE",
-                    };
-                    let detail = message
-                        .split_once(": ")
-                        .map(|(_, d)| d)
-                        .unwrap_or(&message)
-                        .to_string();
+        let [bp, bv, bs, bl, bo] = bufs;
+        driver
+            .call::<()>((f, n, t, p, bp, bv, bs, bl, bo))
+            .map_err(|e| {
+                let err = conv(e);
+                // An error located in the driver is the kernel returning the wrong values: say so,
+                // at the kernel's line.
+                match err {
                     ScriptError::Runtime {
                         node,
                         file,
-                        line: kernel_line,
-                        message: format!("{what}: {detail}"),
+                        message,
+                        ..
+                    } if line_in(&message, DRIVER_FILE).is_some()
+                        || message.starts_with("refine kernel must") =>
+                    {
+                        let what = match kind {
+                            KernelKind::Force => {
+                                "a force kernel must return three numbers (ax, ay, az)"
+                            }
+                            KernelKind::Velocity => {
+                                "a velocity kernel must return three numbers (vx, vy, vz)"
+                            }
+                            KernelKind::Refine => {
+                                "a refine kernel must return COARSEN, KEEP or REFINE"
+                            }
+                        };
+                        let detail = message
+                            .split_once(": ")
+                            .map(|(_, d)| d)
+                            .unwrap_or(&message)
+                            .to_string();
+                        ScriptError::Runtime {
+                            node,
+                            file,
+                            line: kernel_line,
+                            message: format!("{what}: {detail}"),
+                        }
                     }
+                    other => other,
                 }
-                other => other,
-            }
-        })
+            })
     }
 
     fn check_kernel(&self, ctx: &CallContext, kind: KernelKind) -> Result<(), ScriptError> {
