@@ -13,6 +13,17 @@ use std::path::Path;
 
 const N: usize = 1_000_000;
 
+/// lua/vortex_force.lua's field (default parameters) as a `make` kernel.
+const MAKE_FORM: &str = r#"return { name = "v", kernel = { kind = "force",
+  make = function(p)
+    local cx, cz, strength, core2, pull, lift, drag = 0, 0, 2.0, 0.01, 0.5, 0.3, 0.1
+    return function(px: number, py: number, pz: number, vx: number, vy: number, vz: number, t: number)
+      local rx, rz = px - cx, pz - cz
+      local s = strength / (rx * rx + rz * rz + core2)
+      return -rz * s - pull * rx - drag * vx, lift - drag * vy, rx * s - pull * rz - drag * vz
+    end
+  end } }"#;
+
 /// lua/vortex_force.lua with its default parameters, in Rust.
 fn vortex(p: Vec3, v: Vec3) -> Vec3 {
     let (center, strength, core, pull, lift, drag) =
@@ -47,6 +58,14 @@ fn kernel(c: &mut Criterion) {
     g.bench_function("force_field", |b| {
         b.iter(|| {
             node.apply_force(&ctx, &params, &pos, &vel, 0.5, &mut out)
+                .expect("kernel runs")
+        })
+    });
+    // The same field in the `make` form: a function per particle, parameters as upvalues.
+    let make = LuaNode::from_source("make.lua", MAKE_FORM, Limits::default()).expect("loads");
+    g.bench_function("force_field_make", |b| {
+        b.iter(|| {
+            make.apply_force(&ctx, &params, &pos, &vel, 0.5, &mut out)
                 .expect("kernel runs")
         })
     });

@@ -26,19 +26,22 @@ return {
   },
   kernel = {
     kind = "force",
-    -- `make` runs once per batch of particles and returns the per-particle function, so the
-    -- parameters are read once into upvalues instead of once per particle. The function gets
-    -- components as plain numbers and returns three numbers: no allocation per particle.
-    make = function(p)
+    -- The batch form, the fastest: the host hands over a batch of n particles as Luau buffers
+    -- (vec3 = three little-endian f32 at byte offset 12 * i, i from 0) and this function loops
+    -- over them itself: no call and no allocation per particle. Parameters are read once per
+    -- batch. (The same field as `fn` or `make` kernel: see docs/lua.md.)
+    batch = function(n: number, pos: buffer, vel: buffer, out: buffer, t: number, p)
       local cx, cz = p.center.x, p.center.z
       local strength, core2 = p.strength, p.core * p.core
       local pull, lift, drag = p.pull, p.lift, p.drag
-      return function(px: number, py: number, pz: number, vx: number, vy: number, vz: number, t: number)
-        local rx, rz = px - cx, pz - cz
+      for i = 0, n - 1 do
+        local o = 12 * i
+        local rx = buffer.readf32(pos, o) - cx
+        local rz = buffer.readf32(pos, o + 8) - cz
         local s = strength / (rx * rx + rz * rz + core2)
-        return -rz * s - pull * rx - drag * vx,
-          lift - drag * vy,
-          rx * s - pull * rz - drag * vz
+        buffer.writef32(out, o, -rz * s - pull * rx - drag * buffer.readf32(vel, o))
+        buffer.writef32(out, o + 4, lift - drag * buffer.readf32(vel, o + 4))
+        buffer.writef32(out, o + 8, rx * s - pull * rz - drag * buffer.readf32(vel, o + 8))
       end
     end,
   },

@@ -2,8 +2,8 @@
 //! thread-count independence and RNG determinism.
 
 use floe::script::{
-    load_dir, CallContext, KernelKind, Limits, LuaNode, PortType, RefineDecision, ScriptError,
-    ScriptValue, BATCH,
+    load_dir, CallContext, KernelForm, KernelKind, Limits, LuaNode, PortType, RefineDecision,
+    ScriptError, ScriptValue, BATCH,
 };
 use glam::Vec3;
 use std::collections::BTreeMap;
@@ -420,12 +420,12 @@ fn bad_declarations_are_rejected() {
             "return { name = \"n\", kernel = { kind = \"force\", fn = print, make = print } }",
         ),
         Some(1),
-        "both 'fn' and 'make'",
+        "fn and make; give exactly one",
     );
     assert_decl(
         decl_err("return { name = \"n\", kernel = { kind = \"force\" } }"),
         Some(1),
-        "kernel.fn must be a function",
+        "the kernel needs a function",
     );
     assert_decl(decl_err("return { name = \"n\", outputs = { { name = \"x\", type = \"float\" } }, kernel = { kind = \"force\", fn = function() end } }"), Some(1), "needs an 'evaluate' function");
     assert_decl(
@@ -770,6 +770,98 @@ fn vortex_kernel_equals_rust() {
         })
         .collect();
     assert_close(&out, &want);
+}
+
+#[test]
+fn every_kernel_form_gives_the_same_field() {
+    let body = "local rx, rz = px - p.cx, pz - p.cz\n local s = p.k / (rx * rx + rz * rz + 0.01)\n return -rz * s - 0.5 * rx - 0.1 * vx, 0.3 - 0.1 * vy, rx * s - 0.5 * rz - 0.1 * vz";
+    let decl = |kernel: String| {
+        node(&format!(
+            "return {{ name = \"v\", params = {{ {{ name = \"cx\", type = \"float\", default = 0.2 }}, {{ name = \"cz\", type = \"float\", default = -0.1 }}, {{ name = \"k\", type = \"float\", default = 2 }} }},\n kernel = {{ kind = \"force\", {kernel} }} }}"
+        ))
+    };
+    let forms = [
+        decl(format!("fn = function(px, py, pz, vx, vy, vz, t, p)\n {body}\n end")),
+        decl(format!("make = function(p) return function(px, py, pz, vx, vy, vz, t)\n {body}\n end end")),
+        decl(format!(
+            "batch = function(n, P, V, O, t, p) for i = 0, n - 1 do local o = 12 * i\n local px, py, pz = buffer.readf32(P, o), buffer.readf32(P, o + 4), buffer.readf32(P, o + 8)\n local vx, vy, vz = buffer.readf32(V, o), buffer.readf32(V, o + 4), buffer.readf32(V, o + 8)\n local ax, ay, az = (function() {body} end)()\n buffer.writef32(O, o, ax) buffer.writef32(O, o + 4, ay) buffer.writef32(O, o + 8, az) end end"
+        )),
+    ];
+    assert_eq!(
+        forms.iter().map(|n| n.kernel_form).collect::<Vec<_>>(),
+        [KernelForm::Element, KernelForm::Factory, KernelForm::Batch]
+    );
+    let (pos, vel) = test_particles(2 * BATCH + 9, 4);
+    let field = Vortex {
+        center: Vec3::new(0.2, 0.0, -0.1),
+        strength: 2.0,
+        core: 0.1,
+        pull: 0.5,
+        lift: 0.3,
+        drag: 0.1,
+    };
+    let want: Vec<Vec3> = pos
+        .iter()
+        .zip(&vel)
+        .map(|(&p, &v)| field.accel(p, v))
+        .collect();
+    for n in &forms {
+        let mut out = vec![Vec3::ZERO; pos.len()];
+        n.apply_force(
+            &CallContext::new("f", 0, 0.0),
+            &BTreeMap::new(),
+            &pos,
+            &vel,
+            0.0,
+            &mut out,
+        )
+        .unwrap();
+        assert_close(&out, &want);
+    }
+}
+
+#[test]
+fn batch_refine_kernel_output_is_checked_and_zeroed() {
+    // Writes 5 for element 3 only: an invalid decision.
+    let bad = node("return { name = \"r\", kernel = { kind = \"refine\",\n batch = function(n, P, L, S, O, p) if n > 3 then buffer.writei8(O, 3, 5) end end } }");
+    let (pos, _) = test_particles(10, 1);
+    let mut dec = vec![RefineDecision::Refine; 10];
+    let err = bad
+        .apply_refine(
+            &CallContext::new("rb", 0, 0.0),
+            &BTreeMap::new(),
+            &pos,
+            &[0; 10],
+            &[0.0; 10],
+            &mut dec,
+        )
+        .unwrap_err();
+    assert!(
+        matches!(&err, ScriptError::Runtime { line: Some(2), message, .. } if message.contains("element 3 got 5")),
+        "{err}"
+    );
+    // Refines even levels only; elements it does not write are KEEP, never stale.
+    let even = node("return { name = \"e\", kernel = { kind = \"refine\",\n batch = function(n, P, L, S, O, p) for i = 0, n - 1 do if buffer.readu8(L, i) % 2 == 0 then buffer.writei8(O, i, REFINE) end end end } }");
+    let level: Vec<u8> = (0..10).collect();
+    even.apply_refine(
+        &CallContext::new("rb", 0, 0.0),
+        &BTreeMap::new(),
+        &pos,
+        &level,
+        &[0.0; 10],
+        &mut dec,
+    )
+    .unwrap();
+    let want: Vec<RefineDecision> = (0..10)
+        .map(|l| {
+            if l % 2 == 0 {
+                RefineDecision::Refine
+            } else {
+                RefineDecision::Keep
+            }
+        })
+        .collect();
+    assert_eq!(dec, want);
 }
 
 #[test]

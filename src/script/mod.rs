@@ -30,7 +30,7 @@ mod types;
 pub use error::ScriptError;
 pub use run::{clear_thread_states, CallContext, RefineDecision, BATCH};
 pub use sandbox::{mix_seed, HostRng, Limits};
-pub use spec::{load_dir, KernelKind, LuaNode, PortSpec};
+pub use spec::{load_dir, KernelForm, KernelKind, LuaNode, PortSpec};
 pub use types::{PortType, ScriptValue};
 
 /// The prelude every node sees (vec3 math and helpers), built into the binary.

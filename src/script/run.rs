@@ -9,7 +9,7 @@
 
 use super::error::{line_in, ScriptError};
 use super::sandbox::{arm_budget, mix_seed, new_state, HostRng};
-use super::spec::{lua_error, run_file, KernelKind, LuaNode, PortSpec};
+use super::spec::{lua_error, run_file, KernelForm, KernelKind, LuaNode, PortSpec};
 use super::types::{PortType, ScriptValue};
 use super::PRELUDE;
 use glam::Vec3;
@@ -140,7 +140,11 @@ impl NodeState {
             .raw_get::<Option<Table>>("kernel")
             .ok()
             .flatten()
-            .and_then(|k| get(&k, "fn").or_else(|| get(&k, "make")));
+            .and_then(|k| {
+                get(&k, "fn")
+                    .or_else(|| get(&k, "make"))
+                    .or_else(|| get(&k, "batch"))
+            });
         // The file is run again in each worker's state; a description that came out differently
         // than at load time (it is code, after all) is an error, not a panic later.
         if evaluate.is_some() != node.has_evaluate || kernel.is_some() != node.kernel.is_some() {
@@ -427,12 +431,23 @@ impl LuaNode {
             let scratch = &mut st.scratch;
             scratch.resize(n, 0);
             read_bytes(&st.bufs.as_ref().expect("driver built buffers")[4], scratch);
-            for (o, &d) in chunk.iter_mut().zip(scratch.iter()) {
-                // The driver only writes -1, 0 or 1.
+            for (i, (o, &d)) in chunk.iter_mut().zip(scratch.iter()).enumerate() {
+                // The per-element driver checks; a batch kernel writes bytes itself.
                 *o = match d as i8 {
                     -1 => RefineDecision::Coarsen,
+                    0 => RefineDecision::Keep,
                     1 => RefineDecision::Refine,
-                    _ => RefineDecision::Keep,
+                    other => {
+                        return Err(ScriptError::Runtime {
+                            node: ctx.node_id.clone(),
+                            file: self.file.clone(),
+                            line: self.kernel_line,
+                            message: format!(
+                                "a refine kernel must write COARSEN, KEEP or REFINE, element {} got {other}",
+                                b * BATCH + i
+                            ),
+                        })
+                    }
                 };
             }
             Ok(())
@@ -499,7 +514,7 @@ impl LuaNode {
             .clone()
             .expect("NodeState::new checked it against the declaration");
         arm_budget(budget);
-        let f = if self.kernel_factory {
+        let f = if self.kernel_form == KernelForm::Factory {
             match f.call::<Value>(p.clone()).map_err(conv)? {
                 Value::Function(k) => k,
                 other => {
@@ -519,6 +534,19 @@ impl LuaNode {
         };
         let kernel_line = f.info().line_defined.map(|l| l as u32);
         let [bp, bv, bs, bl, bo] = bufs;
+        if self.kernel_form == KernelForm::Batch {
+            // The node writes the output itself: start from zeros, so an element it skips is
+            // zero (KEEP) rather than left over from another batch.
+            st.scratch.clear();
+            st.scratch.resize(12 * BATCH, 0);
+            bo.write_bytes(0, &st.scratch);
+            return match kind {
+                KernelKind::Force => f.call::<()>((n, bp, bv, bo, t, p)),
+                KernelKind::Velocity => f.call::<()>((n, bp, bo, t, p)),
+                KernelKind::Refine => f.call::<()>((n, bp, bl, bs, bo, p)),
+            }
+            .map_err(conv);
+        }
         driver
             .call::<()>((f, n, t, p, bp, bv, bs, bl, bo))
             .map_err(|e| {

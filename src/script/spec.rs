@@ -38,6 +38,18 @@ pub enum KernelKind {
     Refine,
 }
 
+/// How a node gives its kernel function.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KernelForm {
+    /// `fn = function(<element>, params)`, called per element by the host loop.
+    Element,
+    /// `make = function(params) return function(<element>) end`, called once per batch.
+    Factory,
+    /// `batch = function(n, <buffers>, ...)`: the node loops over the batch's buffers itself
+    /// (no call per element; the fastest form).
+    Batch,
+}
+
 impl KernelKind {
     pub fn parse(s: &str) -> Option<KernelKind> {
         match s {
@@ -74,9 +86,8 @@ pub struct LuaNode {
     pub kernel: Option<KernelKind>,
     /// Line where the kernel function is defined (for errors about its return values).
     pub kernel_line: Option<u32>,
-    /// The kernel is given as `make(params) -> fn` (parameters become upvalues, read once per
-    /// batch) instead of `fn(..., params)`.
-    pub kernel_factory: bool,
+    /// How the kernel function is given (`fn`, `make` or `batch`).
+    pub kernel_form: KernelForm,
     pub limits: Limits,
     pub(crate) source: Arc<str>,
     /// Identifies this load in the per-thread state caches.
@@ -212,7 +223,7 @@ impl LuaNode {
                 ))
             }
         };
-        let mut kernel_factory = false;
+        let mut kernel_form = KernelForm::Element;
         let (kernel, kernel_line) = match table
             .raw_get::<Value>("kernel")
             .map_err(|e| decl_err(None, e.to_string()))?
@@ -248,29 +259,43 @@ impl LuaNode {
                     k.raw_get::<Value>(key)
                         .map_err(|e| decl_err(None, e.to_string()))
                 };
-                let f = match (get("fn")?, get("make")?) {
-                    (Value::Function(f), Value::Nil) => f,
-                    (Value::Nil, Value::Function(f)) => {
-                        kernel_factory = true;
-                        f
+                let mut given = Vec::new();
+                for (key, form) in [
+                    ("fn", KernelForm::Element),
+                    ("make", KernelForm::Factory),
+                    ("batch", KernelForm::Batch),
+                ] {
+                    match get(key)? {
+                        Value::Function(f) => given.push((key, form, f)),
+                        Value::Nil => {}
+                        other => {
+                            return Err(decl_err(
+                                find(key),
+                                format!(
+                                    "kernel.{key} must be a function, found {}",
+                                    describe(&other)
+                                ),
+                            ))
+                        }
                     }
-                    (Value::Function(_), Value::Function(_)) => {
-                        return Err(decl_err(
-                            find("kernel"),
-                            "the kernel declares both 'fn' and 'make'; give one".into(),
-                        ))
-                    }
-                    (f, m) => {
-                        return Err(decl_err(
-                            find("kernel"),
-                            format!(
-                                "kernel.fn must be a function (or kernel.make a function returning it), found fn = {}, make = {}",
-                                describe(&f),
-                                describe(&m)
-                            ),
-                        ))
-                    }
+                }
+                if given.len() > 1 {
+                    let keys: Vec<&str> = given.iter().map(|g| g.0).collect();
+                    return Err(decl_err(
+                        find("kernel"),
+                        format!(
+                            "the kernel declares {}; give exactly one of fn, make, batch",
+                            keys.join(" and ")
+                        ),
+                    ));
+                }
+                let Some((_, form, f)) = given.pop() else {
+                    return Err(decl_err(
+                        find("kernel"),
+                        "the kernel needs a function: fn (per element), make (returns the per-element function) or batch".into(),
+                    ));
                 };
+                kernel_form = form;
                 let line = f.info().line_defined.map(|l| l as u32);
                 (Some(kind), line)
             }
@@ -314,7 +339,7 @@ impl LuaNode {
             has_evaluate,
             kernel,
             kernel_line,
-            kernel_factory,
+            kernel_form,
             limits,
             source: source.into(),
             uid: NEXT_UID.fetch_add(1, Ordering::Relaxed),
