@@ -137,10 +137,14 @@ fn globals_and_libraries_are_read_only() {
     local a = pcall(function() string.upper = nil end)
     local b = pcall(function() math.random = function() return 4 end end)
     local c = pcall(function() some_global = 1 end)
-    return { out = tostring(a) .. tostring(b) .. tostring(c) }"#,
+    local d = pcall(function() rawset(string, "upper", nil) end)
+    local e = pcall(function() rawset(_G, "x", 1) end)
+    local f = pcall(function() setmetatable(_G, {}) end)
+    local g = pcall(function() getmetatable("").__index = {} end)
+    return { out = tostring(a) .. tostring(b) .. tostring(c) .. tostring(d) .. tostring(e) .. tostring(f) .. tostring(g) }"#,
     )
     .unwrap();
-    assert_eq!(s, "falsefalsefalse");
+    assert_eq!(s, "falsefalsefalsefalsefalsefalsefalse");
 }
 
 fn expect_budget(body: &str) {
