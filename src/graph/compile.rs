@@ -418,7 +418,16 @@ enum Src {
         json: serde_json::Value,
         pos: Option<(usize, usize)>,
         file: Option<PathBuf>,
+        /// A compound's default: applies only if nothing else feeds the input; the outermost
+        /// compound's default (pushed last) wins.
+        weak: bool,
     },
+}
+
+impl Src {
+    fn is_weak(&self) -> bool {
+        matches!(self, Src::Literal { weak: true, .. })
+    }
 }
 
 struct FlatNode {
@@ -498,6 +507,12 @@ impl Expander<'_> {
         prefix: &str,
         stack: &mut Vec<String>,
     ) -> BTreeMap<String, Resolved> {
+        // Inner inputs that the enclosing compound's exposed inputs feed.
+        let fed_from_outside: BTreeSet<String> = doc
+            .compound
+            .iter()
+            .flat_map(|h| h.inputs.iter().flat_map(|i| i.to.iter().cloned()))
+            .collect();
         let mut map: BTreeMap<String, Resolved> = BTreeMap::new();
         let mut pending = Vec::new();
         for node in &doc.nodes {
@@ -557,6 +572,7 @@ impl Expander<'_> {
                                 json: v.clone(),
                                 pos,
                                 file: ctx.file.map(Path::to_path_buf),
+                                weak: false,
                             });
                         } else if spec.param_index(k).is_some() {
                             params.insert(k.clone(), v.clone());
@@ -802,7 +818,8 @@ impl Expander<'_> {
             }
             for (i, p) in spec.inputs.iter().enumerate() {
                 let is_connected = connected.contains(&(local.clone(), p.name.clone()));
-                let json = match (params.get(&p.name), is_connected) {
+                let fed = fed_from_outside.contains(&format!("{local}.{}", p.name));
+                let (json, weak) = match (params.get(&p.name), is_connected) {
                     (Some(_), true) => {
                         self.errors.push(
                             ctx.err(
@@ -821,12 +838,12 @@ impl Expander<'_> {
                                 .push(ctx.err(e.0, e.1, pos).node(&flat_id).port(&p.name));
                             continue;
                         }
-                        j.clone()
+                        (j.clone(), false)
                     }
                     (None, true) => continue,
                     (None, false) => match &p.default {
-                        Some(d) => d.to_plain_json(),
-                        None if p.required => {
+                        Some(d) => (d.to_plain_json(), true),
+                        None if p.required && !fed => {
                             self.errors.push(
                                 ctx.err(
                                     ErrorKind::MissingInput,
@@ -849,6 +866,7 @@ impl Expander<'_> {
                         json: json.clone(),
                         pos,
                         file: ctx.file.map(Path::to_path_buf),
+                        weak,
                     });
                 }
             }
@@ -1029,7 +1047,12 @@ impl Expander<'_> {
             params_out.push(ps);
             let mut ins = Vec::new();
             for (i, p) in spec.inputs.iter().enumerate() {
-                let srcs = &node.srcs[i];
+                let strong: Vec<&Src> = node.srcs[i].iter().filter(|s| !s.is_weak()).collect();
+                let srcs: Vec<&Src> = if strong.is_empty() {
+                    node.srcs[i].last().into_iter().collect()
+                } else {
+                    strong
+                };
                 let src = match srcs.as_slice() {
                     [] => match &p.default {
                         Some(d) if !p.required => InputSource::Value(Param::constant(d.clone())),
@@ -1057,7 +1080,9 @@ impl Expander<'_> {
                         }
                     }
                     [Src::Feedback(f)] => InputSource::Feedback(*f),
-                    [Src::Literal { json, pos, file }] => match parse_param(json, p) {
+                    [Src::Literal {
+                        json, pos, file, ..
+                    }] => match parse_param(json, p) {
                         Ok(v) => InputSource::Value(v),
                         Err((k, m)) => {
                             let mut e = GraphError::new(k, m).node(&node.id).port(&p.name).at(*pos);

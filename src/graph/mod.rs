@@ -22,6 +22,7 @@ mod document;
 mod error;
 mod execute;
 mod hash;
+mod reference;
 mod registry;
 mod spec;
 mod types;
@@ -37,6 +38,7 @@ pub use self::document::{
 pub use self::error::{edit_distance, nearest, ErrorKind, GraphError};
 pub use self::execute::{ExecOptions, Executor, FrameReport, NodeRecord};
 pub use self::hash::{hash_str, StableHasher};
+pub use self::reference::{node_markdown, reference_markdown};
 pub use self::registry::{Compound, Entry, Registry};
 pub use self::spec::{EvalContext, Inputs, NodeError, NodeSpec, NodeType, PortSpec};
 pub use self::types::{Conversion, EngineKind, PortType};
