@@ -160,6 +160,19 @@ pub struct PlanNode {
     pub pos: Option<(usize, usize)>,
 }
 
+impl std::fmt::Debug for PlanNode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PlanNode")
+            .field("id", &self.id)
+            .field("type", &self.spec().name)
+            .field("inputs", &self.inputs)
+            .field("params", &self.params)
+            .field("is_static", &self.is_static)
+            .field("depth", &self.depth)
+            .finish()
+    }
+}
+
 impl PlanNode {
     /// The node type's declaration.
     pub fn spec(&self) -> &NodeSpec {
@@ -168,7 +181,7 @@ impl PlanNode {
 }
 
 /// The compiled graph: nodes in topological order, feedback, terminals.
-#[derive(Clone)]
+#[derive(Clone, Debug)]
 pub struct Plan {
     /// Nodes in topological order; sources refer to lower indices only.
     pub nodes: Vec<PlanNode>,
