@@ -59,7 +59,7 @@ fn run(
     plan: &Plan,
     frames: std::ops::Range<i64>,
     terminals: Option<&[&str]>,
-) -> Vec<Vec<(String, Option<Value>)>> {
+) -> Vec<Vec<(Arc<str>, Option<Value>)>> {
     let opts = ExecOptions {
         terminals: terminals.map(|t| t.iter().map(|s| s.to_string()).collect()),
         ..Default::default()
@@ -184,8 +184,8 @@ fn feedback_integrates_over_frames() {
     let frames = run(&p, 0..10, None);
     // x(f) = 1 + 0.3 (f + 1)
     for (f, t) in frames.iter().enumerate() {
-        let hist = t.iter().find(|(n, _)| n == "hist").unwrap();
-        let x = t.iter().find(|(n, _)| n == "x").unwrap();
+        let hist = t.iter().find(|(n, _)| &**n == "hist").unwrap();
+        let x = t.iter().find(|(n, _)| &**n == "x").unwrap();
         assert!((float(&x.1) - (1.0 + 0.3 * (f as f64 + 1.0))).abs() < 1e-12);
         match &hist.1 {
             Some(Value::FloatArray(a)) => assert_eq!(a.len(), f + 1),
@@ -550,7 +550,12 @@ fn uniquely_owned_state_is_mutated_in_place_along_a_chain() {
         3,
         "a state still referenced must be copied before mutation"
     );
-    let Some(Value::Engine(e)) = &kept[0].terminals.iter().find(|t| t.0 == "state").unwrap().1
+    let Some(Value::Engine(e)) = &kept[0]
+        .terminals
+        .iter()
+        .find(|t| &*t.0 == "state")
+        .unwrap()
+        .1
     else {
         panic!()
     };

@@ -383,7 +383,7 @@ fn frame_json(plan: &Plan, r: &FrameReport) -> serde_json::Value {
         .iter()
         .map(|(n, v)| {
             (
-                n.clone(),
+                n.to_string(),
                 v.as_ref()
                     .map_or(serde_json::Value::Null, |v| v.to_plain_json()),
             )

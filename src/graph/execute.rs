@@ -30,6 +30,7 @@
 //! nothing but the consumers holds a reference and in-place mutation stays copy-free.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 
 use rayon::prelude::*;
@@ -79,10 +80,13 @@ pub struct FrameReport {
     /// Per-node records, in plan order (empty unless profiling).
     pub records: Vec<NodeRecord>,
     /// Requested terminals and their values (`None` for a node without outputs).
-    pub terminals: Vec<(String, Option<Value>)>,
+    pub terminals: Vec<(Arc<str>, Option<Value>)>,
 }
 
 type Slot = Option<(Value, u64)>;
+
+/// Below this expected total time (from the nodes' last evaluations) a level runs serially.
+const PARALLEL_THRESHOLD_NS: u64 = 50_000;
 /// A node's cache entry: the key of its inputs and parameters, and its outputs with hashes.
 type CacheEntry = Option<(u64, Vec<(Value, u64)>)>;
 
@@ -93,7 +97,8 @@ struct Mode {
 }
 
 enum Job {
-    Hit(usize, Vec<(Value, u64)>),
+    /// Served from the cache entry of the node.
+    Hit(usize),
     Miss {
         node: usize,
         key: u64,
@@ -105,7 +110,6 @@ enum Job {
 struct Done {
     node: usize,
     key: u64,
-    hit: bool,
     nanos: u64,
     outputs: Vec<(Value, u64)>,
 }
@@ -125,6 +129,9 @@ pub struct Executor<'p> {
     cache: Vec<CacheEntry>,
     feedback: Vec<Slot>,
     frames_run: u64,
+    names: Vec<Arc<str>>,
+    /// Per mode and level: nanoseconds per miss when the level last ran (`u64::MAX`: never).
+    level_cost: [Vec<u64>; 2],
 }
 
 impl<'p> Executor<'p> {
@@ -187,6 +194,10 @@ impl<'p> Executor<'p> {
             .enumerate()
             .map(|(i, n)| n.is_static && later_needed[i])
             .collect();
+        let level_cost = [
+            vec![u64::MAX; first.levels.len()],
+            vec![u64::MAX; later.levels.len()],
+        ];
         Ok(Self {
             plan,
             opts,
@@ -201,6 +212,12 @@ impl<'p> Executor<'p> {
             cache: vec![None; plan.nodes.len()],
             feedback: vec![None; plan.feedback.len()],
             frames_run: 0,
+            names: plan
+                .terminals
+                .iter()
+                .map(|t| Arc::from(t.name.as_str()))
+                .collect(),
+            level_cost,
         })
     }
 
@@ -237,23 +254,41 @@ impl<'p> Executor<'p> {
             terminals: Vec::new(),
         };
         let profile = self.opts.profile;
+        let mut misses: Vec<Job> = Vec::new();
+        let mut results: Vec<Result<Done, GraphError>> = Vec::new();
         for li in 0..self.modes[mode].levels.len() {
-            let count = self.modes[mode].levels[li].len();
-            let mut jobs = Vec::with_capacity(count);
-            for k in 0..count {
+            // Hits are served while gathering; only misses are evaluated (in parallel when a
+            // level has more than one).
+            for k in 0..self.modes[mode].levels[li].len() {
                 let n = self.modes[mode].levels[li][k];
-                jobs.push(self.gather(n, frame, time, first).map_err(|e| vec![e])?);
+                match self.gather(n, frame, time, first).map_err(|e| vec![e])? {
+                    Job::Hit(n) => self.store_hit(n, &mut report),
+                    miss => misses.push(miss),
+                }
             }
             let out_dir = &self.opts.out_dir;
             let seeds = &self.seeds;
             let run = |job: Job| run_job(plan, job, frame, time, seeds, out_dir, profile);
-            let results: Vec<Result<Done, GraphError>> = if jobs.len() == 1 {
-                jobs.into_iter().map(run).collect()
-            } else {
-                jobs.into_par_iter().map(run).collect()
-            };
+            // A level whose misses were cheap last time runs on this thread: for cheap nodes
+            // the hand-off to the pool costs more than it saves. An unmeasured level counts as
+            // expensive, so heavy nodes are spread over the pool from the first frame on.
+            let count = misses.len() as u64;
+            if count == 1 {
+                results.extend(misses.drain(..).map(run));
+            } else if count > 1 {
+                let per_miss = self.level_cost[mode][li];
+                let t0 = Instant::now();
+                if per_miss.saturating_mul(count) < PARALLEL_THRESHOLD_NS {
+                    results.extend(misses.drain(..).map(run));
+                } else {
+                    misses.par_drain(..).map(run).collect_into_vec(&mut results);
+                }
+                // Wall time per miss; with the pool this underestimates the serial cost by at
+                // most the thread count, which only moves the threshold.
+                self.level_cost[mode][li] = t0.elapsed().as_nanos() as u64 / count;
+            }
             let mut errors = Vec::new();
-            for r in results {
+            for r in results.drain(..) {
                 match r {
                     Ok(done) => self.store(done, &mut report),
                     Err(e) => errors.push(e),
@@ -273,7 +308,9 @@ impl<'p> Executor<'p> {
                 ),
                 None => None,
             };
-            report.terminals.push((term.name.clone(), v));
+            report
+                .terminals
+                .push((self.names[self.requested[k]].clone(), v));
         }
         for k in 0..self.modes[mode].active_feedback.len() {
             let f = self.modes[mode].active_feedback[k];
@@ -303,13 +340,93 @@ impl<'p> Executor<'p> {
         })
     }
 
+    /// The hash of input `src` without consuming it (a conversion is applied to a copy).
+    fn peek_hash(&self, src: &InputSource, frame: i64, first: bool) -> Option<u64> {
+        let slot_hash = |slot: usize, conv: Option<super::types::Conversion>| {
+            let (v, h) = self.slots[slot].as_ref()?;
+            Some(match conv {
+                None => *h,
+                Some(c) => v.clone().convert(c).content_hash(),
+            })
+        };
+        match src {
+            InputSource::Node { node, port, conv } => slot_hash(self.offsets[*node] + port, *conv),
+            InputSource::Value(Param::Const(_, h)) => Some(*h),
+            InputSource::Value(keyed) => Some(keyed.at(frame).content_hash()),
+            InputSource::Feedback(f) => {
+                let fb = &self.plan.feedback[*f];
+                if first {
+                    match &fb.initial {
+                        Initial::Node { node, port, conv } => {
+                            slot_hash(self.offsets[*node] + port, *conv)
+                        }
+                        Initial::Value(v) => Some(v.content_hash()),
+                    }
+                } else {
+                    let (v, h) = self.feedback[*f].as_ref()?;
+                    Some(match fb.conv {
+                        None => *h,
+                        Some(c) => v.clone().convert(c).content_hash(),
+                    })
+                }
+            }
+        }
+    }
+
+    /// Consumes input `src`: moved out if this is its last consumer, else cloned.
+    fn take_input(
+        &mut self,
+        src: &InputSource,
+        frame: i64,
+        first: bool,
+        n: usize,
+    ) -> Result<Value, GraphError> {
+        let plan = self.plan;
+        Ok(match src {
+            InputSource::Node {
+                node: from,
+                port,
+                conv,
+            } => {
+                let (v, _) = self.take(self.offsets[*from] + port, *from)?;
+                convert(v, *conv)
+            }
+            InputSource::Value(p) => p.at(frame),
+            InputSource::Feedback(f) => {
+                let fb = &plan.feedback[*f];
+                if first {
+                    match &fb.initial {
+                        Initial::Node {
+                            node: from,
+                            port,
+                            conv,
+                        } => {
+                            let (v, _) = self.take(self.offsets[*from] + port, *from)?;
+                            convert(v, *conv)
+                        }
+                        Initial::Value(v) => v.clone(),
+                    }
+                } else {
+                    match self.feedback[*f].take() {
+                        Some((v, _)) => convert(v, fb.conv),
+                        None => {
+                            return Err(GraphError::new(
+                                ErrorKind::NodeFailed,
+                                "feedback value missing",
+                            )
+                            .node(&plan.nodes[n].id))
+                        }
+                    }
+                }
+            }
+        })
+    }
+
     fn gather(&mut self, n: usize, frame: i64, time: f64, first: bool) -> Result<Job, GraphError> {
         let plan = self.plan;
         let node = &plan.nodes[n];
-        if node.is_static {
-            if let Some((_, outs)) = &self.cache[n] {
-                return Ok(Job::Hit(n, outs.clone()));
-            }
+        if node.is_static && self.cache[n].is_some() {
+            return Ok(Job::Hit(n));
         }
         let spec = node.spec();
         let mut h = StableHasher::new();
@@ -317,76 +434,49 @@ impl<'p> Executor<'p> {
         if spec.time_dependent || spec.side_effect {
             h.u64(frame as u64).f64(time);
         }
-        let mut params = Vec::with_capacity(node.params.len());
         for p in &node.params {
             match p {
-                Param::Const(v, ph) => {
-                    h.u64(*ph);
-                    params.push(v.clone());
-                }
-                keyed => {
-                    let v = keyed.at(frame);
-                    h.u64(v.content_hash());
-                    params.push(v);
-                }
-            }
-        }
-        let mut inputs = Vec::with_capacity(node.inputs.len());
-        for src in &node.inputs {
-            let (v, vh) = match src {
-                InputSource::Node {
-                    node: from,
-                    port,
-                    conv,
-                } => {
-                    let (v, vh) = self.take(self.offsets[*from] + port, *from)?;
-                    converted(v, vh, *conv)
-                }
-                InputSource::Value(Param::Const(v, vh)) => (v.clone(), *vh),
-                InputSource::Value(keyed) => {
-                    let v = keyed.at(frame);
-                    let vh = v.content_hash();
-                    (v, vh)
-                }
-                InputSource::Feedback(f) => {
-                    let fb = &plan.feedback[*f];
-                    if first {
-                        match &fb.initial {
-                            Initial::Node {
-                                node: from,
-                                port,
-                                conv,
-                            } => {
-                                let (v, vh) = self.take(self.offsets[*from] + port, *from)?;
-                                converted(v, vh, *conv)
-                            }
-                            Initial::Value(v) => {
-                                let vh = v.content_hash();
-                                (v.clone(), vh)
-                            }
-                        }
-                    } else {
-                        match self.feedback[*f].take() {
-                            Some((v, vh)) => converted(v, vh, fb.conv),
-                            None => {
-                                return Err(GraphError::new(
-                                    ErrorKind::NodeFailed,
-                                    "feedback value missing",
-                                )
-                                .node(&node.id))
-                            }
-                        }
-                    }
-                }
+                Param::Const(_, ph) => h.u64(*ph),
+                keyed => h.u64(keyed.at(frame).content_hash()),
             };
+        }
+        for src in &node.inputs {
+            let vh = self.peek_hash(src, frame, first).ok_or_else(|| {
+                GraphError::new(
+                    ErrorKind::NodeFailed,
+                    "internal: an input was read before it was produced",
+                )
+                .node(&node.id)
+            })?;
             h.u64(vh);
-            inputs.push(v);
         }
         let key = h.finish();
-        if let Some((k, outs)) = &self.cache[n] {
-            if *k == key && !spec.side_effect {
-                return Ok(Job::Hit(n, outs.clone()));
+        let hit = !spec.side_effect && matches!(&self.cache[n], Some((k, _)) if *k == key);
+        if hit {
+            // Consume the inputs (so their last consumer count stays right) without copying.
+            for src in &node.inputs {
+                if let InputSource::Node {
+                    node: from, port, ..
+                } = src
+                {
+                    self.take(self.offsets[*from] + port, *from)?;
+                } else if let (InputSource::Feedback(f), false) = (src, first) {
+                    self.feedback[*f] = None;
+                } else if let (InputSource::Feedback(f), true) = (src, first) {
+                    if let Initial::Node {
+                        node: from, port, ..
+                    } = plan.feedback[*f].initial
+                    {
+                        self.take(self.offsets[from] + port, from)?;
+                    }
+                }
             }
+            return Ok(Job::Hit(n));
+        }
+        let params = node.params.iter().map(|p| p.at(frame)).collect();
+        let mut inputs = Vec::with_capacity(node.inputs.len());
+        for src in &node.inputs {
+            inputs.push(self.take_input(src, frame, first, n)?);
         }
         Ok(Job::Miss {
             node: n,
@@ -396,21 +486,39 @@ impl<'p> Executor<'p> {
         })
     }
 
-    fn store(&mut self, done: Done, report: &mut FrameReport) {
-        let n = done.node;
-        let node = &self.plan.nodes[n];
-        if done.hit {
-            report.cache_hits += 1;
-        } else {
-            report.evaluated += 1;
-            let light = done.outputs.iter().all(|(v, _)| v.is_light());
-            let keep = !node.spec().side_effect && (light || self.retain[n]);
-            self.cache[n] = keep.then(|| (done.key, done.outputs.clone()));
-        }
+    /// Hands a node's cached outputs to its consumers (Arc clones, no allocation).
+    fn store_hit(&mut self, n: usize, report: &mut FrameReport) {
+        report.cache_hits += 1;
+        let Some((_, outs)) = &self.cache[n] else {
+            return;
+        };
         if self.opts.profile {
             report.records.push(NodeRecord {
                 node: n,
-                cache_hit: done.hit,
+                cache_hit: true,
+                nanos: 0,
+                hashes: outs.iter().map(|(_, h)| *h).collect(),
+            });
+        }
+        for (p, out) in outs.iter().enumerate() {
+            let s = self.offsets[n] + p;
+            if self.remaining[s] > 0 {
+                self.slots[s] = Some(out.clone());
+            }
+        }
+    }
+
+    fn store(&mut self, done: Done, report: &mut FrameReport) {
+        let n = done.node;
+        let node = &self.plan.nodes[n];
+        report.evaluated += 1;
+        let light = done.outputs.iter().all(|(v, _)| v.is_light());
+        let keep = !node.spec().side_effect && (light || self.retain[n]);
+        self.cache[n] = keep.then(|| (done.key, done.outputs.clone()));
+        if self.opts.profile {
+            report.records.push(NodeRecord {
+                node: n,
+                cache_hit: false,
                 nanos: done.nanos,
                 hashes: done.outputs.iter().map(|(_, h)| *h).collect(),
             });
@@ -424,14 +532,10 @@ impl<'p> Executor<'p> {
     }
 }
 
-fn converted(v: Value, vh: u64, conv: Option<super::types::Conversion>) -> (Value, u64) {
+fn convert(v: Value, conv: Option<super::types::Conversion>) -> Value {
     match conv {
-        None => (v, vh),
-        Some(c) => {
-            let v = v.convert(c);
-            let h = v.content_hash();
-            (v, h)
-        }
+        Some(c) => v.convert(c),
+        None => v,
     }
 }
 
@@ -445,14 +549,12 @@ fn run_job(
     profile: bool,
 ) -> Result<Done, GraphError> {
     let (n, key, inputs, params) = match job {
-        Job::Hit(n, outputs) => {
-            return Ok(Done {
-                node: n,
-                key: 0,
-                hit: true,
-                nanos: 0,
-                outputs,
-            })
+        Job::Hit(n) => {
+            return Err(GraphError::new(
+                ErrorKind::NodeFailed,
+                "internal: a cache hit was scheduled",
+            )
+            .node(&plan.nodes[n].id))
         }
         Job::Miss {
             node,
@@ -529,7 +631,6 @@ fn run_job(
     Ok(Done {
         node: n,
         key,
-        hit: false,
         nanos,
         outputs,
     })

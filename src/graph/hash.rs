@@ -1,7 +1,9 @@
-//! Stable 64-bit content hashing (FNV-1a) for cache keys and run manifests.
+//! Stable 64-bit content hashing for cache keys and run manifests: FNV-1a over bytes, and
+//! 64-bit words folded in one multiply-xorshift step (a bijection of the state per word, so
+//! sequences differing in one word always differ; much faster than eight byte steps).
 //!
 //! std's `RandomState` differs per process, so cache keys and manifest hashes would not be
-//! comparable across runs or machines; FNV-1a over little-endian bytes is.
+//! comparable across runs or machines; these depend only on the values fed, in order.
 
 const OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
 const PRIME: u64 = 0x0000_0100_0000_01b3;
@@ -31,9 +33,11 @@ impl StableHasher {
         self
     }
 
-    /// Feeds one 64-bit word (as its eight little-endian bytes).
+    /// Feeds one 64-bit word.
     pub fn u64(&mut self, v: u64) -> &mut Self {
-        self.bytes(&v.to_le_bytes())
+        let x = (self.0 ^ v).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        self.0 = x ^ (x >> 29);
+        self
     }
 
     /// Feeds a string with its length, so that `("ab","c")` and `("a","bc")` differ.
@@ -77,6 +81,15 @@ mod tests {
             StableHasher::new().bytes(b"foobar").finish(),
             0x85944171f73967e8
         );
+    }
+
+    #[test]
+    fn words_are_mixed_and_order_matters() {
+        let h = |a: u64, b: u64| StableHasher::new().u64(a).u64(b).finish();
+        assert_ne!(h(1, 2), h(2, 1));
+        assert_ne!(h(1 << 63, 0), h(0, 0), "high bits reach the hash");
+        // Pinned value: a change of the function changes every manifest hash.
+        assert_eq!(h(1, 2), 0xf1a3_6834_364e_0304);
     }
 
     #[test]
