@@ -263,7 +263,7 @@ fn run(
     let out_dir = opts.out_dir.clone();
     let profile = opts.profile;
     let mut ex = Executor::new(plan, opts)?;
-    let count = (last - first + 1) as u64;
+    let count = u64::try_from(i128::from(last) - i128::from(first) + 1).unwrap_or(u64::MAX);
     let bar = if quiet || !std::io::stderr().is_terminal() {
         ProgressBar::hidden()
     } else {

@@ -21,7 +21,7 @@ use std::sync::Arc;
 
 use petgraph::graph::{DiGraph, NodeIndex};
 
-use super::document::{locate_field, locate_string, split_endpoint, Document};
+use super::document::{split_endpoint, Document, SourceIndex};
 use super::error::{nearest, ErrorKind, GraphError};
 use super::hash::StableHasher;
 use super::registry::{Entry, Registry};
@@ -69,7 +69,7 @@ fn keyframe_value(keys: &[(i64, Value)], frame: i64) -> Value {
     for w in keys.windows(2) {
         let ((f0, v0), (f1, v1)) = (&w[0], &w[1]);
         if frame < *f1 {
-            let t = (frame - f0) as f64 / (f1 - f0) as f64;
+            let t = (frame as f64 - *f0 as f64) / (*f1 as f64 - *f0 as f64);
             return match (v0, v1) {
                 (Value::Float(a), Value::Float(b)) => Value::Float(a + (b - a) * t),
                 (Value::Vec3(a), Value::Vec3(b)) => Value::Vec3(a.lerp(*b, t)),
@@ -363,7 +363,11 @@ pub fn compile(
         feedback: Vec::new(),
         errors: Vec::new(),
     };
-    let top = Ctx { text, file };
+    let top_index = SourceIndex::new(text);
+    let top = Ctx {
+        index: &top_index,
+        file,
+    };
     if doc.compound.is_some() {
         ex.errors.push(top.err(
             ErrorKind::BadCompound,
@@ -375,7 +379,7 @@ pub fn compile(
     let map = ex.expand(doc, &top, "", &mut stack);
     let mut terminals = Vec::new();
     for (name, target) in &doc.terminals {
-        let pos = locate_string(text, target).or_else(|| locate_string(text, name));
+        let pos = top.index.string(target).or_else(|| top.index.string(name));
         let found = if target.contains('.') {
             ex.resolve_out(target, &map, &top, pos)
                 .map(|(n, p, _)| (n, Some(p)))
@@ -405,7 +409,7 @@ pub fn compile(
 
 #[derive(Clone, Copy)]
 struct Ctx<'a> {
-    text: &'a str,
+    index: &'a SourceIndex,
     file: Option<&'a Path>,
 }
 
@@ -529,7 +533,7 @@ impl Expander<'_> {
         let mut map: BTreeMap<String, Resolved> = BTreeMap::new();
         let mut pending = Vec::new();
         for node in &doc.nodes {
-            let pos = locate_field(ctx.text, "id", &node.id);
+            let pos = ctx.index.field("id", &node.id, 0);
             let flat_id = format!("{prefix}{}", node.id);
             if node.id.is_empty()
                 || node.id.contains(['.', '/'])
@@ -546,7 +550,7 @@ impl Expander<'_> {
                 continue;
             }
             if map.contains_key(&node.id) {
-                let second = nth_field(ctx.text, "id", &node.id, 1).or(pos);
+                let second = ctx.index.field("id", &node.id, 1).or(pos);
                 self.errors.push(
                     ctx.err(
                         ErrorKind::DuplicateId,
@@ -639,8 +643,9 @@ impl Expander<'_> {
                         Resolved::Unknown
                     } else {
                         stack.push(c.spec.name.clone());
+                        let inner_index = SourceIndex::new(&c.text);
                         let inner_ctx = Ctx {
-                            text: &c.text,
+                            index: &inner_index,
                             file: Some(&c.file),
                         };
                         let inner = self.expand(&c.doc, &inner_ctx, &format!("{flat_id}/"), stack);
@@ -654,7 +659,7 @@ impl Expander<'_> {
                                 .map(|x| x.to.clone())
                                 .unwrap_or_default();
                             for to in tos {
-                                let tpos = locate_string(&c.text, &to);
+                                let tpos = inner_ctx.index.string(&to);
                                 if let Some((list, ty)) =
                                     self.resolve_in(&to, &inner, &inner_ctx, tpos)
                                 {
@@ -677,7 +682,7 @@ impl Expander<'_> {
                                 .and_then(|h| h.outputs.get(i))
                                 .map(|x| x.from.clone())
                                 .unwrap_or_default();
-                            let fpos = locate_string(&c.text, &from);
+                            let fpos = inner_ctx.index.string(&from);
                             let r = self.resolve_out(&from, &inner, &inner_ctx, fpos);
                             outs.push(match r {
                                 Some((n, port, ty)) if ty.converts_to(p.ty) => Some((n, port, ty)),
@@ -708,9 +713,14 @@ impl Expander<'_> {
         }
 
         let mut connected: BTreeSet<(String, String)> = BTreeSet::new();
+        // Occurrences of each "from" value so far: the n-th connection from an output is
+        // located at the n-th `"from": ...` in the text.
+        let mut seen_from: BTreeMap<String, usize> = BTreeMap::new();
         for c in &doc.connections {
-            let pos =
-                locate_field(ctx.text, "from", &c.from).or_else(|| locate_string(ctx.text, &c.to));
+            let pos = ctx
+                .index
+                .field("from", &c.from, nth_from(&mut seen_from, &c.from))
+                .or_else(|| ctx.index.string(&c.to));
             let from = self.resolve_out(&c.from, &map, ctx, pos);
             let to = self.resolve_in(&c.to, &map, ctx, pos);
             let (Some((fn_, fp, fty)), Some((targets, tty))) = (from, to) else {
@@ -744,8 +754,10 @@ impl Expander<'_> {
         }
 
         for f in &doc.feedback {
-            let pos =
-                locate_field(ctx.text, "from", &f.from).or_else(|| locate_string(ctx.text, &f.to));
+            let pos = ctx
+                .index
+                .field("from", &f.from, nth_from(&mut seen_from, &f.from))
+                .or_else(|| ctx.index.string(&f.to));
             let from = self.resolve_out(&f.from, &map, ctx, pos);
             let to = self.resolve_in(&f.to, &map, ctx, pos);
             let initial = match (&f.initial, &f.initial_value) {
@@ -1342,12 +1354,10 @@ impl Expander<'_> {
     }
 }
 
-fn nth_field(text: &str, field: &str, value: &str, nth: usize) -> Option<(usize, usize)> {
-    let mut off = super::document::find_field(text, field, value, 0)?;
-    for _ in 0..nth {
-        off = super::document::find_field(text, field, value, off + 1)?;
-    }
-    Some(super::document::line_col(text, off))
+fn nth_from(seen: &mut BTreeMap<String, usize>, from: &str) -> usize {
+    let n = seen.entry(from.to_string()).or_insert(0);
+    *n += 1;
+    *n - 1
 }
 
 fn check_literal(json: &serde_json::Value, p: &PortSpec) -> Result<(), (ErrorKind, String)> {

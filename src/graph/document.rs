@@ -264,11 +264,100 @@ mod tests {
     }
 
     #[test]
+    fn index_agrees_with_search() {
+        let t = "{\n \"nodes\": [\n  {\"id\": \"a\", \"t\": \"é\"},\n  {\"id\" : \"b\"}, {\"id\": \"b\"}]}";
+        let idx = SourceIndex::new(t);
+        assert_eq!(idx.field("id", "b", 0), locate_field(t, "id", "b"));
+        assert_eq!(idx.field("id", "b", 1), Some((4, 18)));
+        assert_eq!(idx.string("a"), locate_string(t, "a"));
+        assert_eq!(idx.field("id", "a", 0), Some((3, 4)));
+        assert_eq!(idx.string("é"), Some((3, 20)));
+        SourceIndex::new("\"unterminated \\");
+    }
+
+    #[test]
     fn fields_are_located() {
         let t = "{\n \"nodes\": [\n  {\"id\": \"a\"},\n  {\"id\" : \"b\"}]}";
         assert_eq!(locate_field(t, "id", "b"), Some((4, 4)));
         assert_eq!(locate_string(t, "a"), Some((3, 10)));
         assert_eq!(split_endpoint("x.y.z"), Some(("x.y", "z")));
         assert_eq!(split_endpoint("x."), None);
+    }
+}
+
+/// Positions of the strings of a document, found in one pass: where `"key": "value"` pairs
+/// and string values occur. Locating every node and connection of a large graph this way is
+/// linear in the text, where searching the text per node would be quadratic.
+#[derive(Debug, Default)]
+pub struct SourceIndex {
+    fields: std::collections::HashMap<(String, String), Vec<(usize, usize)>>,
+    strings: std::collections::HashMap<String, (usize, usize)>,
+}
+
+impl SourceIndex {
+    /// Scans `text` (which need not be valid JSON).
+    pub fn new(text: &str) -> Self {
+        let mut idx = SourceIndex::default();
+        let bytes = text.as_bytes();
+        let (mut line, mut col) = (1usize, 1usize);
+        let mut i = 0;
+        let mut last_sig = 0u8;
+        let mut pending_key: Option<(String, (usize, usize))> = None;
+        while i < bytes.len() {
+            let b = bytes[i];
+            if b == b'"' {
+                let start = i;
+                let pos = (line, col);
+                let mut j = i + 1;
+                while j < bytes.len() && bytes[j] != b'"' {
+                    j += if bytes[j] == b'\\' { 2 } else { 1 };
+                }
+                let end = j.min(bytes.len() - 1);
+                let raw = text.get(start..=end).unwrap_or("");
+                let value: String =
+                    serde_json::from_str(raw).unwrap_or_else(|_| raw.trim_matches('"').to_string());
+                // Advance line/column over the string (strings hold no raw newlines in JSON).
+                let consumed = text.get(start..=end).map_or(1, |s| s.chars().count());
+                col += consumed;
+                i = end + 1;
+                let next = bytes[i.min(bytes.len())..]
+                    .iter()
+                    .find(|c| !c.is_ascii_whitespace())
+                    .copied();
+                if last_sig == b':' {
+                    if let Some((k, kpos)) = pending_key.take() {
+                        idx.fields.entry((k, value.clone())).or_default().push(kpos);
+                    }
+                }
+                idx.strings.entry(value.clone()).or_insert(pos);
+                pending_key = (next == Some(b':')).then_some((value, pos));
+                last_sig = b'"';
+                continue;
+            }
+            if b == b'\n' {
+                line += 1;
+                col = 1;
+            } else if (b & 0xC0) != 0x80 {
+                col += 1;
+            }
+            if !b.is_ascii_whitespace() {
+                last_sig = b;
+            }
+            i += 1;
+        }
+        idx
+    }
+
+    /// Position of the `nth` (0-based) `"field": "value"` pair.
+    pub fn field(&self, field: &str, value: &str, nth: usize) -> Option<(usize, usize)> {
+        self.fields
+            .get(&(field.to_string(), value.to_string()))?
+            .get(nth)
+            .copied()
+    }
+
+    /// Position of the first string equal to `value`.
+    pub fn string(&self, value: &str) -> Option<(usize, usize)> {
+        self.strings.get(value).copied()
     }
 }

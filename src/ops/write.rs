@@ -8,7 +8,9 @@ use std::path::{Path, PathBuf};
 use super::Op;
 use crate::graph::{EvalContext, NodeError, NodeSpec, PortSpec, PortType, Value};
 
-/// Writes `bytes` to `path` atomically: `path` either keeps its old content or has the new one.
+/// Writes `bytes` to `path` atomically: `path` either keeps its old content or has the new one,
+/// whenever the process is interrupted. (No fsync: surviving a power cut is left to the file
+/// system; a per-frame fsync costs milliseconds on a busy disk.)
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let dir = path
         .parent()
@@ -23,7 +25,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;
-        f.sync_all()?;
+        drop(f);
         std::fs::rename(&tmp, path)
     })();
     if result.is_err() {
