@@ -422,10 +422,41 @@ impl<'p> Executor<'p> {
         })
     }
 
+    /// Consumes a node's inputs without reading them (on a cache hit), so that the last
+    /// consumer of each value still receives it by move.
+    fn consume_inputs(&mut self, n: usize, first: bool) -> Result<(), GraphError> {
+        let plan = self.plan;
+        for src in &plan.nodes[n].inputs {
+            match src {
+                InputSource::Node {
+                    node: from, port, ..
+                } => {
+                    self.take(self.offsets[*from] + port, *from)?;
+                }
+                InputSource::Feedback(f) if !first => self.feedback[*f] = None,
+                InputSource::Feedback(f) => {
+                    if let Initial::Node {
+                        node: from, port, ..
+                    } = plan.feedback[*f].initial
+                    {
+                        self.take(self.offsets[from] + port, from)?;
+                    }
+                }
+                InputSource::Value(_) => {}
+            }
+        }
+        Ok(())
+    }
+
     fn gather(&mut self, n: usize, frame: i64, time: f64, first: bool) -> Result<Job, GraphError> {
         let plan = self.plan;
         let node = &plan.nodes[n];
         if node.is_static && self.cache[n].is_some() {
+            // Later frames do not count a static node's inputs as consumed; the first frame
+            // (of a run, or after a reset) does.
+            if first {
+                self.consume_inputs(n, first)?;
+            }
             return Ok(Job::Hit(n));
         }
         let spec = node.spec();
@@ -453,24 +484,7 @@ impl<'p> Executor<'p> {
         let key = h.finish();
         let hit = !spec.side_effect && matches!(&self.cache[n], Some((k, _)) if *k == key);
         if hit {
-            // Consume the inputs (so their last consumer count stays right) without copying.
-            for src in &node.inputs {
-                if let InputSource::Node {
-                    node: from, port, ..
-                } = src
-                {
-                    self.take(self.offsets[*from] + port, *from)?;
-                } else if let (InputSource::Feedback(f), false) = (src, first) {
-                    self.feedback[*f] = None;
-                } else if let (InputSource::Feedback(f), true) = (src, first) {
-                    if let Initial::Node {
-                        node: from, port, ..
-                    } = plan.feedback[*f].initial
-                    {
-                        self.take(self.offsets[from] + port, from)?;
-                    }
-                }
-            }
+            self.consume_inputs(n, first)?;
             return Ok(Job::Hit(n));
         }
         let params = node.params.iter().map(|p| p.at(frame)).collect();
