@@ -588,3 +588,26 @@ fn a_static_chain_of_mutating_nodes_does_not_copy() {
     }
     assert_eq!(clones.load(Ordering::SeqCst), 0);
 }
+
+#[test]
+fn check_warns_about_writers_that_never_run() {
+    let reg = registry();
+    let p = plan(
+        &reg,
+        r#"{"format": "floe-graph", "version": 1,
+        "nodes": [{"id": "c", "type": "const.string", "params": {"value": "x"}},
+                  {"id": "w", "type": "io.write_text"}],
+        "connections": [{"from": "c.out", "to": "w.text"}],
+        "terminals": {"c": "c.out"}}"#,
+    );
+    assert_eq!(
+        p.idle_side_effects(),
+        [p.nodes.iter().position(|n| n.id == "w").unwrap()]
+    );
+    assert!(
+        p.describe()
+            .starts_with("warning: node \"w\" (io.write_text)"),
+        "{}",
+        p.describe()
+    );
+}

@@ -235,9 +235,27 @@ impl Plan {
         need
     }
 
+    /// Side-effect nodes (writers) that no terminal needs: they never run.
+    pub fn idle_side_effects(&self) -> Vec<usize> {
+        let all: Vec<usize> = (0..self.terminals.len()).collect();
+        let need = self.needed(&all, true);
+        (0..self.nodes.len())
+            .filter(|&i| self.nodes[i].spec().side_effect && !need[i])
+            .collect()
+    }
+
     /// A text description of the plan (for `graphrun check`).
     pub fn describe(&self) -> String {
         let mut s = String::new();
+        for i in self.idle_side_effects() {
+            let n = &self.nodes[i];
+            let _ = writeln!(
+                s,
+                "warning: node \"{}\" ({}) has a side effect but no terminal needs it, so it never runs",
+                n.id,
+                n.spec().name
+            );
+        }
         let _ = writeln!(
             s,
             "plan {:016x}: {} nodes, {} feedback connections, {} terminals",
