@@ -611,3 +611,30 @@ fn check_warns_about_writers_that_never_run() {
         p.describe()
     );
 }
+
+#[test]
+fn the_example_in_the_format_doc_runs() {
+    let md = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/graph-format.md"))
+        .unwrap();
+    let start = md.find("```json\n").unwrap() + 8;
+    let text = &md[start..start + md[start..].find("```").unwrap()];
+    let reg = registry();
+    let p = plan(&reg, text);
+    let dir = std::env::temp_dir().join(format!("floe_doc_example_{}", std::process::id()));
+    let mut ex = Executor::new(
+        &p,
+        ExecOptions {
+            out_dir: dir.clone(),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let mut x = 0.0;
+    for f in 0..24 {
+        let r = ex.run_frame(f).unwrap();
+        x = float(&r.terminals.iter().find(|t| &*t.0 == "x").unwrap().1);
+    }
+    assert!((x - 3.0).abs() < 1e-9, "x after one second at rate 3: {x}");
+    assert!(dir.join("x.0023.json").is_file());
+    let _ = std::fs::remove_dir_all(&dir);
+}
