@@ -7,3 +7,5 @@
 //! except for value payload types, `ops` adapts graph values to core calls.
 
 pub mod script;
+pub mod graph;
+pub mod ops;
