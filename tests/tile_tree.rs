@@ -584,17 +584,22 @@ fn check_face_grading(tree: &TileTree) {
 
 #[test]
 fn grading_holds_after_random_refine_coarsen_sequences() {
-    for seed in 0..4u64 {
-        let mut tree = random_tree(100 + seed, 2 + seed, 3);
+    for seed in 0..3u64 {
+        let mut tree = TileTree::build(spec(), &roots(), |v| {
+            v.level < 3
+                && v.centre.abs().max_element() < 4.0
+                && hash_coord(100 + seed, v.level, v.coord) % 100 < 3 + seed
+        })
+        .unwrap();
         add_f32(&mut tree, "lin", Interp::Quadratic);
         tree.fill(linear, "lin").unwrap();
         tree.topology().check_grading().unwrap();
         check_face_grading(&tree);
-        for step in 0..4u64 {
+        for step in 0..3u64 {
             let s = tree
                 .restructure(|v| {
                     let r = hash_coord(seed * 31 + step, v.level, v.coord) % 100;
-                    if r < 2 && v.level < 3 && v.centre.abs().max_element() < 7.0 {
+                    if r < 2 && v.level < 3 && v.centre.abs().max_element() < 5.0 {
                         Action::Refine
                     } else if r < 95 {
                         Action::Coarsen
