@@ -156,7 +156,7 @@ mod tests {
             for s in 0..5 {
                 let m = prolongation_weights(kind, s);
                 let sum: f32 = m.iter().sum();
-                let first: f32 = m[0] * -1.0 + m[2];
+                let first: f32 = m[2] - m[0];
                 assert!((sum - 1.0).abs() < 1e-6);
                 assert!((first - (s as f32 - 2.0) / 5.0).abs() < 1e-6);
             }
