@@ -89,6 +89,17 @@ fn get_zero<T: Value>() -> T {
     T::blend(&[])
 }
 
+const UNKNOWN: u32 = NONE - 1;
+
+/// Per-sample memo: the tiles around the sample's voxel (by neighbour slot) and the coarser
+/// values that absent voxels prolong from.
+struct StencilMemo<T> {
+    centre_tile: I64Vec3,
+    tiles: [u32; 27],
+    coarse: [T; 64],
+    filled: u64,
+}
+
 /// Cached point location and evaluation for one channel (OpenVDB's ValueAccessor idea): the
 /// last tile found at each level is remembered, so coherent queries skip the hash lookups.
 pub struct Accessor<'a, T> {
@@ -139,6 +150,50 @@ impl<'a, T: Value> Accessor<'a, T> {
         }
         prolong_stencil(kind, v - tc * TILE, |d| {
             self.value_at(level - 1, tc + d, kind)
+        })
+    }
+
+    /// `value_at(level, v)` for the voxels of one sample's stencil: the coarser values that
+    /// absent voxels prolong from are memoised in a 4³ block starting at coarse voxel `lo`.
+    #[inline]
+    fn stencil_value(
+        &mut self,
+        level: u8,
+        v: I64Vec3,
+        kind: Interp,
+        lo: I64Vec3,
+        memo: &mut StencilMemo<T>,
+    ) -> T {
+        let tc = floor_div3(v, TILE);
+        let slot = neighbor_slot(tc - memo.centre_tile);
+        let mut i = memo.tiles[slot];
+        if i == UNKNOWN {
+            i = self.topo.levels[level as usize]
+                .map
+                .get(&tc)
+                .copied()
+                .unwrap_or(NONE);
+            memo.tiles[slot] = i;
+        }
+        if i != NONE {
+            let l = v - tc * TILE;
+            return self.data[level as usize][i as usize][voxel_index(l.x, l.y, l.z)];
+        }
+        if level == 0 {
+            return self.background;
+        }
+        prolong_stencil(kind, v - tc * TILE, |d| {
+            let q = tc + d;
+            let r = q - lo;
+            if r.min_element() < 0 || r.max_element() > 3 {
+                return self.value_at(level - 1, q, kind);
+            }
+            let i = (r.z * 16 + r.y * 4 + r.x) as usize;
+            if memo.filled >> i & 1 == 0 {
+                memo.coarse[i] = self.value_at(level - 1, q, kind);
+                memo.filled |= 1 << i;
+            }
+            memo.coarse[i]
         })
     }
 
@@ -193,6 +248,17 @@ impl<'a, T: Value> Accessor<'a, T> {
         let c = floor_div3(f, pow5((MAX_LEVELS - 1 - s as usize) as u32));
         let g = (p - spec.origin) / spec.voxel_size(s);
         let frac = (g - c.as_dvec3()).clamp(DVec3::ZERO, DVec3::ONE);
+        let lo = floor_div3(c - I64Vec3::ONE, TILE) - I64Vec3::ONE;
+        let centre_tile = floor_div3(c, TILE);
+        let mut memo = StencilMemo {
+            centre_tile,
+            tiles: [UNKNOWN; 27],
+            coarse: [self.background; 64],
+            filled: 0,
+        };
+        if let Some(i) = self.tile(s, centre_tile) {
+            memo.tiles = self.topo.levels[s as usize].neighbors[i as usize];
+        }
         match kind {
             Interp::Linear => {
                 let mut base = c;
@@ -218,7 +284,7 @@ impl<'a, T: Value> Accessor<'a, T> {
                         for i in 0..2 {
                             let wt = (w[2][k] * w[1][j] * w[0][i]) as f32;
                             let v = base + I64Vec3::new(i as i64, j as i64, k as i64);
-                            items[n] = (wt, self.value_at(s, v, kind));
+                            items[n] = (wt, self.stencil_value(s, v, kind, lo, &mut memo));
                             n += 1;
                         }
                     }
@@ -238,7 +304,7 @@ impl<'a, T: Value> Accessor<'a, T> {
                         for i in 0..3 {
                             let wt = (w[2][k] * w[1][j] * w[0][i]) as f32;
                             let v = c + I64Vec3::new(i as i64 - 1, j as i64 - 1, k as i64 - 1);
-                            items[n] = (wt, self.value_at(s, v, kind));
+                            items[n] = (wt, self.stencil_value(s, v, kind, lo, &mut memo));
                             n += 1;
                         }
                     }
