@@ -169,7 +169,17 @@ pub struct TileTree {
 
 impl TileTree {
     /// A tree with the given level-0 tiles and no finer ones.
+    /// Root coordinates must lie within ±2^40 so that finer coordinates (× 5^7) fit in i64.
     pub fn new(spec: TreeSpec, roots: &[I64Vec3]) -> Result<Self, TreeError> {
+        const LIMIT: u64 = 1 << 40;
+        if let Some(r) = roots
+            .iter()
+            .find(|r| [r.x, r.y, r.z].iter().any(|c| c.unsigned_abs() > LIMIT))
+        {
+            return Err(TreeError::BadSpec(format!(
+                "level-0 tile coordinate {r} is beyond ±2^40"
+            )));
+        }
         let mut sets = vec![TileSet::default(); spec.levels as usize];
         sets[0].extend(roots.iter().copied());
         Ok(Self {
