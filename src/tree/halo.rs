@@ -245,7 +245,28 @@ impl<'a, T: Value> Accessor<'a, T> {
         let Some(f) = spec.finest_coord(p) else {
             return self.background;
         };
-        let c = floor_div3(f, pow5((MAX_LEVELS - 1 - s as usize) as u32));
+        let mut c = floor_div3(f, pow5((MAX_LEVELS - 1 - s as usize) as u32));
+        if s > tile.level {
+            // The finer level only matters if a stored finer voxel lies in the stencil; the
+            // value is the same at either level, the coarser one is cheaper.
+            let (lo, hi) = (
+                floor_div3(c - I64Vec3::ONE, TILE),
+                floor_div3(c + I64Vec3::ONE, TILE),
+            );
+            let map = &self.topo.levels[s as usize].map;
+            let mut any = false;
+            for z in lo.z..=hi.z {
+                for y in lo.y..=hi.y {
+                    for x in lo.x..=hi.x {
+                        any |= map.contains_key(&I64Vec3::new(x, y, z));
+                    }
+                }
+            }
+            if !any {
+                s = tile.level;
+                c = floor_div3(f, pow5((MAX_LEVELS - 1 - s as usize) as u32));
+            }
+        }
         let g = (p - spec.origin) / spec.voxel_size(s);
         let frac = (g - c.as_dvec3()).clamp(DVec3::ZERO, DVec3::ONE);
         let lo = floor_div3(c - I64Vec3::ONE, TILE) - I64Vec3::ONE;
