@@ -5,3 +5,4 @@
 //! described in `ARCHITECTURE.md` of the design folder; lower layers never import higher ones:
 //! `math ← tree ← {sparse, levelset, particles} ← pde ← flip`, `graph` knows no core module
 //! except for value payload types, `ops` adapts graph values to core calls.
+pub mod sparse;

@@ -1,0 +1,458 @@
+//! Aggregation algebraic multigrid (smoothed or plain aggregation) used as a symmetric
+//! V-cycle preconditioner for CG.
+//!
+//! Setup, level by level: aggregate the unknowns of every block (tile) in parallel from the
+//! strong couplings inside the block; group neighbouring blocks (from the block sparsity) into
+//! coarse blocks of at most 125 aggregates; the tentative prolongator `P0` maps each unknown
+//! to its aggregate; smoothed aggregation uses `P = (I - ω D⁻¹A) P0` with `ω = 4 / (3 ρ)`
+//! and `ρ` a power-iteration estimate of `ρ(D⁻¹A)`; the coarse operator is the Galerkin product
+//! `Pᵀ A P` from the parallel SpGEMM. The coarsest level is solved by dense Cholesky.
+//! The cycle smooths with damped Jacobi, the same number of sweeps before and after the coarse
+//! correction, and restricts with `Pᵀ`, so the preconditioner is symmetric and CG stays valid.
+
+use super::pcg::{positive_inverse_diagonal, Preconditioner};
+use super::vector::{dot, for_each_block_mut, norm2};
+use super::{BlockPartition, Scalar, SegmentedMatrix, SparseError, MAX_BLOCK};
+use rayon::prelude::*;
+
+/// Settings of the aggregation multigrid.
+#[derive(Clone, Copy, Debug)]
+pub struct AmgOptions {
+    /// Smoothed aggregation (true) or plain aggregation (false: `P = P0`).
+    pub smoothed: bool,
+    /// Strength threshold θ: `a_ij` couples strongly when `|a_ij| >= θ sqrt(a_ii a_jj)`.
+    pub strength: f64,
+    /// Damped Jacobi sweeps before and (as many) after the coarse correction.
+    pub sweeps: usize,
+    /// Jacobi damping as a fraction of `1 / ρ(D⁻¹A)` (power-iteration estimate).
+    pub jacobi_weight: f64,
+    /// Stop coarsening at or below this many unknowns and solve there directly.
+    pub coarse_size: usize,
+    /// Most levels, the coarsest included.
+    pub max_levels: usize,
+}
+
+impl Default for AmgOptions {
+    fn default() -> Self {
+        Self {
+            smoothed: true,
+            strength: 0.0,
+            sweeps: 2,
+            jacobi_weight: 4.0 / 3.0,
+            coarse_size: 400,
+            max_levels: 12,
+        }
+    }
+}
+
+/// Largest coarsest level that is factorised densely.
+const MAX_DENSE: usize = 4000;
+
+struct Level<T: Scalar> {
+    a: SegmentedMatrix<T>,
+    inv_diag: Vec<f64>,
+    omega: f64,
+    p: SegmentedMatrix<T>,
+    r: SegmentedMatrix<T>,
+}
+
+struct Work {
+    x: Vec<f64>,
+    b: Vec<f64>,
+    t: Vec<f64>,
+}
+
+/// The aggregation AMG V-cycle preconditioner.
+pub struct AmgPreconditioner<T: Scalar> {
+    levels: Vec<Level<T>>,
+    coarse: DenseCholesky,
+    coarse_nnz: usize,
+    work: Vec<Work>,
+    sweeps: usize,
+}
+
+impl<T: Scalar> AmgPreconditioner<T> {
+    /// Builds the hierarchy for the SPD matrix `a`.
+    pub fn new(a: &SegmentedMatrix<T>, opts: &AmgOptions) -> Result<Self, SparseError> {
+        a.check_square()?;
+        let mut levels = Vec::new();
+        let mut cur = a.clone();
+        while cur.num_rows() > opts.coarse_size && levels.len() + 1 < opts.max_levels {
+            let inv_diag = positive_inverse_diagonal(&cur)?;
+            let rho = spectral_radius(&cur, &inv_diag)?;
+            let p0 = tentative_prolongator(&cur, &inv_diag, opts.strength)?;
+            if p0.num_cols() as f64 > 0.9 * cur.num_rows() as f64 {
+                break;
+            }
+            let p = if opts.smoothed {
+                jacobi_smoothing_matrix(&cur, &inv_diag, 4.0 / (3.0 * rho)).spgemm(&p0)?
+            } else {
+                p0
+            };
+            let r = p.transpose();
+            let ap = cur.spgemm(&p)?;
+            let coarse = r.spgemm(&ap)?;
+            let omega = opts.jacobi_weight / rho;
+            levels.push(Level {
+                a: cur,
+                inv_diag,
+                omega,
+                p,
+                r,
+            });
+            cur = coarse;
+        }
+        if cur.num_rows() > MAX_DENSE {
+            return Err(SparseError::CoarseningStalled {
+                level: levels.len(),
+                size: cur.num_rows(),
+            });
+        }
+        let coarse = DenseCholesky::new(&cur, levels.len())?;
+        let mut work: Vec<Work> = levels
+            .iter()
+            .map(|l| {
+                let n = l.a.num_rows();
+                Work {
+                    x: vec![0.0; n],
+                    b: vec![0.0; n],
+                    t: vec![0.0; n],
+                }
+            })
+            .collect();
+        let n = cur.num_rows();
+        work.push(Work {
+            x: vec![0.0; n],
+            b: vec![0.0; n],
+            t: Vec::new(),
+        });
+        Ok(Self {
+            levels,
+            coarse,
+            coarse_nnz: cur.nnz(),
+            work,
+            sweeps: opts.sweeps.max(1),
+        })
+    }
+
+    /// Unknowns per level, finest first.
+    pub fn level_sizes(&self) -> Vec<usize> {
+        let mut s: Vec<usize> = self.levels.iter().map(|l| l.a.num_rows()).collect();
+        s.push(self.coarse.n);
+        s
+    }
+
+    /// Sum of the stored entries of all level operators over those of the finest.
+    pub fn operator_complexity(&self) -> f64 {
+        let total: usize = self.levels.iter().map(|l| l.a.nnz()).sum::<usize>() + self.coarse_nnz;
+        let fine = self
+            .levels
+            .first()
+            .map(|l| l.a.nnz())
+            .unwrap_or(self.coarse_nnz);
+        total as f64 / fine.max(1) as f64
+    }
+
+    fn cycle(&self, l: usize, work: &mut [Work]) {
+        if l == self.levels.len() {
+            let w = &mut work[0];
+            self.coarse.solve(&w.b, &mut w.x);
+            return;
+        }
+        let lv = &self.levels[l];
+        let (here, below) = work.split_first_mut().expect("one work set per level");
+        // Pre-smoothing from x = 0: the first sweep is x = ω D⁻¹ b.
+        here.x
+            .par_iter_mut()
+            .zip(here.b.par_iter().zip(&lv.inv_diag))
+            .for_each(|(x, (b, d))| *x = lv.omega * d * b);
+        for _ in 1..self.sweeps {
+            jacobi_sweep(lv, &here.b, &here.x, &mut here.t);
+            std::mem::swap(&mut here.x, &mut here.t);
+        }
+        // Coarse correction with the residual restricted by Pᵀ.
+        here.t.copy_from_slice(&here.b);
+        lv.a.spmv_scaled(-1.0, &here.x, 1.0, &mut here.t)
+            .expect("level sizes agree");
+        lv.r.spmv(&here.t, &mut below[0].b)
+            .expect("level sizes agree");
+        self.cycle(l + 1, below);
+        lv.p.spmv_scaled(1.0, &below[0].x, 1.0, &mut here.x)
+            .expect("level sizes agree");
+        for _ in 0..self.sweeps {
+            jacobi_sweep(lv, &here.b, &here.x, &mut here.t);
+            std::mem::swap(&mut here.x, &mut here.t);
+        }
+    }
+}
+
+impl<T: Scalar> Preconditioner for AmgPreconditioner<T> {
+    fn apply(&mut self, r: &[f64], z: &mut [f64]) {
+        let mut work = std::mem::take(&mut self.work);
+        work[0].b.copy_from_slice(r);
+        self.cycle(0, &mut work);
+        z.copy_from_slice(&work[0].x);
+        self.work = work;
+    }
+}
+
+/// `x_new = x + ω D⁻¹ (b - A x)`.
+fn jacobi_sweep<T: Scalar>(lv: &Level<T>, b: &[f64], x: &[f64], x_new: &mut [f64]) {
+    let part = lv.a.row_partition();
+    for_each_block_mut(part.offsets(), x_new, &|i, out: &mut [f64]| {
+        let mut acc = [0.0f64; MAX_BLOCK];
+        let acc = &mut acc[..out.len()];
+        lv.a.block_row_times(i, x, acc);
+        let o = part.offset(i);
+        for (k, (y, s)) in out.iter_mut().zip(acc.iter()).enumerate() {
+            *y = x[o + k] + lv.omega * lv.inv_diag[o + k] * (b[o + k] - s);
+        }
+    });
+}
+
+/// Estimate of `ρ(D⁻¹A)` by power iteration with the Rayleigh quotient `xᵀAx / xᵀDx`, from a
+/// fixed pseudo-random start vector (so the estimate does not depend on the thread count).
+fn spectral_radius<T: Scalar>(
+    a: &SegmentedMatrix<T>,
+    inv_diag: &[f64],
+) -> Result<f64, SparseError> {
+    let n = a.num_rows();
+    let mut x: Vec<f64> = (0..n)
+        .map(|i| {
+            let h = (i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            0.5 + ((h >> 40) as f64) / (1u64 << 24) as f64
+        })
+        .collect();
+    let mut y = vec![0.0; n];
+    let mut rho = 0.0;
+    for _ in 0..POWER_STEPS {
+        a.spmv(&x, &mut y)?;
+        let xax = dot(&x, &y);
+        let xdx: f64 = dot_weighted(&x, inv_diag);
+        rho = xax / xdx;
+        y.par_iter_mut().zip(inv_diag).for_each(|(y, d)| *y *= d);
+        let s = 1.0 / norm2(&y).max(f64::MIN_POSITIVE);
+        x.par_iter_mut().zip(&y).for_each(|(x, y)| *x = y * s);
+    }
+    Ok(rho)
+}
+
+const POWER_STEPS: usize = 15;
+
+/// `sum_i x_i² / d_i` with `d = 1 / inv_diag`, fixed order.
+fn dot_weighted(x: &[f64], inv_diag: &[f64]) -> f64 {
+    let w: Vec<f64> = x.par_iter().zip(inv_diag).map(|(x, d)| x / d).collect();
+    dot(x, &w)
+}
+
+/// `I - ω D⁻¹ A` with the sparsity of `A` (whose diagonal is stored, being positive).
+fn jacobi_smoothing_matrix<T: Scalar>(
+    a: &SegmentedMatrix<T>,
+    inv_diag: &[f64],
+    omega: f64,
+) -> SegmentedMatrix<T> {
+    let mut s = a.clone();
+    let part = a.row_partition();
+    let row_entries: Vec<usize> = (0..=part.num_blocks())
+        .map(|i| a.block_entry[a.block_row_ptr[i]])
+        .collect();
+    for_each_block_mut(&row_entries, &mut s.values, &|i, vals: &mut [T]| {
+        let (nr, o) = (part.size(i), part.offset(i));
+        for b in a.block_row_ptr[i]..a.block_row_ptr[i + 1] {
+            let blk = a.block(b, nr);
+            let e0 = a.block_entry[b] - row_entries[i];
+            for r in 0..nr {
+                let d = inv_diag[o + r];
+                for k in blk.local_ptr[r] as usize..blk.local_ptr[r + 1] as usize {
+                    let diag = blk.col_block == i && blk.local_col[k] as usize == r;
+                    let v = blk.values[k].to_f64();
+                    vals[e0 + k] = T::from_f64(if diag { 1.0 } else { 0.0 } - omega * d * v);
+                }
+            }
+        }
+    });
+    s
+}
+
+/// Aggregates every block in parallel, groups blocks into coarse blocks and returns `P0`.
+fn tentative_prolongator<T: Scalar>(
+    a: &SegmentedMatrix<T>,
+    inv_diag: &[f64],
+    theta: f64,
+) -> Result<SegmentedMatrix<T>, SparseError> {
+    let part = a.row_partition();
+    let nb = part.num_blocks();
+    let aggs: Vec<(Vec<u8>, usize)> = (0..nb)
+        .into_par_iter()
+        .map(|i| aggregate_block(a, inv_diag, theta, i))
+        .collect();
+    // Group neighbouring blocks (block sparsity graph) into coarse blocks of <= 125 aggregates.
+    let count = |i: usize| aggs[i].1;
+    let mut group = vec![usize::MAX; nb];
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    let neighbours = |i: usize| {
+        a.block_col[a.block_row_ptr[i]..a.block_row_ptr[i + 1]]
+            .iter()
+            .map(|&c| c as usize)
+            .filter(move |&c| c != i)
+    };
+    for pass in 0..2 {
+        for i in 0..nb {
+            if group[i] != usize::MAX {
+                continue;
+            }
+            if pass == 0 && neighbours(i).any(|j| group[j] != usize::MAX) {
+                continue;
+            }
+            let g = groups.len();
+            let mut members = vec![i];
+            let mut size = count(i);
+            group[i] = g;
+            for j in neighbours(i) {
+                if group[j] == usize::MAX && size + count(j) <= MAX_BLOCK {
+                    group[j] = g;
+                    size += count(j);
+                    members.push(j);
+                }
+            }
+            groups.push(members);
+        }
+    }
+    let mut base = vec![0usize; nb];
+    let mut sizes = Vec::with_capacity(groups.len());
+    for members in &groups {
+        let mut s = 0;
+        for &m in members {
+            base[m] = s;
+            s += count(m);
+        }
+        sizes.push(s);
+    }
+    let coarse = BlockPartition::from_sizes(&sizes)?;
+    SegmentedMatrix::assemble(part, &coarse, |i, asm| {
+        for (r, &g) in aggs[i].0.iter().enumerate() {
+            asm.add_local(r, group[i], base[i] + g as usize, 1.0)?;
+        }
+        Ok(())
+    })
+}
+
+/// Greedy aggregation of the unknowns of block `i` over the strong couplings inside the
+/// block: roots with untouched neighbourhoods first, then stragglers join a neighbouring
+/// aggregate, then the rest form new aggregates. Returns each unknown's aggregate and the count.
+fn aggregate_block<T: Scalar>(
+    a: &SegmentedMatrix<T>,
+    inv_diag: &[f64],
+    theta: f64,
+    i: usize,
+) -> (Vec<u8>, usize) {
+    const NONE: u8 = u8::MAX;
+    let part = a.row_partition();
+    let nr = part.size(i);
+    let o = part.offset(i);
+    let mut adj: Vec<Vec<(u8, f64)>> = vec![Vec::new(); nr];
+    if let Some(blk) = a.block_row(i).find(|b| b.col_block == i) {
+        for (r, list) in adj.iter_mut().enumerate() {
+            let (cs, vs) = blk.row(r);
+            for (&c, &v) in cs.iter().zip(vs) {
+                let v = v.to_f64().abs();
+                let scale = (inv_diag[o + r] * inv_diag[o + c as usize]).sqrt();
+                if c as usize != r && v > 0.0 && v * scale >= theta {
+                    list.push((c, v * scale));
+                }
+            }
+        }
+    }
+    let mut agg = vec![NONE; nr];
+    let mut k = 0u8;
+    for r in 0..nr {
+        if agg[r] == NONE && adj[r].iter().all(|&(c, _)| agg[c as usize] == NONE) {
+            agg[r] = k;
+            for &(c, _) in &adj[r] {
+                agg[c as usize] = k;
+            }
+            k += 1;
+        }
+    }
+    let phase1 = agg.clone();
+    for r in 0..nr {
+        if agg[r] == NONE {
+            let best = adj[r]
+                .iter()
+                .filter(|&&(c, _)| phase1[c as usize] != NONE)
+                .fold(None, |best: Option<(u8, f64)>, &(c, s)| match best {
+                    Some((_, bs)) if bs >= s => best,
+                    _ => Some((phase1[c as usize], s)),
+                });
+            if let Some((g, _)) = best {
+                agg[r] = g;
+            }
+        }
+    }
+    for r in 0..nr {
+        if agg[r] == NONE {
+            agg[r] = k;
+            for &(c, _) in &adj[r] {
+                if agg[c as usize] == NONE {
+                    agg[c as usize] = k;
+                }
+            }
+            k += 1;
+        }
+    }
+    (agg, k as usize)
+}
+
+/// Dense Cholesky factor of the coarsest operator.
+struct DenseCholesky {
+    n: usize,
+    l: Vec<f64>,
+}
+
+impl DenseCholesky {
+    fn new<T: Scalar>(a: &SegmentedMatrix<T>, level: usize) -> Result<Self, SparseError> {
+        let n = a.num_rows();
+        let mut l = a.to_dense();
+        for j in 0..n {
+            let mut d = l[j * n + j];
+            for k in 0..j {
+                d -= l[j * n + k] * l[j * n + k];
+            }
+            if !(d > 0.0) {
+                return Err(SparseError::CoarseNotPositiveDefinite {
+                    level,
+                    row: j,
+                    pivot: d,
+                });
+            }
+            let d = d.sqrt();
+            l[j * n + j] = d;
+            for i in j + 1..n {
+                let mut s = l[i * n + j];
+                for k in 0..j {
+                    s -= l[i * n + k] * l[j * n + k];
+                }
+                l[i * n + j] = s / d;
+            }
+        }
+        Ok(Self { n, l })
+    }
+
+    fn solve(&self, b: &[f64], x: &mut [f64]) {
+        let n = self.n;
+        for i in 0..n {
+            let mut s = b[i];
+            for k in 0..i {
+                s -= self.l[i * n + k] * x[k];
+            }
+            x[i] = s / self.l[i * n + i];
+        }
+        for i in (0..n).rev() {
+            let mut s = x[i];
+            for k in i + 1..n {
+                s -= self.l[k * n + i] * x[k];
+            }
+            x[i] = s / self.l[i * n + i];
+        }
+    }
+}

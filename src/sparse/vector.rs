@@ -1,0 +1,91 @@
+//! Vector kernels in tile order: f64 reductions in a fixed order, so that a result does not
+//! depend on the number of threads, and the parallel split of a slice by block offsets.
+
+use super::Scalar;
+use rayon::prelude::*;
+
+/// Reductions split vectors into chunks of this many entries, whatever the thread count; the
+/// per-chunk partial sums are then added in chunk order.
+const REDUCE_CHUNK: usize = 4096;
+
+/// `sum_i x_i y_i` accumulated in f64, identical at any thread count.
+pub fn dot<X: Scalar, Y: Scalar>(x: &[X], y: &[Y]) -> f64 {
+    assert_eq!(x.len(), y.len(), "dot: vectors of different lengths");
+    let partial: Vec<f64> = x
+        .par_chunks(REDUCE_CHUNK)
+        .zip(y.par_chunks(REDUCE_CHUNK))
+        .map(|(a, b)| {
+            a.iter()
+                .zip(b)
+                .map(|(&u, &v)| u.to_f64() * v.to_f64())
+                .sum::<f64>()
+        })
+        .collect();
+    partial.iter().sum()
+}
+
+/// Euclidean norm accumulated in f64, identical at any thread count.
+pub fn norm2<X: Scalar>(x: &[X]) -> f64 {
+    dot(x, x).sqrt()
+}
+
+/// `y <- a x + y`.
+pub fn axpy(a: f64, x: &[f64], y: &mut [f64]) {
+    y.par_chunks_mut(REDUCE_CHUNK)
+        .zip(x.par_chunks(REDUCE_CHUNK))
+        .for_each(|(y, x)| {
+            for (y, &x) in y.iter_mut().zip(x) {
+                *y += a * x;
+            }
+        });
+}
+
+/// `y <- x + b y`.
+pub fn xpby(x: &[f64], b: f64, y: &mut [f64]) {
+    y.par_chunks_mut(REDUCE_CHUNK)
+        .zip(x.par_chunks(REDUCE_CHUNK))
+        .for_each(|(y, x)| {
+            for (y, &x) in y.iter_mut().zip(x) {
+                *y = x + b * *y;
+            }
+        });
+}
+
+/// Runs `f(block, slice)` in parallel over the blocks of `data` cut at `offsets`
+/// (`offsets.len() - 1` blocks; `offsets[0]` must be 0 and the last equal to `data.len()`).
+/// The split is recursive with `split_at_mut`, so every block gets its own disjoint slice
+/// without locks or unsafe code.
+pub(crate) fn for_each_block_mut<V, F>(offsets: &[usize], data: &mut [V], f: &F)
+where
+    V: Send,
+    F: Fn(usize, &mut [V]) + Sync,
+{
+    debug_assert_eq!(*offsets.last().unwrap_or(&0), data.len());
+    let nb = offsets.len().saturating_sub(1);
+    split_rec(offsets, 0, nb, 0, data, f);
+}
+
+/// Blocks per leaf task of the recursive split.
+const GRAIN: usize = 8;
+
+fn split_rec<V, F>(offsets: &[usize], b0: usize, b1: usize, base: usize, data: &mut [V], f: &F)
+where
+    V: Send,
+    F: Fn(usize, &mut [V]) + Sync,
+{
+    if b1 - b0 <= GRAIN {
+        let mut rest = data;
+        for b in b0..b1 {
+            let (head, tail) = rest.split_at_mut(offsets[b + 1] - offsets[b]);
+            f(b, head);
+            rest = tail;
+        }
+    } else {
+        let mid = (b0 + b1) / 2;
+        let (left, right) = data.split_at_mut(offsets[mid] - base);
+        rayon::join(
+            || split_rec(offsets, b0, mid, base, left, f),
+            || split_rec(offsets, mid, b1, offsets[mid], right, f),
+        );
+    }
+}
