@@ -25,6 +25,9 @@ pub struct SegmentedMatrix<T: Scalar> {
     pub(crate) block_lptr: Vec<usize>,
     pub(crate) local_ptr: Vec<u16>,
     pub(crate) local_col: Vec<u8>,
+    /// Local row of every entry (redundant with `local_ptr`; lets SpMV stream the entries of
+    /// a block without visiting its empty rows).
+    pub(crate) local_row: Vec<u8>,
     pub(crate) values: Vec<T>,
 }
 
@@ -288,7 +291,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
         for_each_block_mut(&entry_row, &mut values, &|i, s: &mut [T]| {
             s.copy_from_slice(&parts[i].values)
         });
-        Self {
+        let mut m = Self {
             rows,
             cols,
             block_row_ptr,
@@ -297,8 +300,31 @@ impl<T: Scalar> SegmentedMatrix<T> {
             block_lptr,
             local_ptr,
             local_col,
+            local_row: Vec::new(),
             values,
-        }
+        };
+        m.local_row = m.compute_local_rows();
+        m
+    }
+
+    /// The local row of every entry, from the local row pointers, in parallel.
+    pub(crate) fn compute_local_rows(&self) -> Vec<u8> {
+        let nbr = self.rows.num_blocks();
+        let row_entries: Vec<usize> = (0..=nbr)
+            .map(|i| self.block_entry[self.block_row_ptr[i]])
+            .collect();
+        let mut out = vec![0u8; self.values.len()];
+        for_each_block_mut(&row_entries, &mut out, &|i, lr: &mut [u8]| {
+            let nr = self.rows.size(i);
+            for b in self.block_row_ptr[i]..self.block_row_ptr[i + 1] {
+                let e0 = self.block_entry[b] - row_entries[i];
+                let lp = &self.local_ptr[self.block_lptr[b]..self.block_lptr[b] + nr + 1];
+                for r in 0..nr {
+                    lr[e0 + lp[r] as usize..e0 + lp[r + 1] as usize].fill(r as u8);
+                }
+            }
+        });
+        out
     }
 
     /// The row partition.
@@ -339,6 +365,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
             + self.block_col.len() * 4
             + self.local_ptr.len() * 2
             + self.local_col.len()
+            + self.local_row.len()
             + self.values.len() * size_of::<T>()
     }
 
@@ -373,6 +400,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
             block_lptr: self.block_lptr.clone(),
             local_ptr: self.local_ptr.clone(),
             local_col: self.local_col.clone(),
+            local_row: self.local_row.clone(),
             values: self
                 .values
                 .par_iter()
@@ -433,23 +461,27 @@ impl<T: Scalar> SegmentedMatrix<T> {
     /// `acc[r] += sum_j A(row r of block row i, j) x_j`.
     #[inline]
     pub(crate) fn block_row_times<X: Scalar>(&self, i: usize, x: &[X], acc: &mut [f64]) {
-        let nr = acc.len();
         for b in self.block_row_ptr[i]..self.block_row_ptr[i + 1] {
             let xb = &x[self.cols.range(self.block_col[b] as usize)];
             let e0 = self.block_entry[b];
             let e1 = self.block_entry[b + 1];
             let lc = &self.local_col[e0..e1];
+            let lr = &self.local_row[e0..e1];
             let vs = &self.values[e0..e1];
-            let l0 = self.block_lptr[b];
-            let lp = &self.local_ptr[l0..l0 + nr + 1];
-            for (r, a) in acc.iter_mut().enumerate() {
-                let (s, t) = (lp[r] as usize, lp[r + 1] as usize);
-                let mut sum = 0.0;
-                for (&c, &v) in lc[s..t].iter().zip(&vs[s..t]) {
-                    sum += v.to_f64() * xb[c as usize].to_f64();
+            // Entries stream in row order; the running row sum stays in a register and is
+            // flushed when the row changes, so empty rows cost nothing.
+            let Some(&first) = lr.first() else { continue };
+            let mut cur = first as usize;
+            let mut sum = 0.0;
+            for ((&r, &c), &v) in lr.iter().zip(lc).zip(vs) {
+                if r as usize != cur {
+                    acc[cur] += sum;
+                    cur = r as usize;
+                    sum = 0.0;
                 }
-                *a += sum;
+                sum += v.to_f64() * xb[c as usize].to_f64();
             }
+            acc[cur] += sum;
         }
     }
 

@@ -30,51 +30,79 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 fill[j] += 1;
             }
         }
-        let parts: Vec<RowParts<T>> = (0..nbc)
-            .into_par_iter()
-            .map(|j| {
-                let nr = self.cols.size(j);
-                let srcs = &src[start[j]..start[j + 1]];
-                let total: usize = srcs
-                    .iter()
-                    .map(|&(_, b)| self.block_entry[b + 1] - self.block_entry[b])
-                    .sum();
-                let mut parts = RowParts::new();
-                parts.local_ptr.reserve(srcs.len() * (nr + 1));
-                parts.local_col.resize(total, 0);
-                parts.values.resize(total, T::default());
-                let mut base = 0usize;
-                for &(i, b) in srcs {
-                    let i = i as usize;
-                    let blk = self.block(b, self.rows.size(i));
-                    let n = blk.values.len();
-                    let mut ptr = [0u16; 126];
-                    for &c in blk.local_col {
-                        ptr[c as usize + 1] += 1;
-                    }
-                    for r in 0..nr {
-                        ptr[r + 1] += ptr[r];
-                    }
-                    parts.local_ptr.extend_from_slice(&ptr[..nr + 1]);
-                    let lc = &mut parts.local_col[base..base + n];
-                    let vs = &mut parts.values[base..base + n];
-                    for r in 0..self.rows.size(i) {
-                        let (cs, ws) = blk.row(r);
-                        for (&c, &w) in cs.iter().zip(ws) {
-                            let p = ptr[c as usize] as usize;
-                            ptr[c as usize] += 1;
-                            lc[p] = r as u8;
-                            vs[p] = w;
-                        }
-                    }
-                    parts.block_col.push(i as u32);
-                    parts.block_nnz.push(n);
-                    base += n;
+        // Output layout, known before any payload is touched.
+        let rows_t = self.cols.clone();
+        let cols_t = self.rows.clone();
+        let nnzb = self.block_col.len();
+        let mut block_col = Vec::with_capacity(nnzb);
+        let mut block_entry = Vec::with_capacity(nnzb + 1);
+        let mut block_lptr = Vec::with_capacity(nnzb + 1);
+        block_entry.push(0);
+        block_lptr.push(0);
+        for j in 0..nbc {
+            for &(i, b) in &src[start[j]..start[j + 1]] {
+                block_col.push(i);
+                let n = self.block_entry[b + 1] - self.block_entry[b];
+                block_entry.push(block_entry.last().unwrap() + n);
+                block_lptr.push(block_lptr.last().unwrap() + rows_t.size(j) + 1);
+            }
+        }
+        let entry_row: Vec<usize> = start.iter().map(|&s| block_entry[s]).collect();
+        let lptr_row: Vec<usize> = start.iter().map(|&s| block_lptr[s]).collect();
+        let mut local_ptr = vec![0u16; block_lptr[nnzb]];
+        let mut local_col = vec![0u8; block_entry[nnzb]];
+        let mut local_row = vec![0u8; block_entry[nnzb]];
+        let mut values = vec![T::default(); block_entry[nnzb]];
+        let out = OutRows {
+            local_ptr: &mut local_ptr,
+            local_col: &mut local_col,
+            local_row: &mut local_row,
+            values: &mut values,
+        };
+        out.for_each(&lptr_row, &entry_row, 0, nbc, 0, 0, &|j, o| {
+            let nr = rows_t.size(j);
+            let mut base = 0usize;
+            for (q, &(i, b)) in src[start[j]..start[j + 1]].iter().enumerate() {
+                let i = i as usize;
+                let blk = self.block(b, self.rows.size(i));
+                let n = blk.values.len();
+                let ptr = &mut o.local_ptr[q * (nr + 1)..(q + 1) * (nr + 1)];
+                for &c in blk.local_col {
+                    ptr[c as usize + 1] += 1;
                 }
-                parts
-            })
-            .collect();
-        SegmentedMatrix::from_parts(self.cols.clone(), self.rows.clone(), parts)
+                for r in 0..nr {
+                    ptr[r + 1] += ptr[r];
+                }
+                let mut next = [0u16; 126];
+                next[..nr + 1].copy_from_slice(ptr);
+                let lc = &mut o.local_col[base..base + n];
+                let lr = &mut o.local_row[base..base + n];
+                let vs = &mut o.values[base..base + n];
+                for r in 0..self.rows.size(i) {
+                    let (cs, ws) = blk.row(r);
+                    for (&c, &w) in cs.iter().zip(ws) {
+                        let p = next[c as usize] as usize;
+                        next[c as usize] += 1;
+                        lc[p] = r as u8;
+                        lr[p] = c;
+                        vs[p] = w;
+                    }
+                }
+                base += n;
+            }
+        });
+        SegmentedMatrix {
+            rows: rows_t,
+            cols: cols_t,
+            block_row_ptr: start,
+            block_col,
+            block_entry,
+            block_lptr,
+            local_ptr,
+            local_col,
+            local_row,
+            values,
+        }
     }
 
     /// `C = A B` (Gustavson's row-by-row product, in parallel over block rows of `A`, f64
@@ -88,9 +116,33 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 got: b.num_rows(),
             });
         }
+        // For every row of B: which blocks of its block row hold entries in that row, so the
+        // product never visits an empty block row segment.
+        let nonempty: Vec<NonEmpty> = (0..b.rows.num_blocks())
+            .into_par_iter()
+            .map(|k| {
+                let nk = b.rows.size(k);
+                let mut ne = NonEmpty {
+                    ptr: Vec::with_capacity(nk + 1),
+                    blocks: Vec::new(),
+                };
+                ne.ptr.push(0);
+                for c in 0..nk {
+                    for (q, blk) in b.block_row(k).enumerate() {
+                        if blk.local_ptr[c] < blk.local_ptr[c + 1] {
+                            ne.blocks.push(q as u32);
+                        }
+                    }
+                    ne.ptr.push(ne.blocks.len() as u32);
+                }
+                ne
+            })
+            .collect();
         let parts: Vec<RowParts<T>> = (0..self.rows.num_blocks())
             .into_par_iter()
-            .map_init(Scratch::default, |s, i| self.spgemm_block_row(b, i, s))
+            .map_init(Scratch::default, |s, i| {
+                self.spgemm_block_row(b, &nonempty, i, s)
+            })
             .collect();
         Ok(SegmentedMatrix::from_parts(
             self.rows.clone(),
@@ -99,7 +151,13 @@ impl<T: Scalar> SegmentedMatrix<T> {
         ))
     }
 
-    fn spgemm_block_row(&self, b: &SegmentedMatrix<T>, i: usize, s: &mut Scratch) -> RowParts<T> {
+    fn spgemm_block_row(
+        &self,
+        b: &SegmentedMatrix<T>,
+        nonempty: &[NonEmpty],
+        i: usize,
+        s: &mut Scratch,
+    ) -> RowParts<T> {
         let nr = self.rows.size(i);
         let a_blocks = self.block_row_ptr[i]..self.block_row_ptr[i + 1];
         // Symbolic phase on blocks: the output block columns.
@@ -135,7 +193,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
         let mut bstart = Vec::with_capacity(a_blocks.len() + 1);
         for ab in a_blocks.clone() {
             let k = self.block_col[ab] as usize;
-            arefs.push(self.block(ab, nr));
+            arefs.push((k, self.block(ab, nr)));
             bstart.push(brefs.len());
             let nk = b.rows.size(k);
             for bb in b.block_row_ptr[k]..b.block_row_ptr[k + 1] {
@@ -165,13 +223,15 @@ impl<T: Scalar> SegmentedMatrix<T> {
             }
             let gen = *generation;
             list.clear();
-            for (ka, ablk) in arefs.iter().enumerate() {
+            for (ka, (k, ablk)) in arefs.iter().enumerate() {
                 let (acs, avs) = ablk.row(r);
                 let bs = &brefs[bstart[ka]..bstart[ka + 1]];
+                let ne = &nonempty[*k];
                 for (&c, &v) in acs.iter().zip(avs) {
                     let v = v.to_f64();
                     let c = c as usize;
-                    for (off, bblk) in bs {
+                    for &q in &ne.blocks[ne.ptr[c] as usize..ne.ptr[c + 1] as usize] {
+                        let (off, bblk) = &bs[q as usize];
                         let (e0, e1) = (bblk.local_ptr[c] as usize, bblk.local_ptr[c + 1] as usize);
                         for (&c2, &w) in bblk.local_col[e0..e1].iter().zip(&bblk.values[e0..e1]) {
                             let idx = off + c2 as usize;
@@ -247,6 +307,97 @@ impl<T: Scalar> SegmentedMatrix<T> {
         let ap = self.spgemm(p)?;
         p.transpose().spgemm(&ap)
     }
+}
+
+/// The payload arrays of a matrix being written, split recursively by block rows so that
+/// every block row writes its own disjoint slices.
+struct OutRows<'a, T> {
+    local_ptr: &'a mut [u16],
+    local_col: &'a mut [u8],
+    local_row: &'a mut [u8],
+    values: &'a mut [T],
+}
+
+impl<T: Send> OutRows<'_, T> {
+    #[allow(clippy::too_many_arguments)]
+    fn for_each<F>(
+        self,
+        lptr_row: &[usize],
+        entry_row: &[usize],
+        b0: usize,
+        b1: usize,
+        lbase: usize,
+        ebase: usize,
+        f: &F,
+    ) where
+        F: Fn(usize, OutRows<'_, T>) + Sync,
+    {
+        if b1 - b0 <= 4 {
+            let mut rest = self;
+            for j in b0..b1 {
+                let (lp, lp_rest) = rest.local_ptr.split_at_mut(lptr_row[j + 1] - lptr_row[j]);
+                let ne = entry_row[j + 1] - entry_row[j];
+                let (lc, lc_rest) = rest.local_col.split_at_mut(ne);
+                let (lr, lr_rest) = rest.local_row.split_at_mut(ne);
+                let (vs, vs_rest) = rest.values.split_at_mut(ne);
+                f(
+                    j,
+                    OutRows {
+                        local_ptr: lp,
+                        local_col: lc,
+                        local_row: lr,
+                        values: vs,
+                    },
+                );
+                rest = OutRows {
+                    local_ptr: lp_rest,
+                    local_col: lc_rest,
+                    local_row: lr_rest,
+                    values: vs_rest,
+                };
+            }
+        } else {
+            let mid = (b0 + b1) / 2;
+            let (lpa, lpb) = self.local_ptr.split_at_mut(lptr_row[mid] - lbase);
+            let ne = entry_row[mid] - ebase;
+            let (lca, lcb) = self.local_col.split_at_mut(ne);
+            let (lra, lrb) = self.local_row.split_at_mut(ne);
+            let (vsa, vsb) = self.values.split_at_mut(ne);
+            let left = OutRows {
+                local_ptr: lpa,
+                local_col: lca,
+                local_row: lra,
+                values: vsa,
+            };
+            let right = OutRows {
+                local_ptr: lpb,
+                local_col: lcb,
+                local_row: lrb,
+                values: vsb,
+            };
+            rayon::join(
+                || left.for_each(lptr_row, entry_row, b0, mid, lbase, ebase, f),
+                || {
+                    right.for_each(
+                        lptr_row,
+                        entry_row,
+                        mid,
+                        b1,
+                        lptr_row[mid],
+                        entry_row[mid],
+                        f,
+                    )
+                },
+            );
+        }
+    }
+}
+
+/// For each local row of one block row: the blocks (by position in the block row) holding
+/// entries in that row.
+struct NonEmpty {
+    ptr: Vec<u32>,
+    blocks: Vec<u32>,
 }
 
 /// Per-thread scratch of the SpGEMM (reused across block rows).
