@@ -200,9 +200,8 @@ impl<T: Scalar> Preconditioner for AmgPreconditioner<T> {
 fn jacobi_sweep<T: Scalar>(lv: &Level<T>, b: &[f64], x: &[f64], x_new: &mut [f64]) {
     let part = lv.a.row_partition();
     for_each_block_mut(part.offsets(), x_new, &|i, out: &mut [f64]| {
-        let mut acc = [0.0f64; MAX_BLOCK];
-        let acc = &mut acc[..out.len()];
-        lv.a.block_row_times(i, x, acc);
+        let mut acc = [0.0f64; 256];
+        lv.a.block_row_times(i, x, &mut acc);
         let o = part.offset(i);
         for (k, (y, s)) in out.iter_mut().zip(acc.iter()).enumerate() {
             *y = x[o + k] + lv.omega * lv.inv_diag[o + k] * (b[o + k] - s);

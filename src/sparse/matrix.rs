@@ -442,9 +442,8 @@ impl<T: Scalar> SegmentedMatrix<T> {
     ) -> Result<(), SparseError> {
         self.check_vectors(x.len(), y.len())?;
         for_each_block_mut(self.rows.offsets(), y, &|i, yb: &mut [Y]| {
-            let mut acc = [0.0f64; 125];
-            let acc = &mut acc[..yb.len()];
-            self.block_row_times(i, x, acc);
+            let mut acc = [0.0f64; 256];
+            self.block_row_times(i, x, &mut acc);
             if b == 0.0 {
                 for (y, &s) in yb.iter_mut().zip(acc.iter()) {
                     *y = Y::from_f64(a * s);
@@ -458,9 +457,11 @@ impl<T: Scalar> SegmentedMatrix<T> {
         Ok(())
     }
 
-    /// `acc[r] += sum_j A(row r of block row i, j) x_j`.
+    /// `acc[r] += sum_j A(row r of block row i, j) x_j`. The accumulator has 256 entries so
+    /// that indexing it by a u8 local row needs no bounds check.
     #[inline]
-    pub(crate) fn block_row_times<X: Scalar>(&self, i: usize, x: &[X], acc: &mut [f64]) {
+    pub(crate) fn block_row_times<X: Scalar>(&self, i: usize, x: &[X], acc: &mut [f64; 256]) {
+        let nr = self.rows.size(i);
         for b in self.block_row_ptr[i]..self.block_row_ptr[i + 1] {
             let xb = &x[self.cols.range(self.block_col[b] as usize)];
             let e0 = self.block_entry[b];
@@ -468,20 +469,37 @@ impl<T: Scalar> SegmentedMatrix<T> {
             let lc = &self.local_col[e0..e1];
             let lr = &self.local_row[e0..e1];
             let vs = &self.values[e0..e1];
-            // Entries stream in row order; the running row sum stays in a register and is
-            // flushed when the row changes, so empty rows cost nothing.
-            let Some(&first) = lr.first() else { continue };
-            let mut cur = first as usize;
-            let mut sum = 0.0;
-            for ((&r, &c), &v) in lr.iter().zip(lc).zip(vs) {
-                if r as usize != cur {
-                    acc[cur] += sum;
-                    cur = r as usize;
-                    sum = 0.0;
+            if lc.len() > nr {
+                // Dense enough (the diagonal block of a stencil): row by row, the row sum in a
+                // register.
+                // The x block is copied to a 256-entry array so that u8 indices need no
+                // bounds checks in the inner loop.
+                let lp = &self.local_ptr[self.block_lptr[b]..self.block_lptr[b] + nr + 1];
+                let mut xl = [0.0f64; 256];
+                for (d, s) in xl.iter_mut().zip(xb) {
+                    *d = s.to_f64();
                 }
-                sum += v.to_f64() * xb[c as usize].to_f64();
+                let mut rest_c = lc;
+                let mut rest_v = vs;
+                for (a, w) in acc[..nr].iter_mut().zip(lp.windows(2)) {
+                    let n = (w[1] - w[0]) as usize;
+                    let (rc, tc) = rest_c.split_at(n.min(rest_c.len()));
+                    let (rv, tv) = rest_v.split_at(n.min(rest_v.len()));
+                    let mut sum = 0.0;
+                    for (&c, &v) in rc.iter().zip(rv) {
+                        sum += v.to_f64() * xl[c as usize];
+                    }
+                    *a += sum;
+                    rest_c = tc;
+                    rest_v = tv;
+                }
+            } else {
+                // Sparse (a face block: about one entry per touched row): stream the entries
+                // and scatter, so empty rows cost nothing.
+                for ((&r, &c), &v) in lr.iter().zip(lc).zip(vs) {
+                    acc[r as usize] += v.to_f64() * xb[c as usize].to_f64();
+                }
             }
-            acc[cur] += sum;
         }
     }
 

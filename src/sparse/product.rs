@@ -78,14 +78,16 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 let lc = &mut o.local_col[base..base + n];
                 let lr = &mut o.local_row[base..base + n];
                 let vs = &mut o.values[base..base + n];
-                for r in 0..self.rows.size(i) {
-                    let (cs, ws) = blk.row(r);
-                    for (&c, &w) in cs.iter().zip(ws) {
-                        let p = next[c as usize] as usize;
-                        next[c as usize] += 1;
-                        lc[p] = r as u8;
-                        lr[p] = c;
-                        vs[p] = w;
+                let e0 = self.block_entry[b];
+                let src_rows = &self.local_row[e0..e0 + n];
+                for ((&r, &c), &w) in src_rows.iter().zip(blk.local_col).zip(blk.values) {
+                    let slot = &mut next[c as usize];
+                    let p = *slot as usize;
+                    *slot += 1;
+                    if let (Some(lc), Some(lr), Some(vs)) = (lc.get_mut(p), lr.get_mut(p), vs.get_mut(p)) {
+                        *lc = r;
+                        *lr = c;
+                        *vs = w;
                     }
                 }
                 base += n;
@@ -177,11 +179,6 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 .push(s.soff.last().unwrap() + b.cols.size(j as usize) as u32);
         }
         let width = *s.soff.last().unwrap() as usize;
-        s.slot_of.clear();
-        for (slot, w) in s.soff.windows(2).enumerate() {
-            s.slot_of
-                .extend(std::iter::repeat_n(slot as u32, (w[1] - w[0]) as usize));
-        }
         if s.acc.len() < width {
             s.acc.resize(width, 0.0);
             s.mark.resize(width, u32::MAX);
@@ -253,50 +250,38 @@ impl<T: Scalar> SegmentedMatrix<T> {
             }
         }
         row_start.push(tmp.len());
-        // Reorder row-major entries into block-major per-block CSR.
-        let stride = nr + 1;
-        s.counts.clear();
-        s.counts.resize(m * stride, 0);
-        for r in 0..nr {
-            for &(idx, _) in &s.tmp[s.row_start[r]..s.row_start[r + 1]] {
-                let slot = s.slot_of[idx as usize] as usize;
-                s.counts[slot * stride + r + 1] += 1;
-            }
-        }
+        // Reorder the row-major entries into block-major per-block CSR. Within a row the
+        // entries are sorted by accumulator index, so those of each output block come in
+        // increasing block order: one cursor per row walks through them block by block.
         let mut parts = RowParts::new();
-        let mut base = vec![0usize; m + 1];
-        for slot in 0..m {
-            let c = &mut s.counts[slot * stride..(slot + 1) * stride];
-            for r in 0..nr {
-                c[r + 1] += c[r];
-            }
-            base[slot + 1] = base[slot] + c[nr] as usize;
-        }
-        let total = base[m];
-        parts.local_col.resize(total, 0);
-        parts.values.resize(total, T::default());
+        parts.local_col.reserve(tmp.len());
+        parts.values.reserve(tmp.len());
         s.cursor.clear();
-        s.cursor.extend_from_slice(&s.counts);
-        for r in 0..nr {
-            for &(idx, v) in &s.tmp[s.row_start[r]..s.row_start[r + 1]] {
-                let slot = s.slot_of[idx as usize] as usize;
-                let cur = &mut s.cursor[slot * stride + r];
-                let p = base[slot] + *cur as usize;
-                *cur += 1;
-                parts.local_col[p] = (idx - s.soff[slot]) as u8;
-                parts.values[p] = T::from_f64(v);
-            }
-        }
+        s.cursor.extend_from_slice(&s.row_start[..nr]);
         for slot in 0..m {
-            let n = base[slot + 1] - base[slot];
-            if n == 0 {
-                continue;
+            let (lo, hi) = (s.soff[slot], s.soff[slot + 1]);
+            let first = parts.values.len();
+            let ptr_start = parts.local_ptr.len();
+            parts.local_ptr.push(0);
+            for r in 0..nr {
+                let end = s.row_start[r + 1];
+                let mut p = s.cursor[r];
+                while p < end && s.tmp[p].0 < hi {
+                    let (idx, v) = s.tmp[p];
+                    parts.local_col.push((idx - lo) as u8);
+                    parts.values.push(T::from_f64(v));
+                    p += 1;
+                }
+                s.cursor[r] = p;
+                parts.local_ptr.push((parts.values.len() - first) as u16);
             }
-            parts.block_col.push(s.jcols[slot]);
-            parts.block_nnz.push(n);
-            parts
-                .local_ptr
-                .extend_from_slice(&s.counts[slot * stride..(slot + 1) * stride]);
+            let n = parts.values.len() - first;
+            if n == 0 {
+                parts.local_ptr.truncate(ptr_start);
+            } else {
+                parts.block_col.push(s.jcols[slot]);
+                parts.block_nnz.push(n);
+            }
         }
         parts
     }
@@ -405,13 +390,11 @@ struct NonEmpty {
 struct Scratch {
     jcols: Vec<u32>,
     soff: Vec<u32>,
-    slot_of: Vec<u32>,
     acc: Vec<f64>,
     mark: Vec<u32>,
     generation: u32,
     list: Vec<u32>,
     tmp: Vec<(u32, f64)>,
     row_start: Vec<usize>,
-    counts: Vec<u16>,
-    cursor: Vec<u16>,
+    cursor: Vec<usize>,
 }
