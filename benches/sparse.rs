@@ -145,16 +145,24 @@ fn bench_pcg(c: &mut Criterion) {
     let mut g = c.benchmark_group("sparse/pcg");
     g.sample_size(10);
     for n in [32usize, 64, 128] {
-        // Built inside the closure, which runs only when the filter selects this id.
+        // Built on first use, inside the closure, which criterion runs only when the filter
+        // selects this id (and may run several times).
+        let cell = std::cell::OnceCell::new();
         g.bench_function(format!("poisson_{n}"), |bch| {
-            let a = TiledGrid::new(n).expect("grid").poisson_dirichlet::<f32>().expect("matrix");
-            let (its, setup, solve_time) = solve(&a);
-            println!(
-                "poisson_{n}: {} unknowns, {its} CG iterations to 1e-6, setup {setup:?}, solve \
-                 {solve_time:?}",
-                a.num_rows()
-            );
-            bch.iter(|| black_box(solve(&a)))
+            let a = cell.get_or_init(|| {
+                let a = TiledGrid::new(n)
+                    .expect("grid")
+                    .poisson_dirichlet::<f32>()
+                    .expect("matrix");
+                let (its, setup, solve_time) = solve(&a);
+                println!(
+                    "poisson_{n}: {} unknowns, {its} CG iterations to 1e-6, setup {setup:?}, \
+                     solve {solve_time:?}",
+                    a.num_rows()
+                );
+                a
+            });
+            bch.iter(|| black_box(solve(a)))
         });
     }
     g.finish();

@@ -612,7 +612,10 @@ fn pcg_reports_failures_as_errors() {
 }
 
 /// Everything that the sparse module computes, at a given thread count.
-fn everything(threads: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>, f64, usize) {
+/// SpMV, transpose, SpGEMM, Galerkin product, PCG solution, a dot product, PCG iterations.
+type Everything = (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>, f64, usize);
+
+fn everything(threads: usize) -> Everything {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()

@@ -417,7 +417,7 @@ impl DenseCholesky {
             for k in 0..j {
                 d -= l[j * n + k] * l[j * n + k];
             }
-            if !(d > 0.0) {
+            if d.is_nan() || d <= 0.0 {
                 return Err(SparseError::CoarseNotPositiveDefinite {
                     level,
                     row: j,
@@ -440,17 +440,16 @@ impl DenseCholesky {
     fn solve(&self, b: &[f64], x: &mut [f64]) {
         let n = self.n;
         for i in 0..n {
-            let mut s = b[i];
-            for k in 0..i {
-                s -= self.l[i * n + k] * x[k];
-            }
+            let row = &self.l[i * n..i * n + i];
+            let s = b[i] - row.iter().zip(&x[..i]).map(|(l, x)| l * x).sum::<f64>();
             x[i] = s / self.l[i * n + i];
         }
         for i in (0..n).rev() {
-            let mut s = x[i];
-            for k in i + 1..n {
-                s -= self.l[k * n + i] * x[k];
-            }
+            let s = x[i]
+                - (i + 1..n)
+                    .zip(&x[i + 1..n])
+                    .map(|(k, x)| self.l[k * n + i] * x)
+                    .sum::<f64>();
             x[i] = s / self.l[i * n + i];
         }
     }

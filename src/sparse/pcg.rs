@@ -49,7 +49,7 @@ pub(crate) fn positive_inverse_diagonal<T: Scalar>(
     a: &SegmentedMatrix<T>,
 ) -> Result<Vec<f64>, SparseError> {
     let d = a.diagonal()?;
-    if let Some((row, &value)) = d.iter().enumerate().find(|(_, &v)| !(v > 0.0)) {
+    if let Some((row, &value)) = d.iter().enumerate().find(|(_, &v)| v.is_nan() || v <= 0.0) {
         return Err(if value < 0.0 {
             SparseError::NegativeDiagonal { row, value }
         } else if value == 0.0 {

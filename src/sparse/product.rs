@@ -84,7 +84,9 @@ impl<T: Scalar> SegmentedMatrix<T> {
                     let slot = &mut next[c as usize];
                     let p = *slot as usize;
                     *slot += 1;
-                    if let (Some(lc), Some(lr), Some(vs)) = (lc.get_mut(p), lr.get_mut(p), vs.get_mut(p)) {
+                    if let (Some(lc), Some(lr), Some(vs)) =
+                        (lc.get_mut(p), lr.get_mut(p), vs.get_mut(p))
+                    {
                         *lc = r;
                         *lr = c;
                         *vs = w;
@@ -118,32 +120,37 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 got: b.num_rows(),
             });
         }
-        // For every row of B: which blocks of its block row hold entries in that row, so the
-        // product never visits an empty block row segment.
-        let nonempty: Vec<NonEmpty> = (0..b.rows.num_blocks())
+        // B's rows merged across the blocks of each block row (a transient row-major copy:
+        // per entry the block position and local column packed in a u32, and the value), so
+        // the product walks one contiguous list per B row as a plain CSR product would.
+        let merged: Vec<MergedRows> = (0..b.rows.num_blocks())
             .into_par_iter()
             .map(|k| {
                 let nk = b.rows.size(k);
-                let mut ne = NonEmpty {
+                let nnz = b.block_entry[b.block_row_ptr[k + 1]] - b.block_entry[b.block_row_ptr[k]];
+                let mut m = MergedRows {
                     ptr: Vec::with_capacity(nk + 1),
-                    blocks: Vec::new(),
+                    key: Vec::with_capacity(nnz),
+                    val: Vec::with_capacity(nnz),
                 };
-                ne.ptr.push(0);
+                m.ptr.push(0);
                 for c in 0..nk {
                     for (q, blk) in b.block_row(k).enumerate() {
-                        if blk.local_ptr[c] < blk.local_ptr[c + 1] {
-                            ne.blocks.push(q as u32);
+                        let (cs, vs) = blk.row(c);
+                        for (&c2, &w) in cs.iter().zip(vs) {
+                            m.key.push(((q as u32) << 8) | c2 as u32);
+                            m.val.push(w.to_f64());
                         }
                     }
-                    ne.ptr.push(ne.blocks.len() as u32);
+                    m.ptr.push(m.key.len() as u32);
                 }
-                ne
+                m
             })
             .collect();
         let parts: Vec<RowParts<T>> = (0..self.rows.num_blocks())
             .into_par_iter()
             .map_init(Scratch::default, |s, i| {
-                self.spgemm_block_row(b, &nonempty, i, s)
+                self.spgemm_block_row(b, &merged, i, s)
             })
             .collect();
         Ok(SegmentedMatrix::from_parts(
@@ -156,7 +163,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
     fn spgemm_block_row(
         &self,
         b: &SegmentedMatrix<T>,
-        nonempty: &[NonEmpty],
+        merged: &[MergedRows],
         i: usize,
         s: &mut Scratch,
     ) -> RowParts<T> {
@@ -192,10 +199,9 @@ impl<T: Scalar> SegmentedMatrix<T> {
             let k = self.block_col[ab] as usize;
             arefs.push((k, self.block(ab, nr)));
             bstart.push(brefs.len());
-            let nk = b.rows.size(k);
             for bb in b.block_row_ptr[k]..b.block_row_ptr[k + 1] {
                 let slot = s.jcols.binary_search(&b.block_col[bb]).unwrap_or(0);
-                brefs.push((s.soff[slot] as usize, b.block(bb, nk)));
+                brefs.push(s.soff[slot] as usize);
             }
         }
         bstart.push(brefs.len());
@@ -223,23 +229,20 @@ impl<T: Scalar> SegmentedMatrix<T> {
             for (ka, (k, ablk)) in arefs.iter().enumerate() {
                 let (acs, avs) = ablk.row(r);
                 let bs = &brefs[bstart[ka]..bstart[ka + 1]];
-                let ne = &nonempty[*k];
+                let mb = &merged[*k];
                 for (&c, &v) in acs.iter().zip(avs) {
                     let v = v.to_f64();
                     let c = c as usize;
-                    for &q in &ne.blocks[ne.ptr[c] as usize..ne.ptr[c + 1] as usize] {
-                        let (off, bblk) = &bs[q as usize];
-                        let (e0, e1) = (bblk.local_ptr[c] as usize, bblk.local_ptr[c + 1] as usize);
-                        for (&c2, &w) in bblk.local_col[e0..e1].iter().zip(&bblk.values[e0..e1]) {
-                            let idx = off + c2 as usize;
-                            let p = v * w.to_f64();
-                            if mark[idx] != gen {
-                                mark[idx] = gen;
-                                acc[idx] = p;
-                                list.push(idx as u32);
-                            } else {
-                                acc[idx] += p;
-                            }
+                    let (e0, e1) = (mb.ptr[c] as usize, mb.ptr[c + 1] as usize);
+                    for (&key, &w) in mb.key[e0..e1].iter().zip(&mb.val[e0..e1]) {
+                        let idx = bs[(key >> 8) as usize] + (key & 0xff) as usize;
+                        let p = v * w;
+                        if mark[idx] != gen {
+                            mark[idx] = gen;
+                            acc[idx] = p;
+                            list.push(idx as u32);
+                        } else {
+                            acc[idx] += p;
                         }
                     }
                 }
@@ -378,11 +381,12 @@ impl<T: Send> OutRows<'_, T> {
     }
 }
 
-/// For each local row of one block row: the blocks (by position in the block row) holding
-/// entries in that row.
-struct NonEmpty {
+/// The rows of one block row of B merged across its blocks.
+struct MergedRows {
     ptr: Vec<u32>,
-    blocks: Vec<u32>,
+    /// Block position within the block row (high 24 bits) and local column (low 8 bits).
+    key: Vec<u32>,
+    val: Vec<f64>,
 }
 
 /// Per-thread scratch of the SpGEMM (reused across block rows).
