@@ -604,6 +604,22 @@ fn pcg_reports_failures_as_errors() {
         err,
         Err(SparseError::PreconditionerNotPositive { iteration: 0, .. })
     ));
+    // A preconditioner built for another matrix.
+    let mut small = Jacobi::new(&spd).unwrap();
+    let err = pcg(
+        &a,
+        &b,
+        &mut vec![0.0; a.num_rows()],
+        &mut small,
+        &PcgOptions::default(),
+    );
+    assert!(matches!(
+        err,
+        Err(SparseError::DimensionMismatch {
+            what: "preconditioner",
+            ..
+        })
+    ));
     // A zero right-hand side is solved by zero.
     let mut x = vec![1.0; a.num_rows()];
     let r = pcg(&a, &vec![0.0; a.num_rows()], &mut x, &mut Identity, &opts).unwrap();

@@ -194,6 +194,10 @@ impl<T: Scalar> Preconditioner for AmgPreconditioner<T> {
         z.copy_from_slice(&work[0].x);
         self.work = work;
     }
+
+    fn dimension(&self) -> Option<usize> {
+        self.work.first().map(|w| w.b.len())
+    }
 }
 
 /// `x_new = x + ω D⁻¹ (b - A x)`.

@@ -9,6 +9,12 @@ use rayon::prelude::*;
 pub trait Preconditioner {
     /// `z = M⁻¹ r` (both of the system's length).
     fn apply(&mut self, r: &[f64], z: &mut [f64]);
+
+    /// The system size the preconditioner was built for (`None`: any size). [`pcg`] checks it
+    /// against the matrix before iterating.
+    fn dimension(&self) -> Option<usize> {
+        None
+    }
 }
 
 /// No preconditioning: `z = r`.
@@ -41,6 +47,10 @@ impl Preconditioner for Jacobi {
         z.par_iter_mut()
             .zip(r.par_iter().zip(&self.inv_diag))
             .for_each(|(z, (r, d))| *z = r * d);
+    }
+
+    fn dimension(&self) -> Option<usize> {
+        Some(self.inv_diag.len())
     }
 }
 
@@ -112,6 +122,13 @@ pub fn pcg<T: Scalar, P: Preconditioner>(
                 got: len,
             });
         }
+    }
+    if let Some(m) = precond.dimension().filter(|&m| m != n) {
+        return Err(SparseError::DimensionMismatch {
+            what: "preconditioner",
+            expected: n,
+            got: m,
+        });
     }
     positive_inverse_diagonal(a)?;
     let bnorm = norm2(b);

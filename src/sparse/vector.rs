@@ -9,6 +9,10 @@ use rayon::prelude::*;
 const REDUCE_CHUNK: usize = 4096;
 
 /// `sum_i x_i y_i` accumulated in f64, identical at any thread count.
+///
+/// # Panics
+/// If the lengths differ (a programming error, like `copy_from_slice`; the solvers check
+/// their inputs' sizes and return [`super::SparseError::DimensionMismatch`] before calling).
 pub fn dot<X: Scalar, Y: Scalar>(x: &[X], y: &[Y]) -> f64 {
     assert_eq!(x.len(), y.len(), "dot: vectors of different lengths");
     let partial: Vec<f64> = x
@@ -29,8 +33,9 @@ pub fn norm2<X: Scalar>(x: &[X]) -> f64 {
     dot(x, x).sqrt()
 }
 
-/// `y <- a x + y`.
+/// `y <- a x + y`. Panics if the lengths differ (see [`dot`]).
 pub fn axpy(a: f64, x: &[f64], y: &mut [f64]) {
+    assert_eq!(x.len(), y.len(), "axpy: vectors of different lengths");
     y.par_chunks_mut(REDUCE_CHUNK)
         .zip(x.par_chunks(REDUCE_CHUNK))
         .for_each(|(y, x)| {
@@ -40,8 +45,9 @@ pub fn axpy(a: f64, x: &[f64], y: &mut [f64]) {
         });
 }
 
-/// `y <- x + b y`.
+/// `y <- x + b y`. Panics if the lengths differ (see [`dot`]).
 pub fn xpby(x: &[f64], b: f64, y: &mut [f64]) {
+    assert_eq!(x.len(), y.len(), "xpby: vectors of different lengths");
     y.par_chunks_mut(REDUCE_CHUNK)
         .zip(x.par_chunks(REDUCE_CHUNK))
         .for_each(|(y, x)| {
