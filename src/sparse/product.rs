@@ -120,6 +120,16 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 got: b.num_rows(),
             });
         }
+        // Merged rows address a block by a 24-bit position in its block row.
+        if let Some(k) = (0..b.rows.num_blocks())
+            .find(|&k| b.block_row_ptr[k + 1] - b.block_row_ptr[k] >= 1 << 24)
+        {
+            return Err(SparseError::IndexOutOfRange {
+                what: "SpGEMM: stored blocks in a block row of B (at most 2^24)",
+                index: k,
+                len: 1 << 24,
+            });
+        }
         // B's rows merged across the blocks of each block row (a transient row-major copy:
         // per entry the block position and local column packed in a u32, and the value), so
         // the product walks one contiguous list per B row as a plain CSR product would.
