@@ -481,6 +481,48 @@ fn amg_pcg_solves_poisson_with_nearly_flat_iterations() {
 }
 
 #[test]
+fn amg_leaves_decoupled_unknowns_to_the_smoother() {
+    // A 20³ Poisson problem plus 5,000 unknowns coupled to nothing (isolated liquid cells):
+    // they must not pile up on the coarse levels (more than the dense coarsest limit).
+    let g = TiledGrid::new(20).unwrap();
+    let lap = g.poisson_dirichlet::<f64>().unwrap();
+    let mut sizes: Vec<usize> = (0..g.partition().num_blocks())
+        .map(|b| g.partition().size(b))
+        .collect();
+    sizes.extend(std::iter::repeat_n(125, 40));
+    let p = BlockPartition::from_sizes(&sizes).unwrap();
+    let (ptr, idx, val) = lap.to_csr();
+    let mut t: Vec<(usize, usize, f64)> = Vec::new();
+    for i in 0..lap.num_rows() {
+        for k in ptr[i]..ptr[i + 1] {
+            t.push((i, idx[k], val[k]));
+        }
+    }
+    for i in lap.num_rows()..p.len() {
+        t.push((i, i, 1.0 + (i % 3) as f64));
+    }
+    let a = SegmentedMatrix::<f64>::from_triplets(&p, &p, &t).unwrap();
+    let mut amg = AmgPreconditioner::new(&a, &AmgOptions::default()).unwrap();
+    let sizes = amg.level_sizes();
+    assert!(*sizes.last().unwrap() <= 400, "levels {sizes:?}");
+    let b: Vec<f64> = (0..p.len()).map(|i| 1.0 + (i % 5) as f64).collect();
+    let mut x = vec![0.0; p.len()];
+    let r = pcg(
+        &a,
+        &b,
+        &mut x,
+        &mut amg,
+        &PcgOptions {
+            rel_tol: 1e-8,
+            max_iter: 100,
+        },
+    )
+    .unwrap();
+    assert!(true_relative_residual(&a, &b, &x) < 1e-7);
+    assert!(r.iterations <= 20, "{} iterations", r.iterations);
+}
+
+#[test]
 fn pcg_reports_failures_as_errors() {
     let p = BlockPartition::from_sizes(&[2]).unwrap();
     let opts = PcgOptions {

@@ -334,11 +334,18 @@ fn tentative_prolongator<T: Scalar>(
     let coarse = BlockPartition::from_sizes(&sizes)?;
     SegmentedMatrix::assemble(part, &coarse, |i, asm| {
         for (r, &g) in aggs[i].0.iter().enumerate() {
-            asm.add_local(r, group[i], base[i] + g as usize, 1.0)?;
+            if g != ISOLATED {
+                asm.add_local(r, group[i], base[i] + g as usize, 1.0)?;
+            }
         }
         Ok(())
     })
 }
+
+/// Marks an unknown without an aggregate (no off-diagonal coupling at all).
+const ISOLATED: u8 = u8::MAX - 1;
+/// Temporary mark during aggregation.
+const COUPLED: u8 = u8::MAX - 2;
 
 /// Greedy aggregation of the unknowns of block `i` over the strong couplings inside the
 /// block: roots with untouched neighbourhoods first, then stragglers join a neighbouring
@@ -367,6 +374,24 @@ fn aggregate_block<T: Scalar>(
         }
     }
     let mut agg = vec![NONE; nr];
+    // A row without any off-diagonal entry is solved exactly by its diagonal: it gets no
+    // aggregate (a zero row of P) and is left to the smoother, so decoupled unknowns (say
+    // isolated liquid cells) do not pile up on the coarse levels.
+    for blk in a.block_row(i) {
+        for (r, g) in agg.iter_mut().enumerate() {
+            let (cs, vs) = blk.row(r);
+            if cs
+                .iter()
+                .zip(vs)
+                .any(|(&c, &v)| v.to_f64() != 0.0 && (blk.col_block != i || c as usize != r))
+            {
+                *g = COUPLED;
+            }
+        }
+    }
+    for g in agg.iter_mut() {
+        *g = if *g == COUPLED { NONE } else { ISOLATED };
+    }
     let mut k = 0u8;
     for r in 0..nr {
         if agg[r] == NONE && adj[r].iter().all(|&(c, _)| agg[c as usize] == NONE) {
