@@ -244,8 +244,13 @@ const POWER_STEPS: usize = 15;
 
 /// `sum_i x_i² / d_i` with `d = 1 / inv_diag`, fixed order.
 fn dot_weighted(x: &[f64], inv_diag: &[f64]) -> f64 {
-    let w: Vec<f64> = x.par_iter().zip(inv_diag).map(|(x, d)| x / d).collect();
-    dot(x, &w)
+    const CHUNK: usize = 4096;
+    let partial: Vec<f64> = x
+        .par_chunks(CHUNK)
+        .zip(inv_diag.par_chunks(CHUNK))
+        .map(|(x, d)| x.iter().zip(d).map(|(x, d)| x * (x / d)).sum::<f64>())
+        .collect();
+    partial.iter().sum()
 }
 
 /// `I - ω D⁻¹ A` with the sparsity of `A` (whose diagonal is stored, being positive).
