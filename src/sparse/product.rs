@@ -196,9 +196,12 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 .push(s.soff.last().unwrap() + b.cols.size(j as usize) as u32);
         }
         let width = *s.soff.last().unwrap() as usize;
+        let words = width.div_ceil(64);
         if s.acc.len() < width {
             s.acc.resize(width, 0.0);
-            s.mark.resize(width, u32::MAX);
+        }
+        if s.bits.len() < words {
+            s.bits.resize(words, 0);
         }
         // Every A block of this block row, and for each the B blocks it meets with their
         // accumulator column offsets (built once per block row, not per entry).
@@ -216,26 +219,20 @@ impl<T: Scalar> SegmentedMatrix<T> {
         }
         bstart.push(brefs.len());
         // Numeric phase, one local row at a time; entries are kept row-major in `tmp`.
+        // The touched columns of a row are marked in a bitmap over the accumulator, which
+        // then yields them in increasing order (no sort) and is cleared as it is read.
         let Scratch {
             acc,
-            mark,
-            generation,
-            list,
+            bits,
             tmp,
             row_start,
             ..
         } = &mut *s;
         tmp.clear();
         row_start.clear();
+        let bits = &mut bits[..words];
         for r in 0..nr {
             row_start.push(tmp.len());
-            *generation = generation.wrapping_add(1);
-            if *generation == u32::MAX {
-                mark.iter_mut().for_each(|m| *m = u32::MAX);
-                *generation = 0;
-            }
-            let gen = *generation;
-            list.clear();
             for (ka, (k, ablk)) in arefs.iter().enumerate() {
                 let (acs, avs) = ablk.row(r);
                 let bs = &brefs[bstart[ka]..bstart[ka + 1]];
@@ -247,19 +244,24 @@ impl<T: Scalar> SegmentedMatrix<T> {
                     for (&key, &w) in mb.key[e0..e1].iter().zip(&mb.val[e0..e1]) {
                         let idx = bs[(key >> 8) as usize] + (key & 0xff) as usize;
                         let p = v * w;
-                        if mark[idx] != gen {
-                            mark[idx] = gen;
+                        let (word, bit) = (idx >> 6, 1u64 << (idx & 63));
+                        if bits[word] & bit == 0 {
+                            bits[word] |= bit;
                             acc[idx] = p;
-                            list.push(idx as u32);
                         } else {
                             acc[idx] += p;
                         }
                     }
                 }
             }
-            list.sort_unstable();
-            for &idx in list.iter() {
-                tmp.push((idx, acc[idx as usize]));
+            for (wi, word) in bits.iter_mut().enumerate() {
+                let mut x = *word;
+                while x != 0 {
+                    let idx = wi * 64 + x.trailing_zeros() as usize;
+                    tmp.push((idx as u32, acc[idx]));
+                    x &= x - 1;
+                }
+                *word = 0;
             }
         }
         row_start.push(tmp.len());
@@ -405,9 +407,7 @@ struct Scratch {
     jcols: Vec<u32>,
     soff: Vec<u32>,
     acc: Vec<f64>,
-    mark: Vec<u32>,
-    generation: u32,
-    list: Vec<u32>,
+    bits: Vec<u64>,
     tmp: Vec<(u32, f64)>,
     row_start: Vec<usize>,
     cursor: Vec<usize>,
