@@ -7,6 +7,7 @@
 //! except for value payload types, `ops` adapts graph values to core calls.
 
 pub mod math;
+pub mod sparse;
 pub mod tree;
 
 pub mod graph;
