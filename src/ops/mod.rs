@@ -1,5 +1,5 @@
 //! Built-in operators: constants, arithmetic and vector math, frame/time, comparisons,
-//! switches, arrays, text, and file writers. Each operator is a plain function with its port
+//! switches, arrays, text, file writers, and the tile-tree nodes (`tree.*`). Each operator is a plain function with its port
 //! declaration beside it; [`register_builtins`] adds them all to a registry (no global state,
 //! nothing registered before `main`).
 //!
@@ -22,6 +22,7 @@ mod constants;
 mod math;
 mod text;
 mod time;
+mod tree;
 mod vector;
 mod write;
 
@@ -29,6 +30,7 @@ use std::sync::Arc;
 
 use crate::graph::{EvalContext, Inputs, NodeError, NodeSpec, NodeType, Registry, Value};
 
+pub use self::tree::sphere_band_tree;
 pub use self::write::write_atomic;
 
 type EvalFn = dyn Fn(&EvalContext<'_>, Inputs<'_>) -> Result<Vec<Value>, NodeError> + Send + Sync;
@@ -85,6 +87,7 @@ pub fn builtins() -> Vec<Op> {
     compare::ops(&mut ops);
     arrays::ops(&mut ops);
     text::ops(&mut ops);
+    tree::ops(&mut ops);
     write::ops(&mut ops);
     ops
 }

@@ -1,0 +1,131 @@
+//! The tile tree in graphs: `graphs/adaptive_sphere.json` builds a band tree per frame, its
+//! samples match the analytic distance, counts do not depend on the thread count, and a bad
+//! channel name fails the sampling node with a message naming it.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+
+fn graphrun(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_graphrun"))
+        .current_dir(ROOT)
+        .args(args)
+        .output()
+        .expect("graphrun starts")
+}
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("floe_tree_graph_{name}_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn values(path: PathBuf) -> Vec<f64> {
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).expect("frame file")).unwrap();
+    doc["value"]
+        .as_array()
+        .expect("an array")
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect()
+}
+
+#[test]
+fn adaptive_sphere_samples_the_distance_and_counts_do_not_depend_on_threads() {
+    let mut stdouts = Vec::new();
+    for threads in ["1", "2"] {
+        let dir = temp(&format!("t{threads}"));
+        let out = graphrun(&[
+            "run",
+            "graphs/adaptive_sphere.json",
+            "--frames",
+            "0..1",
+            "--quiet",
+            "--threads",
+            threads,
+            "--out",
+            dir.to_str().unwrap(),
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        // Frame 0: radius 0.5 around (0.1, 0.2, 0.3); the probes lie on the line y=0.2, z=0.3.
+        let xs = [-2.0, -1.0, -0.4, 0.1, 0.6, 1.1, 1.6, 2.1];
+        let linear = values(dir.join("sdf_linear.0000.json"));
+        let quadratic = values(dir.join("sdf_quadratic.0000.json"));
+        assert_eq!(linear.len(), xs.len());
+        for (k, &x) in xs.iter().enumerate() {
+            let exact = (x - 0.1f64).abs() - 0.5;
+            // Near the surface the tree is at its finest level (8 mm): the error is tiny.
+            let tol = if exact.abs() < 0.02 { 1e-3 } else { 0.15 };
+            assert!(
+                (linear[k] - exact).abs() < tol,
+                "x {x}: linear {} vs {exact}",
+                linear[k]
+            );
+            assert!(
+                (quadratic[k] - exact).abs() < tol,
+                "x {x}: quadratic {} vs {exact}",
+                quadratic[k]
+            );
+        }
+        let levels = values(dir.join("voxels_per_level.0000.json"));
+        assert_eq!(levels.len(), 4, "{levels:?}");
+        assert!(
+            levels[3] > levels[2],
+            "the finest level holds most voxels: {levels:?}"
+        );
+        stdouts.push(graphrun(&[
+            "run",
+            "graphs/adaptive_sphere.json",
+            "--frames",
+            "3",
+            "--threads",
+            threads,
+            "--terminal",
+            "tiles",
+            "--terminal",
+            "bytes",
+            "--out",
+            dir.to_str().unwrap(),
+        ]));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    let a = String::from_utf8_lossy(&stdouts[0].stdout).into_owned();
+    let b = String::from_utf8_lossy(&stdouts[1].stdout).into_owned();
+    let line = |s: &str| {
+        s.lines()
+            .find(|l| l.starts_with("frame 3:"))
+            .map(str::to_owned)
+    };
+    assert!(line(&a).is_some(), "{a}");
+    assert_eq!(line(&a), line(&b));
+}
+
+#[test]
+fn sampling_a_missing_channel_names_the_node_and_the_channel() {
+    let dir = temp("bad_channel");
+    let out = graphrun(&[
+        "run",
+        "graphs/adaptive_sphere.json",
+        "--frames",
+        "0",
+        "--quiet",
+        "--set",
+        "linear.channel=velocity",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("linear") && err.contains("tree.sample"),
+        "{err}"
+    );
+    assert!(err.contains("velocity"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
