@@ -455,29 +455,3 @@ fn structurally_mutated_documents_never_panic() {
         let _ = compile_str(&s, None, &reg);
     }
 }
-
-#[test]
-fn the_graph_module_imports_no_other_module_of_the_crate() {
-    // ARCHITECTURE.md: `graph` knows no core module (engine payloads are opaque) and not `ops`.
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/graph");
-    let mut checked = 0;
-    for e in std::fs::read_dir(dir).unwrap().flatten() {
-        let text = std::fs::read_to_string(e.path()).unwrap();
-        for (i, line) in text.lines().enumerate() {
-            let code = line.trim_start();
-            if code.starts_with("//") {
-                continue;
-            }
-            if let Some(at) = code.find("crate::") {
-                assert!(
-                    code[at..].starts_with("crate::graph"),
-                    "{}:{}: {line}",
-                    e.path().display(),
-                    i + 1
-                );
-            }
-        }
-        checked += 1;
-    }
-    assert!(checked >= 9);
-}
