@@ -315,7 +315,10 @@ fn examples_load_with_their_declarations() {
     let v = example("vortex_force.lua");
     assert_eq!(v.kernel, Some(KernelKind::Force));
     assert_eq!(v.category, "forces");
-    assert_eq!(v.inputs[0].ty, PortType::Particles);
+    assert_eq!(
+        v.inputs[0].ty,
+        PortType::Engine(floe::graph::EngineKind::Particles)
+    );
     let strength = v.param("strength").unwrap();
     assert_eq!(strength.ty, PortType::Float);
     assert_eq!(strength.default, Some(ScriptValue::Float(2.0)));
@@ -334,14 +337,14 @@ fn examples_load_with_their_declarations() {
 
 #[test]
 fn every_port_type_name_is_accepted() {
-    for ty in PortType::ALL {
+    for ty in floe::script::PORT_TYPES {
         let src = format!(
             "return {{ name = \"n\", inputs = {{ {{ name = \"x\", type = \"{}\", required = false }} }}, kernel = {{ kind = \"force\", fn = function() return 0, 0, 0 end }} }}",
             ty.name()
         );
         let n = node(&src);
         assert_eq!(n.inputs[0].ty, ty);
-        assert_eq!(PortType::parse(ty.name()), Some(ty));
+        assert_eq!(floe::script::parse_port_type(ty.name()), Some(ty));
     }
 }
 

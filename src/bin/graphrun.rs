@@ -30,6 +30,9 @@ struct Cli {
     /// Folder of compound nodes (every *.json below it is loaded).
     #[arg(long, global = true, default_value = "nodes")]
     nodes: PathBuf,
+    /// Another folder of Lua nodes (repeatable); `lua/` is always loaded when present.
+    #[arg(long = "lua-path", global = true, value_name = "DIR")]
+    lua_path: Vec<PathBuf>,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -118,7 +121,7 @@ fn main() -> ExitCode {
 }
 
 fn dispatch(cli: &Cli) -> Result<(), Failed> {
-    let reg = build_registry(&cli.nodes)?;
+    let reg = build_registry(&cli.nodes, &cli.lua_path)?;
     match &cli.cmd {
         Cmd::Nodes { ty } => nodes(&reg, ty.as_deref()),
         Cmd::Check { graph, set } => {
@@ -171,10 +174,32 @@ fn usage(msg: &str) -> Failed {
     )])
 }
 
-/// Built-in operators plus the compounds below `nodes` (the folder may be absent).
-fn build_registry(nodes: &Path) -> Result<Registry, Failed> {
+/// Built-in operators, the Lua nodes of `lua/` (if present) and of every `--lua-path` folder,
+/// plus the compounds below `nodes` (the folder may be absent). A broken Lua file is a warning
+/// naming file and line: the other nodes still register, and a graph that uses the broken node
+/// fails with the same cause.
+fn build_registry(nodes: &Path, lua_paths: &[PathBuf]) -> Result<Registry, Failed> {
     let mut reg = Registry::new();
     floe::ops::register_builtins(&mut reg);
+    let default_lua = Path::new("lua");
+    let mut lua_dirs: Vec<&Path> = Vec::new();
+    if default_lua.is_dir() {
+        lua_dirs.push(default_lua);
+    }
+    for dir in lua_paths {
+        if !dir.is_dir() {
+            return Err(usage(&format!(
+                "--lua-path {}: not a folder",
+                dir.display()
+            )));
+        }
+        lua_dirs.push(dir);
+    }
+    for dir in lua_dirs {
+        for e in floe::script::register_lua_dir(&mut reg, dir) {
+            eprintln!("warning: Lua node not loaded: {e}");
+        }
+    }
     if nodes.is_dir() {
         let errors = reg.load_compounds(nodes);
         if !errors.is_empty() {

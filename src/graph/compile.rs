@@ -581,11 +581,14 @@ impl Expander<'_> {
             }
             let resolved = match self.reg.get(&node.ty) {
                 None => {
-                    let hint = self
-                        .reg
-                        .suggest(&node.ty)
-                        .map(|s| format!(" (did you mean \"{s}\"?)"))
-                        .unwrap_or_default();
+                    let hint = match self.reg.broken(&node.ty) {
+                        Some(cause) => format!(": it failed to load: {cause}"),
+                        None => self
+                            .reg
+                            .suggest(&node.ty)
+                            .map(|s| format!(" (did you mean \"{s}\"?)"))
+                            .unwrap_or_default(),
+                    };
                     self.errors.push(
                         ctx.err(
                             ErrorKind::UnknownNodeType,

@@ -90,7 +90,7 @@ pub fn reference_markdown(reg: &Registry) -> String {
             .push(e);
     }
     let mut s = String::from(
-        "# Node reference\n\nGenerated from the registry by `graphrun nodes` (built-in operators and the \
+        "# Node reference\n\nGenerated from the registry by `graphrun nodes` (built-in operators, the Lua nodes in `lua/` and the \
          compounds in `nodes/`); do not edit by hand. Any input can also be given a literal value in a \
          node's `\"params\"`. Port types and implicit conversions: docs/graph-format.md.\n",
     );

@@ -56,6 +56,9 @@ impl Entry {
 #[derive(Clone, Default)]
 pub struct Registry {
     types: BTreeMap<String, Entry>,
+    /// Why a node type that failed to load is missing (a broken Lua file, ...), so the compiler
+    /// can name the real cause instead of only "unknown node type".
+    broken: BTreeMap<String, String>,
 }
 
 impl Registry {
@@ -186,6 +189,20 @@ impl Registry {
     /// All entries, sorted by name.
     pub fn entries(&self) -> impl Iterator<Item = &Entry> {
         self.types.values()
+    }
+
+    /// Records that the node type `name` failed to load and why (the message names the file
+    /// and line). The type stays unregistered; a graph using it reports this cause.
+    pub fn note_broken(&mut self, name: &str, cause: impl Into<String>) {
+        self.broken.insert(name.to_string(), cause.into());
+    }
+
+    /// The load failure recorded for an unregistered type name, if any.
+    pub fn broken(&self, name: &str) -> Option<&str> {
+        if self.types.contains_key(name) {
+            return None;
+        }
+        self.broken.get(name).map(String::as_str)
     }
 
     /// The registered name nearest to `name` by edit distance.

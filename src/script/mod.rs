@@ -22,16 +22,18 @@
 //! ```
 
 mod error;
+mod graph_node;
 mod run;
 mod sandbox;
 mod spec;
 mod types;
 
 pub use error::ScriptError;
+pub use graph_node::{register_lua_dir, to_graph, to_script, GraphMode, LuaNodeType};
 pub use run::{clear_thread_states, CallContext, RefineDecision, BATCH};
 pub use sandbox::{mix_seed, HostRng, Limits};
 pub use spec::{load_dir, KernelForm, KernelKind, LuaNode, PortSpec};
-pub use types::{PortType, ScriptValue};
+pub use types::{parse_port_type, PortType, ScriptValue, PORT_TYPES};
 
 /// The prelude every node sees (vec3 math and helpers), built into the binary.
 pub const PRELUDE: &str = include_str!("../../lua/prelude.lua");

@@ -10,7 +10,7 @@
 use super::error::{line_in, ScriptError};
 use super::sandbox::{arm_budget, mix_seed, new_state, HostRng};
 use super::spec::{lua_error, run_file, KernelForm, KernelKind, LuaNode, PortSpec};
-use super::types::{PortType, ScriptValue};
+use super::types::{is_engine, PortType, ScriptValue};
 use super::PRELUDE;
 use glam::Vec3;
 use mlua::{Buffer, Function, Lua, Table, Value};
@@ -271,7 +271,7 @@ impl LuaNode {
                 });
             };
             let mut result = BTreeMap::new();
-            for port in self.outputs.iter().filter(|p| !p.ty.is_engine()) {
+            for port in self.outputs.iter().filter(|p| !is_engine(p.ty)) {
                 let v: Value = out.raw_get(port.name.as_str()).map_err(conv)?;
                 if v.is_nil() {
                     return Err(self.port_err(
@@ -642,7 +642,7 @@ impl LuaNode {
             }
         }
         let mut out = Vec::with_capacity(decl.len());
-        for p in decl.iter().filter(|p| !p.ty.is_engine()) {
+        for p in decl.iter().filter(|p| !is_engine(p.ty)) {
             let v = match (given.get(&p.name), &p.default) {
                 (Some(v), _) => v.clone(),
                 (None, Some(d)) => d.clone(),

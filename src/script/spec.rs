@@ -2,7 +2,7 @@
 
 use super::error::{headline, line_in, ScriptError};
 use super::sandbox::{arm_budget, budget_tripped, new_state, Limits};
-use super::types::{describe, PortType, ScriptValue};
+use super::types::{describe, is_engine, parse_port_type, PortType, ScriptValue, PORT_TYPES};
 use super::PRELUDE;
 
 /// Luau's message for a failed allocation; the sandbox's `pcall` rethrows it.
@@ -200,7 +200,7 @@ impl LuaNode {
             }
         }
         for p in &params {
-            if p.ty.is_engine() {
+            if is_engine(p.ty) {
                 return Err(decl_err(
                     find_port_line(source, &p.name),
                     format!(
@@ -317,7 +317,7 @@ impl LuaNode {
         }
         if !has_evaluate {
             for p in &outputs {
-                if !p.ty.is_engine() {
+                if !is_engine(p.ty) {
                     return Err(decl_err(
                         find_port_line(source, &p.name),
                         format!(
@@ -581,8 +581,8 @@ fn ports(table: &Table, key: &str, source: &str, file: &str) -> Result<Vec<PortS
         {
             Value::String(s) => {
                 let s = s.to_string_lossy();
-                PortType::parse(&s).ok_or_else(|| {
-                    let names: Vec<&str> = PortType::ALL.iter().map(|t| t.name()).collect();
+                parse_port_type(&s).ok_or_else(|| {
+                    let names: Vec<&str> = PORT_TYPES.iter().map(|t| t.name()).collect();
                     perr(format!(
                         "unknown type name {s:?} (known: {})",
                         names.join(", ")
@@ -646,7 +646,7 @@ fn ports(table: &Table, key: &str, source: &str, file: &str) -> Result<Vec<PortS
                 .map_err(|e| decl_err(None, e.to_string()))?
             {
                 Value::Nil => None,
-                v if ty.is_engine() => {
+                v if is_engine(ty) => {
                     return Err(perr(format!(
                         "engine type '{ty}' cannot have a default (found {})",
                         describe(&v)
@@ -698,7 +698,7 @@ fn number(v: &Value) -> Option<f64> {
 
 /// The first line of `source` that assigns `key` (`key =` at the start of the trimmed line);
 /// for `return`, the last unindented `return` (the file's description).
-fn find_line(source: &str, key: &str) -> Option<u32> {
+pub(crate) fn find_line(source: &str, key: &str) -> Option<u32> {
     if key == "return" {
         let lines: Vec<&str> = source.lines().collect();
         return lines
@@ -720,7 +720,7 @@ fn find_line(source: &str, key: &str) -> Option<u32> {
 }
 
 /// The line declaring a port named `name` (`name = "NAME"` anywhere on the line).
-fn find_port_line(source: &str, name: &str) -> Option<u32> {
+pub(crate) fn find_port_line(source: &str, name: &str) -> Option<u32> {
     source
         .lines()
         .position(|l| {

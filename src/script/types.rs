@@ -5,101 +5,40 @@
 
 use glam::Vec3;
 use mlua::{Lua, Table, Value};
-use std::fmt;
 
-/// A port type name as the graph engine spells it (`float`, `vec3[]`, `particles`, ...).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum PortType {
-    Bool,
-    Int,
-    Float,
-    Vec3,
-    Str,
-    BoolArray,
-    IntArray,
-    FloatArray,
-    Vec3Array,
-    StrArray,
-    Tree,
-    LevelSet,
-    Particles,
-    Liquid,
-    Mesh,
-    Collider,
+use crate::graph::EngineKind;
+pub use crate::graph::PortType;
+
+/// The port types a Lua declaration may use: every graph type except `any`, in the order the
+/// docs list them. (`PortType` is the graph engine's own type; `script` only restricts it.)
+pub const PORT_TYPES: [PortType; 16] = [
+    PortType::Bool,
+    PortType::Int,
+    PortType::Float,
+    PortType::Vec3,
+    PortType::String,
+    PortType::BoolArray,
+    PortType::IntArray,
+    PortType::FloatArray,
+    PortType::Vec3Array,
+    PortType::StringArray,
+    PortType::Engine(EngineKind::Tree),
+    PortType::Engine(EngineKind::LevelSet),
+    PortType::Engine(EngineKind::Particles),
+    PortType::Engine(EngineKind::Liquid),
+    PortType::Engine(EngineKind::Mesh),
+    PortType::Engine(EngineKind::Collider),
+];
+
+/// Parses a type name of a Lua declaration; `None` for a name not in [`PORT_TYPES`].
+pub fn parse_port_type(name: &str) -> Option<PortType> {
+    PORT_TYPES.into_iter().find(|t| t.name() == name)
 }
 
-impl PortType {
-    /// Every port type, in the order the docs list them.
-    pub const ALL: [PortType; 16] = [
-        PortType::Bool,
-        PortType::Int,
-        PortType::Float,
-        PortType::Vec3,
-        PortType::Str,
-        PortType::BoolArray,
-        PortType::IntArray,
-        PortType::FloatArray,
-        PortType::Vec3Array,
-        PortType::StrArray,
-        PortType::Tree,
-        PortType::LevelSet,
-        PortType::Particles,
-        PortType::Liquid,
-        PortType::Mesh,
-        PortType::Collider,
-    ];
-
-    /// Parses a type name; `None` for a name the graph engine does not know.
-    pub fn parse(name: &str) -> Option<PortType> {
-        PortType::ALL.into_iter().find(|t| t.name() == name)
-    }
-
-    /// The type name as written in declarations and graph files.
-    pub fn name(self) -> &'static str {
-        match self {
-            PortType::Bool => "bool",
-            PortType::Int => "int",
-            PortType::Float => "float",
-            PortType::Vec3 => "vec3",
-            PortType::Str => "string",
-            PortType::BoolArray => "bool[]",
-            PortType::IntArray => "int[]",
-            PortType::FloatArray => "float[]",
-            PortType::Vec3Array => "vec3[]",
-            PortType::StrArray => "string[]",
-            PortType::Tree => "tree",
-            PortType::LevelSet => "levelset",
-            PortType::Particles => "particles",
-            PortType::Liquid => "liquid",
-            PortType::Mesh => "mesh",
-            PortType::Collider => "collider",
-        }
-    }
-
-    /// Engine types (tree, particles, ...) never cross into Lua: kernels see their channels as
-    /// slices instead.
-    pub fn is_engine(self) -> bool {
-        matches!(
-            self,
-            PortType::Tree
-                | PortType::LevelSet
-                | PortType::Particles
-                | PortType::Liquid
-                | PortType::Mesh
-                | PortType::Collider
-        )
-    }
-
-    /// Whether a `range = {min, max}` makes sense for this type.
-    pub fn is_numeric(self) -> bool {
-        matches!(self, PortType::Int | PortType::Float)
-    }
-}
-
-impl fmt::Display for PortType {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
+/// Engine types (tree, particles, ...) never cross into Lua: kernels see their channels as
+/// slices instead.
+pub(crate) fn is_engine(ty: PortType) -> bool {
+    matches!(ty, PortType::Engine(_))
 }
 
 /// A value that crosses between the host and Lua.
@@ -125,12 +64,12 @@ impl ScriptValue {
             ScriptValue::Int(_) => PortType::Int,
             ScriptValue::Float(_) => PortType::Float,
             ScriptValue::Vec3(_) => PortType::Vec3,
-            ScriptValue::Str(_) => PortType::Str,
+            ScriptValue::Str(_) => PortType::String,
             ScriptValue::BoolArray(_) => PortType::BoolArray,
             ScriptValue::IntArray(_) => PortType::IntArray,
             ScriptValue::FloatArray(_) => PortType::FloatArray,
             ScriptValue::Vec3Array(_) => PortType::Vec3Array,
-            ScriptValue::StrArray(_) => PortType::StrArray,
+            ScriptValue::StrArray(_) => PortType::StringArray,
         }
     }
 
@@ -192,7 +131,7 @@ impl ScriptValue {
                     Ok(ScriptValue::Vec3(Vec3::new(v.x(), v.y(), v.z())))
                 }
                 (PortType::Vec3, Value::Table(t)) => table_vec3(t).ok_or_else(|| describe(v)),
-                (PortType::Str, Value::String(s)) => Ok(ScriptValue::Str(
+                (PortType::String, Value::String(s)) => Ok(ScriptValue::Str(
                     s.to_str()
                         .map_err(|_| "a string that is not UTF-8".to_string())?
                         .to_owned(),
@@ -205,8 +144,8 @@ impl ScriptValue {
             PortType::IntArray => PortType::Int,
             PortType::FloatArray => PortType::Float,
             PortType::Vec3Array => PortType::Vec3,
-            PortType::StrArray => PortType::Str,
-            t if t.is_engine() => {
+            PortType::StringArray => PortType::String,
+            t if is_engine(t) => {
                 return Err(format!("{} (engine values cannot come from Lua)", found()))
             }
             t => return scalar(value, t),
