@@ -47,6 +47,43 @@ fn every_example_graph_checks() {
 }
 
 #[test]
+fn every_example_graph_runs_with_no_lua_warning() {
+    let mut n = 0;
+    for e in std::fs::read_dir(Path::new(ROOT).join("graphs"))
+        .unwrap()
+        .flatten()
+    {
+        let p = e.path();
+        let stem = p.file_stem().unwrap().to_string_lossy().into_owned();
+        let dir = temp(&format!("all_{stem}"));
+        let out = graphrun(&[
+            "run",
+            p.to_str().unwrap(),
+            "--out",
+            dir.to_str().unwrap(),
+            "--quiet",
+        ]);
+        assert!(
+            out.status.success(),
+            "{}: {}",
+            p.display(),
+            text(&out.stderr)
+        );
+        assert!(
+            !text(&out.stderr).contains("warning"),
+            "{}: {}",
+            p.display(),
+            text(&out.stderr)
+        );
+        let written = std::fs::read_dir(&dir).map_or(0, |d| d.count());
+        assert!(written > 0, "{}: no output written", p.display());
+        let _ = std::fs::remove_dir_all(&dir);
+        n += 1;
+    }
+    assert!(n >= 5);
+}
+
+#[test]
 fn run_writes_frames_and_a_manifest() {
     let dir = temp("run");
     let out = graphrun(&[

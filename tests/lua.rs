@@ -311,7 +311,16 @@ fn examples_load_with_their_declarations() {
     assert!(errors.is_empty(), "{errors:?}");
     let mut names: Vec<&str> = nodes.iter().map(|n| n.type_name.as_str()).collect();
     names.sort();
-    assert_eq!(names, ["refine_band", "vortex_force", "wave_emitter"]);
+    assert_eq!(
+        names,
+        [
+            "advect_points",
+            "point_grid",
+            "refine_band",
+            "vortex_force",
+            "wave_emitter"
+        ]
+    );
     let v = example("vortex_force.lua");
     assert_eq!(v.kernel, Some(KernelKind::Force));
     assert_eq!(v.category, "forces");
