@@ -89,6 +89,14 @@ fn at(file: &str, line: &Option<u32>) -> String {
     }
 }
 
+/// Luau starts its messages with `file:line: `; shown once, in front, not twice.
+fn unprefixed<'a>(message: &'a str, here: &str) -> &'a str {
+    message
+        .strip_prefix(here)
+        .and_then(|m| m.strip_prefix(": "))
+        .unwrap_or(message)
+}
+
 impl fmt::Display for ScriptError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
@@ -100,7 +108,8 @@ impl fmt::Display for ScriptError {
                 line,
                 message,
             } => {
-                write!(f, "{}: syntax error: {message}", at(file, line))
+                let here = at(file, line);
+                write!(f, "{here}: syntax error: {}", unprefixed(message, &here))
             }
             ScriptError::Declaration {
                 file,
@@ -115,7 +124,8 @@ impl fmt::Display for ScriptError {
                 line,
                 message,
             } => {
-                write!(f, "{}: node '{node}': {message}", at(file, line))
+                let here = at(file, line);
+                write!(f, "{here}: node '{node}': {}", unprefixed(message, &here))
             }
             ScriptError::Budget {
                 node,
