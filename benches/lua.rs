@@ -1,5 +1,7 @@
 //! Lua node costs: the vortex force field over 1M particles in Lua and in Rust (same batches,
-//! same rayon pool), and the per-call overhead of a graph-level `evaluate`.
+//! same rayon pool), the same kernel as a graph node on `vec3[]` values (with the f64 ↔ f32
+//! conversion and the fresh output array), and the per-call overhead of a graph-level
+//! `evaluate`.
 //!
 //! `cargo bench --bench lua -- --warm-up-time 1 --measurement-time 3`
 
@@ -59,6 +61,45 @@ fn kernel(c: &mut Criterion) {
         b.iter(|| {
             node.apply_force(&ctx, &params, &pos, &vel, 0.5, &mut out)
                 .expect("kernel runs")
+        })
+    });
+    // The same kernel as a graph node type, on graph arrays (f64 vec3s, converted to f32 and
+    // back, output in a fresh array).
+    let graph_node = floe::script::LuaNodeType::from_node(&node)
+        .expect("adapts")
+        .pop()
+        .expect("one kernel node type");
+    let to_graph = |a: &[Vec3]| {
+        floe::graph::Value::Vec3Array(std::sync::Arc::new(
+            a.iter().map(|v| v.as_dvec3()).collect(),
+        ))
+    };
+    let (gpos, gvel) = (to_graph(&pos), to_graph(&vel));
+    let gparams: Vec<floe::graph::Value> = {
+        use floe::graph::NodeType;
+        graph_node
+            .spec()
+            .params
+            .iter()
+            .map(|p| p.default.clone().expect("every parameter has a default"))
+            .collect()
+    };
+    g.bench_function("force_field_graph_node", |b| {
+        use floe::graph::NodeType;
+        let ctx = floe::graph::EvalContext {
+            frame: 12,
+            time: 0.5,
+            fps: 24.0,
+            seed: 7,
+            node_id: "vortex",
+            out_dir: Path::new("."),
+        };
+        b.iter(|| {
+            let inputs = floe::graph::Inputs {
+                inputs: vec![gpos.clone(), gvel.clone(), floe::graph::Value::Float(0.5)],
+                params: &gparams,
+            };
+            black_box(graph_node.evaluate(&ctx, inputs).expect("kernel runs"))
         })
     });
     // The same field in the `make` form: a function per particle, parameters as upvalues.

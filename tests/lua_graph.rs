@@ -272,10 +272,7 @@ fn kernel_nodes_are_identical_at_one_and_two_threads() {
     assert!(register_lua_dir(&mut reg, &dir).is_empty());
     let p = jitter_plan(&reg);
     for frame in [0, 7] {
-        let one = on_threads(1, || {
-            floe::script::clear_thread_states();
-            run_terminals(&p, frame, None)
-        });
+        let one = on_threads(1, || run_terminals(&p, frame, None));
         let two = on_threads(2, || run_terminals(&p, frame, None));
         assert_eq!(one, two, "frame {frame}");
         assert_eq!(vec3s(&one["a"]).len(), 71 * 71);

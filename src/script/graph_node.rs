@@ -29,6 +29,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use glam::{DVec3, Vec3};
+use rayon::prelude::*;
 
 use super::error::ScriptError;
 use super::run::{CallContext, RefineDecision};
@@ -379,10 +380,11 @@ fn named(
         .collect()
 }
 
-/// A `vec3[]` as the f32 points kernels read (core modules store f32).
+/// A `vec3[]` as the f32 points kernels read (core modules store f32). Element-wise, so the
+/// parallel conversion gives the same result at any thread count.
 fn points(v: &Value, port: &str) -> Result<Vec<Vec3>, NodeError> {
     match v {
-        Value::Vec3Array(a) => Ok(a.iter().map(|p| p.as_vec3()).collect()),
+        Value::Vec3Array(a) => Ok(a.par_iter().map(|p| p.as_vec3()).collect()),
         other => Err(NodeError::new(format!(
             "input '{port}': expected vec3[], got {}",
             other.port_type()
@@ -391,12 +393,12 @@ fn points(v: &Value, port: &str) -> Result<Vec<Vec3>, NodeError> {
 }
 
 fn from_points(a: &[Vec3]) -> Value {
-    Value::Vec3Array(Arc::new(a.iter().map(|p| p.as_dvec3()).collect()))
+    Value::Vec3Array(Arc::new(a.par_iter().map(|p| p.as_dvec3()).collect()))
 }
 
 fn floats(v: &Value, port: &str) -> Result<Vec<f32>, NodeError> {
     match v {
-        Value::FloatArray(a) => Ok(a.iter().map(|&x| x as f32).collect()),
+        Value::FloatArray(a) => Ok(a.par_iter().map(|&x| x as f32).collect()),
         other => Err(NodeError::new(format!(
             "input '{port}': expected float[], got {}",
             other.port_type()
