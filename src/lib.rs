@@ -6,5 +6,6 @@
 //! `math ← tree ← {sparse, levelset, particles} ← pde ← flip`, `graph` knows no core module
 //! except for value payload types, `ops` adapts graph values to core calls.
 
+pub mod levelset;
 pub mod math;
 pub mod tree;

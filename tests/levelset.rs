@@ -1,0 +1,356 @@
+//! Level-set integration tests: adaptive redistancing of distorted spheres and boxes.
+
+use floe::levelset::{redistance, RedistanceOptions};
+use floe::math::{voxel_local, DVec3, I64Vec3, Interp};
+use floe::tree::{ChannelSpec, Restriction, TileId, TileTree, TreeSpec};
+
+const R: f64 = 0.6;
+
+fn sphere(p: DVec3) -> f64 {
+    p.length() - R
+}
+
+fn box_sdf(p: DVec3) -> f64 {
+    let b = DVec3::new(0.55, 0.4, 0.45);
+    let q = p.abs() - b;
+    q.max(DVec3::ZERO).length() + q.max_element().min(0.0)
+}
+
+/// Positive distortion: φ keeps its zero set but |∇φ| ranges over about 0.4..2.
+fn distort(p: DVec3, d: f64) -> f64 {
+    let g = 1.0 + 0.6 * (5.0 * p.x).sin() * (4.0 * p.y).sin() * (3.0 * p.z + 0.3).cos();
+    d * g * (1.0 + 2.0 * d.abs())
+}
+
+/// 2³ level-0 tiles of h0 = 0.25 (domain ±1.25), 3 levels, finest h = 0.01 in a band.
+fn band_tree(sdf: fn(DVec3) -> f64) -> TileTree {
+    let spec = TreeSpec::new(DVec3::ZERO, 0.25, 3).unwrap();
+    let mut roots = Vec::new();
+    for z in -1..1 {
+        for y in -1..1 {
+            for x in -1..1 {
+                roots.push(I64Vec3::new(x, y, z));
+            }
+        }
+    }
+    let mut tree = TileTree::build(spec, &roots, |v| sdf(v.centre).abs() < 1.5 * v.size).unwrap();
+    tree.add_channel(ChannelSpec::new(
+        "phi",
+        1.0e3f32,
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    tree
+}
+
+struct LevelError {
+    level: u8,
+    leaves: usize,
+    max_err: f64,
+    mean_err: f64,
+}
+
+/// Errors (in voxels of each level) of the leaf values against the exact distance, for leaves
+/// within `band` voxels of the interface.
+fn errors_per_level(
+    tree: &TileTree,
+    sdf: fn(DVec3) -> f64,
+    band: f64,
+    keep: impl Fn(DVec3) -> bool,
+) -> Vec<LevelError> {
+    let topo = tree.topology();
+    let phi = tree.channel::<f32>("phi").unwrap();
+    let mut out = Vec::new();
+    for l in 0..topo.num_levels() {
+        let h = topo.voxel_size(l);
+        let (mut n, mut max, mut sum) = (0usize, 0.0f64, 0.0f64);
+        for id in topo.level_tiles(l) {
+            let mask = topo.child_mask(id).unwrap();
+            let o = topo.tile_origin_voxel(id).unwrap();
+            let blk = phi.block(id).unwrap();
+            for (v, &val) in blk.iter().enumerate() {
+                if mask >> v & 1 == 1 {
+                    continue;
+                }
+                let c = tree.spec().voxel_centre(l, o + voxel_local(v));
+                let d = sdf(c);
+                if d.abs() > band * h || !keep(c) {
+                    continue;
+                }
+                let e = (val as f64 - d).abs() / h;
+                n += 1;
+                max = max.max(e);
+                sum += e;
+            }
+        }
+        out.push(LevelError {
+            level: l,
+            leaves: n,
+            max_err: max,
+            mean_err: sum / n.max(1) as f64,
+        });
+    }
+    out
+}
+
+/// |∇φ| by central differences at finest leaves with `lo·h ≤ |d| ≤ hi·h` accepted by `keep`;
+/// returns (count, max deviation from 1, RMS deviation, fraction within 5 %).
+fn gradient_check(
+    tree: &TileTree,
+    sdf: fn(DVec3) -> f64,
+    lo: f64,
+    hi: f64,
+    keep: impl Fn(DVec3) -> bool,
+) -> (usize, f64, f64, f64) {
+    let topo = tree.topology();
+    let l = topo.num_levels() - 1;
+    let h = topo.voxel_size(l);
+    let (mut n, mut max, mut sq, mut ok) = (0usize, 0.0f64, 0.0f64, 0usize);
+    for id in topo.level_tiles(l) {
+        let halo = tree.halo::<f32>("phi", id, Interp::Linear).unwrap();
+        let o = topo.tile_origin_voxel(id).unwrap();
+        for v in 0..125 {
+            let q = voxel_local(v);
+            let c = tree.spec().voxel_centre(l, o + q);
+            let d = sdf(c).abs();
+            if d < lo * h || d > hi * h || !keep(c) {
+                continue;
+            }
+            let (x, y, z) = (q.x as i32, q.y as i32, q.z as i32);
+            let g = DVec3::new(
+                (halo.get(x + 1, y, z) - halo.get(x - 1, y, z)) as f64,
+                (halo.get(x, y + 1, z) - halo.get(x, y - 1, z)) as f64,
+                (halo.get(x, y, z + 1) - halo.get(x, y, z - 1)) as f64,
+            ) / (2.0 * h);
+            let e = (g.length() - 1.0).abs();
+            n += 1;
+            max = max.max(e);
+            sq += e * e;
+            ok += (e <= 0.05) as usize;
+        }
+    }
+    (
+        n,
+        max,
+        (sq / n.max(1) as f64).sqrt(),
+        ok as f64 / n.max(1) as f64,
+    )
+}
+
+/// Largest movement (in finest voxels) of the zero crossings along x between finest leaf
+/// neighbours, compared with the crossings of the input φ.
+fn zero_set_motion(
+    tree: &TileTree,
+    input: impl Fn(DVec3) -> f64,
+    keep: impl Fn(DVec3) -> bool,
+) -> (usize, f64) {
+    let topo = tree.topology();
+    let l = topo.num_levels() - 1;
+    let (mut n, mut max) = (0usize, 0.0f64);
+    for id in topo.level_tiles(l) {
+        let halo = tree.halo::<f32>("phi", id, Interp::Linear).unwrap();
+        let o = topo.tile_origin_voxel(id).unwrap();
+        for v in 0..125 {
+            let q = voxel_local(v);
+            let c0 = tree.spec().voxel_centre(l, o + q);
+            let c1 = tree.spec().voxel_centre(l, o + q + I64Vec3::X);
+            let (p0, p1) = (input(c0) as f32 as f64, input(c1) as f32 as f64);
+            if (p0 < 0.0) == (p1 < 0.0) || !keep(c0) {
+                continue;
+            }
+            let (x, y, z) = (q.x as i32, q.y as i32, q.z as i32);
+            let (n0, n1) = (halo.get(x, y, z) as f64, halo.get(x + 1, y, z) as f64);
+            assert!((n0 < 0.0) != (n1 < 0.0), "sign flipped at {c0}");
+            let t_old = p0 / (p0 - p1);
+            let t_new = n0 / (n0 - n1);
+            n += 1;
+            max = max.max((t_new - t_old).abs());
+        }
+    }
+    (n, max)
+}
+
+fn print_levels(what: &str, errs: &[LevelError]) {
+    for e in errs {
+        println!(
+            "{what}: level {} leaves {} max error {:.3} h, mean {:.4} h",
+            e.level, e.leaves, e.max_err, e.mean_err
+        );
+    }
+}
+
+#[test]
+fn redistance_distorted_sphere() {
+    let mut tree = band_tree(sphere);
+    tree.fill(|p| distort(p, sphere(p)) as f32, "phi").unwrap();
+    let rep = redistance(&mut tree, "phi", &RedistanceOptions::default()).unwrap();
+    println!("{rep:?}");
+    assert!(
+        rep.iter().all(|r| r.last_change <= 1e-4),
+        "not converged: {rep:?}"
+    );
+    let errs = errors_per_level(&tree, sphere, 1e9, |_| true);
+    print_levels("sphere", &errs);
+    // The finest band is accurate to a fraction of its voxel; coarser leaves lie far from the
+    // interface, where first-order sweeping and the coarse interface cost up to about a voxel.
+    assert!(errs[2].leaves > 100_000);
+    assert!(
+        errs[2].max_err < 0.5,
+        "finest max error {}",
+        errs[2].max_err
+    );
+    assert!(errs[2].mean_err < 0.1);
+    for e in &errs[..2] {
+        assert!(e.max_err < 1.0, "level {} max error {}", e.level, e.max_err);
+    }
+    let (n, max, rms, within) = gradient_check(&tree, sphere, 1.5, 4.0, |_| true);
+    println!(
+        "sphere |grad phi|: {n} voxels, max |g|-1 = {max:.4}, rms {rms:.4}, within 5%: {within:.5}"
+    );
+    assert!(n > 50_000);
+    // First-order upwind sweeping: a few voxels where the front arrives diagonally reach
+    // about 10 %; 99 % of the band is within 5 %.
+    assert!(within > 0.99, "only {within} within 5 %");
+    assert!(rms < 0.02, "rms {rms}");
+    assert!(max < 0.15, "|∇φ| off by {max}");
+    let (n, moved) = zero_set_motion(&tree, |p| distort(p, sphere(p)), |_| true);
+    println!("sphere zero set: {n} crossings, max motion {moved:.4} voxel");
+    assert!(n > 1000);
+    assert!(moved < 0.1, "zero set moved {moved} voxels");
+}
+
+#[test]
+fn redistance_distorted_box() {
+    let mut tree = band_tree(box_sdf);
+    tree.fill(|p| distort(p, box_sdf(p)) as f32, "phi").unwrap();
+    let rep = redistance(&mut tree, "phi", &RedistanceOptions::default()).unwrap();
+    println!("{rep:?}");
+    // Away from kinks: outside, the distance to a convex box is C¹ except that its second
+    // derivative jumps around the edges; inside, skip the medial planes.
+    let b = DVec3::new(0.55, 0.4, 0.45);
+    let h = 0.01;
+    let away = |p: DVec3| {
+        let q = b - p.abs();
+        if q.min_element() < 0.0 {
+            // Outside: the face regions, clear of the edges (whose kinked φ gives a poorer
+            // interface estimate that the sweeps carry along the edge wedges).
+            let o = p.abs() - b;
+            let pos = [o.x, o.y, o.z].iter().filter(|&&c| c > 0.0).count();
+            return pos == 1 && o.min_element() < -4.0 * h && {
+                let mut s = [o.x, o.y, o.z];
+                s.sort_by(f64::total_cmp);
+                s[1] < -4.0 * h
+            };
+        }
+        let mut s = [q.x, q.y, q.z];
+        s.sort_by(f64::total_cmp);
+        s[1] - s[0] > 4.0 * h
+    };
+    print_levels(
+        "box (all)",
+        &errors_per_level(&tree, box_sdf, 1e9, |_| true),
+    );
+    let errs = errors_per_level(&tree, box_sdf, 1e9, away);
+    print_levels("box (away from kinks)", &errs);
+    assert!(
+        errs[2].max_err < 0.5,
+        "finest max error {}",
+        errs[2].max_err
+    );
+    assert!(errs[2].mean_err < 0.1);
+    for e in &errs[..2] {
+        assert!(e.max_err < 1.0, "level {} max error {}", e.level, e.max_err);
+    }
+    let (n, max, rms, within) = gradient_check(&tree, box_sdf, 1.5, 4.0, away);
+    println!(
+        "box |grad phi|: {n} voxels, max |g|-1 = {max:.4}, rms {rms:.4}, within 5%: {within:.5}"
+    );
+    assert!(n > 30_000);
+    // First-order upwind sweeping: a few voxels where the front arrives diagonally reach
+    // about 10 %; 99 % of the band is within 5 %.
+    assert!(within > 0.99, "only {within} within 5 %");
+    assert!(rms < 0.02, "rms {rms}");
+    assert!(max < 0.15, "|∇φ| off by {max}");
+    let (n, moved) = zero_set_motion(
+        &tree,
+        |p| distort(p, box_sdf(p)),
+        |p| {
+            // Clear of the edges, where φ has a kink.
+            let mut o = (p.abs() - b).to_array();
+            o.sort_by(f64::total_cmp);
+            o[1] < -2.0 * h
+        },
+    );
+    println!("box zero set: {n} crossings, max motion {moved:.4} voxel");
+    assert!(n > 1000);
+    assert!(moved < 0.1, "zero set moved {moved} voxels");
+}
+
+#[test]
+fn redistance_independent_of_thread_count() {
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let spec = TreeSpec::new(DVec3::ZERO, 0.25, 2).unwrap();
+            let roots = [
+                I64Vec3::new(-1, -1, -1),
+                I64Vec3::new(0, -1, -1),
+                I64Vec3::ZERO,
+            ];
+            let mut tree =
+                TileTree::build(spec, &roots, |v| sphere(v.centre).abs() < 2.0 * v.size).unwrap();
+            tree.add_channel(ChannelSpec::new(
+                "phi",
+                1e3f32,
+                Restriction::Mean,
+                Interp::Linear,
+            ))
+            .unwrap();
+            tree.fill(|p| distort(p, sphere(p)) as f32, "phi").unwrap();
+            redistance(&mut tree, "phi", &RedistanceOptions::default()).unwrap();
+            let topo = tree.topology();
+            let phi = tree.channel::<f32>("phi").unwrap();
+            (0..topo.num_levels())
+                .flat_map(|l| phi.level(l).iter().flatten().map(|x| x.to_bits()))
+                .collect::<Vec<u32>>()
+        })
+    };
+    let one = run(1);
+    assert_eq!(one, run(2));
+    assert_eq!(one, run(3));
+}
+
+#[test]
+fn redistance_bad_input() {
+    let spec = TreeSpec::new(DVec3::ZERO, 1.0, 2).unwrap();
+    let mut tree = TileTree::new(spec, &[I64Vec3::ZERO]).unwrap();
+    assert!(redistance(&mut tree, "phi", &RedistanceOptions::default()).is_err());
+    tree.add_channel(ChannelSpec::new(
+        "v",
+        DVec3::ZERO.as_vec3(),
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    let e = redistance(&mut tree, "v", &RedistanceOptions::default()).unwrap_err();
+    assert!(e.to_string().contains('v'), "{e}");
+    tree.add_channel(ChannelSpec::new(
+        "phi",
+        1.0f32,
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    let bad = RedistanceOptions {
+        tolerance: -1.0,
+        ..Default::default()
+    };
+    assert!(redistance(&mut tree, "phi", &bad).is_err());
+    // Failed calls leave no temporary channels behind.
+    assert_eq!(tree.channel_names(), vec!["v", "phi"]);
+    let _ = TileId::new(0, 0);
+}
