@@ -354,3 +354,84 @@ fn redistance_bad_input() {
     assert_eq!(tree.channel_names(), vec!["v", "phi"]);
     let _ = TileId::new(0, 0);
 }
+
+/// A field known inside a sphere, extended outwards, is constant along the normals: outside it
+/// equals the inside field at the foot point on the sphere.
+#[test]
+fn extend_scalar_and_vector_along_normals() {
+    use floe::levelset::{extend, ExtendOptions};
+    use floe::math::Vec3;
+    let mut tree = band_tree(sphere);
+    tree.fill(|p| sphere(p) as f32, "phi").unwrap();
+    // Fields that vary along the sphere but not along its normals (functions of p/|p|), so
+    // that a correct extension is exactly the inside field continued; a field varying along the
+    // normals would carry the value of the last inside voxel, half a voxel from the surface.
+    let f = |p: DVec3| {
+        let p = p * (R / p.length());
+        (2.0 * p.x + p.y * p.z + (3.0 * p.z).sin()) as f32
+    };
+    let g = |p: DVec3| {
+        let p = p * (R / p.length());
+        Vec3::new(p.y as f32, -(p.x as f32), (p.x * p.z) as f32)
+    };
+    tree.add_channel(ChannelSpec::new(
+        "q",
+        0.0f32,
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    tree.add_channel(ChannelSpec::new(
+        "u",
+        Vec3::ZERO,
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    tree.fill(|p| if sphere(p) < 0.0 { f(p) } else { 0.0 }, "q")
+        .unwrap();
+    tree.fill(|p| if sphere(p) < 0.0 { g(p) } else { Vec3::ZERO }, "u")
+        .unwrap();
+    let opts = ExtendOptions::default();
+    let passes = extend::<f32>(&mut tree, "phi", "q", &opts).unwrap();
+    println!("extend passes per level: {passes:?}");
+    extend::<Vec3>(&mut tree, "phi", "u", &opts).unwrap();
+    let topo = tree.topology();
+    let l = topo.num_levels() - 1;
+    let h = topo.voxel_size(l);
+    let (q, u) = (
+        tree.channel::<f32>("q").unwrap(),
+        tree.channel::<Vec3>("u").unwrap(),
+    );
+    let (mut n, mut max_q, mut max_u) = (0, 0.0f64, 0.0f64);
+    for id in topo.level_tiles(l) {
+        let o = topo.tile_origin_voxel(id).unwrap();
+        let (bq, bu) = (q.block(id).unwrap(), u.block(id).unwrap());
+        for v in 0..125 {
+            let c = tree.spec().voxel_centre(l, o + voxel_local(v));
+            let d = sphere(c);
+            if d <= 0.0 || d > 4.0 * h {
+                continue;
+            }
+            let foot = c * (R / c.length());
+            n += 1;
+            max_q = max_q.max((bq[v] - f(foot)).abs() as f64 / h);
+            max_u = max_u.max((bu[v] - g(foot)).length() as f64 / h);
+        }
+    }
+    println!("extension: {n} voxels, max error {max_q:.3} h (scalar), {max_u:.3} h (vector)");
+    assert!(n > 50_000);
+    // |∇f| ≈ 4 along the sphere: first-order upwinding smears by a fraction of that.
+    assert!(max_q < 0.5, "scalar extension error {max_q} h");
+    assert!(max_u < 0.3, "vector extension error {max_u} h");
+    // Outside the band (coarser leaves) the values come from the coarse extension: bounded.
+    let mut acc = tree.accessor::<f32>("q").unwrap();
+    let p = DVec3::new(1.0, 0.1, -0.2);
+    let foot = p * (R / p.length());
+    let e = (acc.sample(p, Interp::Linear) - f(foot)).abs();
+    assert!(e < 0.25, "coarse extension error {e}");
+    // Bad input: extending the level set itself, or a missing channel.
+    assert!(extend::<f32>(&mut tree, "phi", "phi", &opts).is_err());
+    assert!(extend::<f32>(&mut tree, "phi", "nope", &opts).is_err());
+    assert_eq!(tree.channel_names(), vec!["phi", "q", "u"]);
+}

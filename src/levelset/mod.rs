@@ -1,4 +1,5 @@
-//! Level sets on the tile tree: adaptive fast-sweeping redistancing (`redistance`).
+//! Level sets on the tile tree: adaptive fast-sweeping redistancing (`redistance`) and
+//! extension of channels along the normals (`extend`).
 //!
 //! Everything works on the adaptive tree directly, level by level, through haloed tiles —
 //! never through a uniform narrow band. A level set is an `f32` channel, negative inside
@@ -22,8 +23,10 @@
 //! assert!((d - 1.8).abs() < 0.02, "{d}");
 //! ```
 
+mod extend;
 mod redistance;
 
+pub use extend::{extend, ExtendOptions, Side};
 pub use redistance::{redistance, LevelReport, RedistanceOptions};
 
 use crate::tree::TreeError;
