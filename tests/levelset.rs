@@ -435,3 +435,221 @@ fn extend_scalar_and_vector_along_normals() {
     assert!(extend::<f32>(&mut tree, "phi", "nope", &opts).is_err());
     assert_eq!(tree.channel_names(), vec!["phi", "q", "u"]);
 }
+
+fn two_spheres(p: DVec3) -> f64 {
+    sphere(p - DVec3::new(0.25, 0.0, 0.0)).min(sphere(p + DVec3::new(0.3, 0.1, 0.0)))
+}
+
+#[test]
+fn csg_on_adaptive_level_sets() {
+    use floe::levelset::{csg, CsgOp};
+    let s1 = |p: DVec3| (p - DVec3::new(0.25, 0.0, 0.0)).length() - R;
+    let s2 = |p: DVec3| (p + DVec3::new(0.3, 0.1, 0.0)).length() - R;
+    for (op, exact) in [
+        (
+            CsgOp::Union,
+            (|a: f32, b: f32| a.min(b)) as fn(f32, f32) -> f32,
+        ),
+        (CsgOp::Intersection, |a, b| a.max(b)),
+        (CsgOp::Difference, |a, b| a.max(-b)),
+    ] {
+        let mut tree = band_tree(two_spheres);
+        tree.add_channel(ChannelSpec::new(
+            "b",
+            1e3f32,
+            Restriction::Mean,
+            Interp::Linear,
+        ))
+        .unwrap();
+        tree.fill(|p| s1(p) as f32, "phi").unwrap();
+        tree.fill(|p| s2(p) as f32, "b").unwrap();
+        csg(&mut tree, "phi", "b", op).unwrap();
+        let topo = tree.topology();
+        let phi = tree.channel::<f32>("phi").unwrap();
+        let (mut leaves, mut lod) = (0, 0);
+        for l in 0..topo.num_levels() {
+            for id in topo.level_tiles(l) {
+                let mask = topo.child_mask(id).unwrap();
+                let o = topo.tile_origin_voxel(id).unwrap();
+                let blk = phi.block(id).unwrap();
+                for v in 0..125u8 {
+                    let c = tree.spec().voxel_centre(l, o + voxel_local(v as usize));
+                    if mask >> v & 1 == 0 {
+                        let want = exact(s1(c) as f32, s2(c) as f32);
+                        assert_eq!(blk[v as usize], want, "{op:?} leaf at {c}");
+                        leaves += 1;
+                    } else {
+                        // Level of detail: the Mean restriction of the combined children.
+                        let kid = topo.child(id, v).unwrap().unwrap();
+                        let kb = phi.block(kid).unwrap();
+                        let mean = kb.iter().map(|&x| x as f64).sum::<f64>() / 125.0;
+                        assert!(
+                            (blk[v as usize] as f64 - mean).abs() < 1e-5,
+                            "{op:?} LOD at level {l}"
+                        );
+                        lod += 1;
+                    }
+                }
+            }
+        }
+        assert!(leaves > 100_000 && lod > 1000);
+    }
+    // The union is the analytic min of the two spheres everywhere it is sampled.
+    let mut tree = band_tree(two_spheres);
+    tree.add_channel(ChannelSpec::new(
+        "b",
+        1e3f32,
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    tree.fill(|p| s1(p) as f32, "phi").unwrap();
+    tree.fill(|p| s2(p) as f32, "b").unwrap();
+    csg(&mut tree, "phi", "b", CsgOp::Union).unwrap();
+    let mut acc = tree.accessor::<f32>("phi").unwrap();
+    for i in 0..200 {
+        let t = i as f64 * 0.37;
+        let p = DVec3::new(t.sin() * 0.9, (1.3 * t).cos() * 0.7, (0.7 * t).sin() * 0.6);
+        let e = (acc.sample(p, Interp::Linear) as f64 - two_spheres(p)).abs();
+        // Linear interpolation of a kinked/curved field: below a finest voxel in the band.
+        let h = if two_spheres(p).abs() < 0.04 {
+            0.01
+        } else {
+            0.25
+        };
+        assert!(e < h, "union at {p}: error {e}");
+    }
+    assert!(csg(&mut tree, "phi", "phi", CsgOp::Union).is_err());
+}
+
+#[test]
+fn offset_changes_radius_by_distance() {
+    use floe::levelset::offset;
+    let mut tree = band_tree(sphere);
+    tree.fill(|p| sphere(p) as f32, "phi").unwrap();
+    let d = 0.023f32;
+    offset(&mut tree, "phi", d, None).unwrap();
+    let mut acc = tree.accessor::<f32>("phi").unwrap();
+    for i in 0..100 {
+        let t = i as f64 * 0.61;
+        let n = DVec3::new(
+            t.sin() * (2.0 * t).cos(),
+            t.cos(),
+            (2.0 * t).sin() * t.sin(),
+        )
+        .normalize();
+        // The zero crossing along the ray: radius from linear inverse of the two samples.
+        let r0 = R + d as f64;
+        let phi = acc.sample(n * r0, Interp::Linear) as f64;
+        assert!(phi.abs() < 0.01, "offset surface off by {phi} at {n}");
+    }
+    // Masked erosion: only where the mask is 1 (x > 0).
+    tree.add_channel(ChannelSpec::new(
+        "m",
+        0.0f32,
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    tree.fill(|p| if p.x > 0.0 { 1.0 } else { 0.0 }, "m")
+        .unwrap();
+    offset(&mut tree, "phi", -d, Some("m")).unwrap();
+    let mut acc = tree.accessor::<f32>("phi").unwrap();
+    let a = acc.sample(DVec3::new(R, 0.0, 0.0), Interp::Linear);
+    let b = acc.sample(DVec3::new(-(R + d as f64), 0.0, 0.0), Interp::Linear);
+    assert!(a.abs() < 1e-3 && b.abs() < 1e-3, "{a} {b}");
+    assert!(offset(&mut tree, "phi", f32::NAN, None).is_err());
+}
+
+fn noise(p: DVec3) -> f64 {
+    let s = (p.x * 129.898 + p.y * 782.33 + p.z * 377.19).sin() * 43758.5453;
+    s - s.floor() - 0.5
+}
+
+/// RMS of (∇²φ − 2/R) at finest voxels within one voxel of the sphere, in units of 1/R.
+fn curvature_error(tree: &TileTree) -> f64 {
+    let topo = tree.topology();
+    let l = topo.num_levels() - 1;
+    let h = topo.voxel_size(l);
+    let (mut n, mut sq) = (0usize, 0.0f64);
+    for id in topo.level_tiles(l) {
+        let halo = tree.halo::<f32>("phi", id, Interp::Linear).unwrap();
+        let o = topo.tile_origin_voxel(id).unwrap();
+        for v in 0..125 {
+            let q = voxel_local(v);
+            let c = tree.spec().voxel_centre(l, o + q);
+            if sphere(c).abs() > h {
+                continue;
+            }
+            let (x, y, z) = (q.x as i32, q.y as i32, q.z as i32);
+            let lap = (halo.get(x + 1, y, z)
+                + halo.get(x - 1, y, z)
+                + halo.get(x, y + 1, z)
+                + halo.get(x, y - 1, z)
+                + halo.get(x, y, z + 1)
+                + halo.get(x, y, z - 1)
+                - 6.0 * halo.get(x, y, z)) as f64
+                / (h * h);
+            let e = (lap - 2.0 / c.length()) * R;
+            n += 1;
+            sq += e * e;
+        }
+    }
+    (sq / n as f64).sqrt()
+}
+
+#[test]
+fn smoothing_reduces_curvature_noise_and_respects_mask() {
+    use floe::levelset::smooth;
+    let mut tree = band_tree(sphere);
+    let h = 0.01;
+    tree.fill(|p| (sphere(p) + 0.2 * h * noise(p)) as f32, "phi")
+        .unwrap();
+    let before = curvature_error(&tree);
+    let untouched = tree.clone();
+    smooth(&mut tree, "phi", 4, None).unwrap();
+    let after = curvature_error(&tree);
+    println!("curvature RMS error: before {before:.2}/R, after {after:.2}/R");
+    assert!(after < 0.3 * before, "before {before}, after {after}");
+    // Mean-curvature flow shrinks the sphere by about κ·t = (2/R)·4·h²/12: far below a voxel.
+    let mut acc = tree.accessor::<f32>("phi").unwrap();
+    let s = acc.sample(DVec3::new(0.0, R, 0.0), Interp::Linear) as f64;
+    assert!(s.abs() < 0.2 * h, "smoothing moved the surface by {s}");
+    // A zero mask leaves the field untouched.
+    let mut masked = untouched.clone();
+    masked
+        .add_channel(ChannelSpec::new(
+            "m",
+            0.0f32,
+            Restriction::Mean,
+            Interp::Linear,
+        ))
+        .unwrap();
+    smooth(&mut masked, "phi", 2, Some("m")).unwrap();
+    let topo = masked.topology();
+    let l = topo.num_levels() - 1;
+    assert_eq!(
+        masked.channel::<f32>("phi").unwrap().level(l),
+        untouched.channel::<f32>("phi").unwrap().level(l)
+    );
+}
+
+#[test]
+fn sphere_volume_and_area() {
+    use floe::levelset::measure;
+    let mut tree = band_tree(sphere);
+    tree.fill(|p| distort(p, sphere(p)) as f32, "phi").unwrap();
+    redistance(&mut tree, "phi", &RedistanceOptions::default()).unwrap();
+    let m = measure(&tree, "phi").unwrap();
+    let (v, a) = (
+        4.0 / 3.0 * std::f64::consts::PI * R.powi(3),
+        4.0 * std::f64::consts::PI * R * R,
+    );
+    let (ev, ea) = ((m.volume - v) / v, (m.area - a) / a);
+    println!(
+        "sphere R {R}: volume {:.6} ({ev:+.2e}), area {:.6} ({ea:+.2e})",
+        m.volume, m.area
+    );
+    assert!(ev.abs() < 0.01 && ea.abs() < 0.01, "volume {ev}, area {ea}");
+    assert!(measure(&tree, "nope").is_err());
+}

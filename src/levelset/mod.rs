@@ -1,5 +1,6 @@
 //! Level sets on the tile tree: adaptive fast-sweeping redistancing (`redistance`) and
-//! extension of channels along the normals (`extend`).
+//! extension of channels along the normals (`extend`), CSG (`csg`), offsets and smoothing
+//! (`offset`, `smooth`) and measures (`measure`: volume and area).
 //!
 //! Everything works on the adaptive tree directly, level by level, through haloed tiles —
 //! never through a uniform narrow band. A level set is an `f32` channel, negative inside
@@ -24,9 +25,11 @@
 //! ```
 
 mod extend;
+mod ops;
 mod redistance;
 
 pub use extend::{extend, ExtendOptions, Side};
+pub use ops::{csg, measure, offset, smooth, CsgOp, Measures};
 pub use redistance::{redistance, LevelReport, RedistanceOptions};
 
 use crate::tree::TreeError;
