@@ -10,7 +10,8 @@
 //!    (same-level neighbours, or the prolonged coarser result where absent) and runs the
 //!    eight Gauss-Seidel orderings of the Godunov eikonal update over its 125 voxels. Tiles
 //!    read a snapshot and write a second buffer (Jacobi between tiles), so the result does not
-//!    depend on the thread count; passes repeat until the largest change is below the tolerance.
+//!    depend on the thread count; passes repeat until the largest change is below the tolerance,
+//!    and after the first pass only tiles with a changed tile among their 27 neighbours sweep.
 //! 4. The result replaces φ on every level, and the level-of-detail values are restricted again.
 
 use super::LevelSetError;
@@ -132,31 +133,52 @@ fn run(
         }
         let mut passes = 0;
         let mut last_change = 0.0;
+        // Only tiles whose haloed neighbourhood changed in the last pass are swept again (the
+        // coarser levels are final while this level is swept).
+        let mut active = vec![true; tiles];
+        let neighbours: Vec<[u32; 27]> = tree
+            .topology()
+            .level_tiles(l)
+            .map(|id| tree.topology().neighbors(id).copied())
+            .collect::<Result<_, _>>()?;
         while passes < opts.max_passes {
-            let change = {
+            let changes: Vec<f32> = {
                 let (topo, a, b) = tree.split_pair::<f32, f32>(a_name, b_name)?;
-                let frozen_masks = &frozen_masks;
+                let (frozen_masks, active) = (&frozen_masks, &active);
+                let prev = a.level(l);
                 b.level_mut(l)
                     .par_iter_mut()
                     .enumerate()
                     .map_init(
                         || Box::new(Halo::new(bg)),
                         |halo, (i, out)| {
+                            if !active[i] {
+                                *out = prev[i];
+                                return Ok(0.0);
+                            }
                             let id = TileId::new(l, i as u32);
                             build_halo(topo, a, id, Interp::Linear, halo)
                                 .map(|_| sweep_tile(halo, frozen_masks[i], h, out))
                         },
                     )
-                    .try_reduce(|| 0.0f32, |x, y| Ok(x.max(y)))?
+                    .collect::<Result<_, TreeError>>()?
             };
             {
                 let (_, b, a) = tree.split_pair::<f32, f32>(b_name, a_name)?;
                 a.level_mut(l).copy_from_slice(b.level(l));
             }
             passes += 1;
+            let change = changes.iter().fold(0.0f32, |m, &c| m.max(c));
             last_change = change / h;
             if change <= opts.tolerance * h {
                 break;
+            }
+            let tol = opts.tolerance * h;
+            for (j, (act, nb)) in active.iter_mut().zip(&neighbours).enumerate() {
+                *act = changes[j] > tol
+                    || nb
+                        .iter()
+                        .any(|&n| n != crate::tree::NONE && changes[n as usize] > tol);
             }
         }
         reports.push(LevelReport {

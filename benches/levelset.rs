@@ -1,0 +1,75 @@
+//! Level-set benchmarks: adaptive vs uniform redistancing of a sphere at the same finest
+//! resolution (250³ equivalent: 2³ level-0 tiles of 5³ voxels, 3 levels).
+
+use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
+use floe::levelset::{redistance, RedistanceOptions};
+use floe::math::{DVec3, I64Vec3, Interp};
+use floe::tree::{ChannelSpec, Restriction, TileTree, TreeSpec};
+use std::hint::black_box;
+
+const R: f64 = 0.8;
+
+fn sphere(p: DVec3) -> f64 {
+    p.length() - R
+}
+
+fn tree(refine: impl Fn(&floe::tree::VoxelInfo) -> bool + Sync) -> TileTree {
+    let spec = TreeSpec::new(DVec3::ZERO, 0.25, 3).unwrap();
+    let mut roots = Vec::new();
+    for z in -1..1 {
+        for y in -1..1 {
+            for x in -1..1 {
+                roots.push(I64Vec3::new(x, y, z));
+            }
+        }
+    }
+    let mut t = TileTree::build(spec, &roots, refine).unwrap();
+    t.add_channel(ChannelSpec::new(
+        "phi",
+        1e3f32,
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    // A distorted sphere: same zero set, |∇φ| between about 0.5 and 2.
+    t.fill(
+        |p| {
+            let d = sphere(p);
+            (d * (1.0 + 0.5 * (4.0 * p.x).sin()) * (1.0 + d.abs())) as f32
+        },
+        "phi",
+    )
+    .unwrap();
+    t
+}
+
+fn leaves(t: &TileTree) -> u64 {
+    t.level_stats().iter().map(|s| s.leaf_voxels as u64).sum()
+}
+
+fn bench_redistance(c: &mut Criterion) {
+    let adaptive = tree(|v| sphere(v.centre).abs() < 1.5 * v.size);
+    let uniform = tree(|_| true);
+    let opts = RedistanceOptions::default();
+    let mut g = c.benchmark_group("levelset/redistance");
+    g.sample_size(10);
+    for (id, t) in [("adaptive", &adaptive), ("uniform", &uniform)] {
+        let n = leaves(t);
+        eprintln!("levelset/redistance/{id}: {n} leaf voxels");
+        g.throughput(Throughput::Elements(n));
+        g.bench_function(id, |b| {
+            b.iter_batched(
+                || t.clone(),
+                |mut t| {
+                    redistance(&mut t, "phi", &opts).unwrap();
+                    black_box(t)
+                },
+                BatchSize::LargeInput,
+            )
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_redistance);
+criterion_main!(benches);
