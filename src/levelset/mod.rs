@@ -1,6 +1,7 @@
 //! Level sets on the tile tree: adaptive fast-sweeping redistancing (`redistance`) and
 //! extension of channels along the normals (`extend`), CSG (`csg`), offsets and smoothing
-//! (`offset`, `smooth`) and measures (`measure`: volume and area).
+//! (`offset`, `smooth`), measures (`measure`: volume and area) and animated collider SDFs
+//! (`Collider`, `collider_tree`, `sample_collider`).
 //!
 //! Everything works on the adaptive tree directly, level by level, through haloed tiles —
 //! never through a uniform narrow band. A level set is an `f32` channel, negative inside
@@ -24,10 +25,12 @@
 //! assert!((d - 1.8).abs() < 0.02, "{d}");
 //! ```
 
+mod collider;
 mod extend;
 mod ops;
 mod redistance;
 
+pub use collider::{collider_tree, sample_collider, Collider, DQuat, Motion, Primitive, Transform};
 pub use extend::{extend, ExtendOptions, Side};
 pub use ops::{csg, measure, offset, smooth, CsgOp, Measures};
 pub use redistance::{redistance, LevelReport, RedistanceOptions};
