@@ -653,3 +653,96 @@ fn sphere_volume_and_area() {
     assert!(ev.abs() < 0.01 && ea.abs() < 0.01, "volume {ev}, area {ea}");
     assert!(measure(&tree, "nope").is_err());
 }
+
+#[test]
+fn particles_of_a_dense_sphere_give_its_radius() {
+    use floe::levelset::{particles_to_levelset, ParticleOptions};
+    use floe::math::Vec3;
+    let rs = 0.3;
+    let h = 0.01;
+    let sphere_s = |p: DVec3| p.length() - rs;
+    let spec = TreeSpec::new(DVec3::ZERO, 0.25, 3).unwrap();
+    let roots: Vec<I64Vec3> = (0..8)
+        .map(|i| I64Vec3::new(i & 1, i >> 1 & 1, i >> 2 & 1) - I64Vec3::ONE)
+        .collect();
+    let mut tree =
+        TileTree::build(spec, &roots, |v| sphere_s(v.centre).abs() < 1.5 * v.size).unwrap();
+    tree.add_channel(ChannelSpec::new(
+        "phi",
+        1e3f32,
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    // Jittered lattice of spacing h filling the ball, plus one isolated particle.
+    let mut pts = Vec::new();
+    let n = (rs / h).ceil() as i64;
+    for z in -n..n {
+        for y in -n..n {
+            for x in -n..n {
+                let j = DVec3::new(
+                    noise(DVec3::new(x as f64, y as f64, z as f64)),
+                    noise(DVec3::new(y as f64, z as f64, x as f64 + 0.5)),
+                    noise(DVec3::new(z as f64, x as f64, y as f64 + 0.25)),
+                ) * 0.5;
+                let p = (DVec3::new(x as f64, y as f64, z as f64) + DVec3::splat(0.5) + j) * h;
+                if p.length() < rs {
+                    pts.push(p.as_vec3());
+                }
+            }
+        }
+    }
+    let lonely = Vec3::new(0.9, 0.9, 0.9);
+    pts.push(lonely);
+    particles_to_levelset(
+        &mut tree,
+        "phi",
+        &pts,
+        None,
+        &ParticleOptions::with_radius(h as f32),
+    )
+    .unwrap();
+    let mut acc = tree.accessor::<f32>("phi").unwrap();
+    let (mut max, mut mean) = (0.0f64, 0.0f64);
+    for i in 0..300 {
+        let t = i as f64 * 0.61;
+        let d = DVec3::new(
+            t.sin() * (2.0 * t).cos(),
+            t.cos(),
+            (2.0 * t).sin() * t.sin(),
+        )
+        .normalize();
+        let s = acc.sample(d * rs, Interp::Linear) as f64;
+        max = max.max(s.abs());
+        mean += s / 300.0;
+    }
+    println!(
+        "particles: {} particles, on the sphere max |φ| {:.3} h, mean φ {:+.3} h",
+        pts.len(),
+        max / h,
+        mean / h
+    );
+    assert!(max < h, "radius off by {max}");
+    // Without the erosion the union bulges by about half a spacing (mean φ ≈ −0.5 h).
+    assert!(mean.abs() < 0.3 * h, "mean offset {mean}");
+    // The isolated particle is kept: negative at its centre.
+    assert!(acc.sample(lonely.as_dvec3(), Interp::Linear) < 0.0);
+    // Bad input: non-finite position, wrong radii count.
+    let bad = [Vec3::new(f32::NAN, 0.0, 0.0)];
+    assert!(particles_to_levelset(
+        &mut tree,
+        "phi",
+        &bad,
+        None,
+        &ParticleOptions::with_radius(0.01)
+    )
+    .is_err());
+    assert!(particles_to_levelset(
+        &mut tree,
+        "phi",
+        &pts,
+        Some(&[0.1]),
+        &ParticleOptions::with_radius(0.01)
+    )
+    .is_err());
+}

@@ -1,7 +1,8 @@
 //! Level sets on the tile tree: adaptive fast-sweeping redistancing (`redistance`) and
 //! extension of channels along the normals (`extend`), CSG (`csg`), offsets and smoothing
 //! (`offset`, `smooth`), measures (`measure`: volume and area) and animated collider SDFs
-//! (`Collider`, `collider_tree`, `sample_collider`).
+//! (`Collider`, `collider_tree`, `sample_collider`), and particles → level set
+//! (`particles_to_levelset`).
 //!
 //! Everything works on the adaptive tree directly, level by level, through haloed tiles —
 //! never through a uniform narrow band. A level set is an `f32` channel, negative inside
@@ -28,11 +29,13 @@
 mod collider;
 mod extend;
 mod ops;
+mod particles;
 mod redistance;
 
 pub use collider::{collider_tree, sample_collider, Collider, DQuat, Motion, Primitive, Transform};
 pub use extend::{extend, ExtendOptions, Side};
 pub use ops::{csg, measure, offset, smooth, CsgOp, Measures};
+pub use particles::{particles_to_levelset, ParticleOptions};
 pub use redistance::{redistance, LevelReport, RedistanceOptions};
 
 use crate::tree::TreeError;

@@ -1,0 +1,207 @@
+//! Particles → level set: a union of spheres evaluated at every level of the tree from the
+//! particles binned per tile, a spatially varying erosion (full where particles are dense,
+//! little where they are sparse), then adaptive redistancing.
+
+use super::{redistance, LevelSetError, RedistanceOptions};
+use crate::math::{floor_div3, voxel_local, I64Vec3, Vec3, TILE_VOXELS};
+use crate::tree::{Block, TileId, TileTree};
+
+use rayon::prelude::*;
+
+/// Parameters of [`particles_to_levelset`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ParticleOptions {
+    /// Sphere radius of every particle (used when no per-particle radii are given).
+    pub radius: f32,
+    /// Erosion (world units) where particles are dense; scaled down linearly with the local
+    /// count of particles within two radii, reaching zero for an isolated particle's
+    /// neighbourhood count of 0.
+    pub erosion: f32,
+    /// Count of particles within two radii of a voxel at which erosion is full.
+    pub full_count: u32,
+    pub redistance: RedistanceOptions,
+}
+
+impl ParticleOptions {
+    /// Defaults for particles sampled at spacing ≈ `radius`: the union of spheres bulges about
+    /// half a radius beyond the sampled volume, which the erosion removes.
+    pub fn with_radius(radius: f32) -> Self {
+        Self {
+            radius,
+            erosion: 0.5 * radius,
+            full_count: 8,
+            redistance: RedistanceOptions::default(),
+        }
+    }
+}
+
+/// Replaces the `f32` channel `name` by the level set of the particles (negative inside).
+/// `radii`, if given, holds one radius per particle. Voxels farther than a few voxels from any
+/// particle get the (positive) distance bound before redistancing fixes them.
+pub fn particles_to_levelset(
+    tree: &mut TileTree,
+    name: &str,
+    positions: &[Vec3],
+    radii: Option<&[f32]>,
+    opts: &ParticleOptions,
+) -> Result<(), LevelSetError> {
+    let bad = |name: &'static str, why: String| LevelSetError::BadParameter { name, why };
+    if !(opts.radius.is_finite() && opts.radius > 0.0) {
+        return Err(bad("radius", format!("must be > 0, got {}", opts.radius)));
+    }
+    if !(opts.erosion.is_finite() && opts.erosion >= 0.0) {
+        return Err(bad("erosion", format!("must be ≥ 0, got {}", opts.erosion)));
+    }
+    if opts.full_count == 0 {
+        return Err(bad("full_count", "must be at least 1".into()));
+    }
+    if let Some(r) = radii {
+        if r.len() != positions.len() {
+            return Err(bad(
+                "radii",
+                format!("{} radii for {} particles", r.len(), positions.len()),
+            ));
+        }
+        if let Some(i) = r.iter().position(|x| !(x.is_finite() && *x > 0.0)) {
+            return Err(bad("radii", format!("particle {i} has radius {}", r[i])));
+        }
+    }
+    if let Some(i) = positions.iter().position(|p| !p.is_finite()) {
+        return Err(bad(
+            "positions",
+            format!("particle {i} is at {}", positions[i]),
+        ));
+    }
+    tree.channel::<f32>(name)?;
+    let rmax = radii.map_or(opts.radius, |r| {
+        r.iter().fold(opts.radius, |m, &x| m.max(x))
+    });
+    let levels = tree.topology().num_levels();
+    let spec = *tree.spec();
+    let finest = levels - 1;
+    for l in 0..levels {
+        let h = spec.voxel_size(l) as f32;
+        // Coarser levels only need the sign and a rough distance (redistancing follows), so
+        // their spheres are aggregated per occupied voxel of the level: one sphere at the
+        // particles' mean, large enough to cover the voxel. The finest level uses every particle.
+        let (pts, rad): (Vec<Vec3>, Vec<f32>) = if l == finest {
+            (
+                positions.to_vec(),
+                (0..positions.len())
+                    .map(|i| radii.map_or(opts.radius, |r| r[i]))
+                    .collect(),
+            )
+        } else {
+            aggregate(positions, &spec, l, rmax.max(0.87 * h))
+        };
+        let erosion = if l == finest { opts.erosion } else { 0.0 };
+        let blocks = union_of_spheres(tree, l, &pts, &rad, erosion, opts.full_count)?;
+        tree.channel_mut::<f32>(name)?
+            .level_mut(l)
+            .copy_from_slice(&blocks);
+    }
+    redistance(tree, name, &opts.redistance)?;
+    Ok(())
+}
+
+/// One sphere per occupied voxel of `level`, at the mean of its particles (f64 sums in sorted
+/// order), with radius `radius`.
+fn aggregate(
+    positions: &[Vec3],
+    spec: &crate::tree::TreeSpec,
+    level: u8,
+    radius: f32,
+) -> (Vec<Vec3>, Vec<f32>) {
+    let mut keys: Vec<(I64Vec3, u32)> = positions
+        .par_iter()
+        .enumerate()
+        .filter_map(|(i, p)| spec.voxel_coord(level, p.as_dvec3()).map(|v| (v, i as u32)))
+        .collect();
+    keys.par_sort_unstable_by_key(|&(v, i)| (v.z, v.y, v.x, i));
+    let mut pts = Vec::new();
+    let mut start = 0;
+    while start < keys.len() {
+        let key = keys[start].0;
+        let mut end = start;
+        let mut sum = glam::DVec3::ZERO;
+        while end < keys.len() && keys[end].0 == key {
+            sum += positions[keys[end].1 as usize].as_dvec3();
+            end += 1;
+        }
+        pts.push((sum / (end - start) as f64).as_vec3());
+        start = end;
+    }
+    let rad = vec![radius; pts.len()];
+    (pts, rad)
+}
+
+/// The eroded union of spheres at every voxel of `level`: `min_i |x − p_i| − r_i`, plus
+/// `erosion · min(1, count/full_count)` where `count` is the number of particles within two
+/// radii, clamped to a band of three voxels outside.
+fn union_of_spheres(
+    tree: &TileTree,
+    l: u8,
+    pts: &[Vec3],
+    rad: &[f32],
+    erosion: f32,
+    full_count: u32,
+) -> Result<Vec<Block<f32>>, LevelSetError> {
+    let spec = *tree.spec();
+    let h = spec.voxel_size(l) as f32;
+    let band = 3.0 * h;
+    let rmax = rad.iter().fold(0.0f32, |m, &x| m.max(x));
+    let reach = 2.0 * rmax + band;
+    // Bin by tile of this level, sorted (no allocation per particle).
+    let mut bins: Vec<(I64Vec3, u32)> = pts
+        .par_iter()
+        .enumerate()
+        .filter_map(|(i, p)| {
+            spec.voxel_coord(l, p.as_dvec3())
+                .map(|v| (floor_div3(v, 5), i as u32))
+        })
+        .collect();
+    bins.par_sort_unstable_by_key(|&(t, i)| (t.z, t.y, t.x, i));
+    let k = (reach / (5.0 * h)).ceil() as i64;
+    let topo = tree.topology();
+    let ids: Vec<TileId> = topo.level_tiles(l).collect();
+    let blocks = ids
+        .par_iter()
+        .map(|&id| {
+            let t = topo.tile_coord(id)?;
+            let o = topo.tile_origin_voxel(id)?;
+            let mut out = [band; TILE_VOXELS];
+            let mut count = [0u32; TILE_VOXELS];
+            let mut centres = [Vec3::ZERO; TILE_VOXELS];
+            for (v, c) in centres.iter_mut().enumerate() {
+                *c = spec.voxel_centre(l, o + voxel_local(v)).as_vec3();
+            }
+            for dz in -k..=k {
+                for dy in -k..=k {
+                    for dx in -k..=k {
+                        let key = t + I64Vec3::new(dx, dy, dz);
+                        let kk = (key.z, key.y, key.x);
+                        let lo = bins.partition_point(|(b, _)| (b.z, b.y, b.x) < kk);
+                        for &(b, i) in &bins[lo..] {
+                            if b != key {
+                                break;
+                            }
+                            let p = pts[i as usize];
+                            let r = rad[i as usize];
+                            for v in 0..TILE_VOXELS {
+                                let d = (centres[v] - p).length();
+                                out[v] = out[v].min(d - r);
+                                count[v] += (d < 2.0 * r) as u32;
+                            }
+                        }
+                    }
+                }
+            }
+            for v in 0..TILE_VOXELS {
+                let w = (count[v] as f32 / full_count as f32).min(1.0);
+                out[v] = (out[v] + erosion * w).min(band);
+            }
+            Ok(out)
+        })
+        .collect::<Result<_, crate::tree::TreeError>>()?;
+    Ok(blocks)
+}
