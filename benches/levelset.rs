@@ -2,7 +2,7 @@
 //! resolution (250³ equivalent: 2³ level-0 tiles of 5³ voxels, 3 levels).
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
-use floe::levelset::{redistance, RedistanceOptions};
+use floe::levelset::{particles_to_levelset, redistance, ParticleOptions, RedistanceOptions};
 use floe::math::{DVec3, I64Vec3, Interp};
 use floe::tree::{ChannelSpec, Restriction, TileTree, TreeSpec};
 use std::hint::black_box;
@@ -71,5 +71,44 @@ fn bench_redistance(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_redistance);
+/// 1M particles filling a ball of radius 0.5 (spacing ≈ 0.008, radius 0.01) into a 3-level
+/// tree refined in a band around the ball's surface.
+fn bench_particles(c: &mut Criterion) {
+    let rs = 0.5f64;
+    let n = 1_000_000usize;
+    let spacing = (4.0 / 3.0 * std::f64::consts::PI * rs.powi(3) / n as f64).cbrt();
+    let mut pts = Vec::with_capacity(n);
+    let m = (rs / spacing).ceil() as i64;
+    'fill: for z in -m..m {
+        for y in -m..m {
+            for x in -m..m {
+                let p = (DVec3::new(x as f64, y as f64, z as f64) + DVec3::splat(0.5)) * spacing;
+                if p.length() < rs {
+                    pts.push(p.as_vec3());
+                    if pts.len() == n {
+                        break 'fill;
+                    }
+                }
+            }
+        }
+    }
+    let base = tree(|v| (v.centre.length() - rs).abs() < 1.5 * v.size);
+    let opts = ParticleOptions::with_radius(0.01);
+    let mut g = c.benchmark_group("levelset");
+    g.sample_size(10);
+    g.throughput(Throughput::Elements(pts.len() as u64));
+    g.bench_function("particles_to_sdf", |b| {
+        b.iter_batched(
+            || base.clone(),
+            |mut t| {
+                particles_to_levelset(&mut t, "phi", &pts, None, &opts).unwrap();
+                black_box(t)
+            },
+            BatchSize::LargeInput,
+        )
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench_redistance, bench_particles);
 criterion_main!(benches);
