@@ -1,5 +1,6 @@
 //! Level-set benchmarks: adaptive vs uniform redistancing of a sphere at the same finest
-//! resolution (250³ equivalent: 2³ level-0 tiles of 5³ voxels, 3 levels).
+//! resolution (125³ equivalent: one level-0 tile of 5³ voxels, 3 levels; 250³ with
+//! `FLOE_BENCH_LARGE=1`, whose uniform case takes minutes per iteration on 2 cores).
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
 use floe::levelset::{particles_to_levelset, redistance, ParticleOptions, RedistanceOptions};
@@ -14,15 +15,24 @@ fn sphere(p: DVec3) -> f64 {
 }
 
 fn tree(refine: impl Fn(&floe::tree::VoxelInfo) -> bool + Sync) -> TileTree {
-    let spec = TreeSpec::new(DVec3::ZERO, 0.25, 3).unwrap();
-    let mut roots = Vec::new();
-    for z in -1..1 {
-        for y in -1..1 {
-            for x in -1..1 {
-                roots.push(I64Vec3::new(x, y, z));
+    let large = std::env::var_os("FLOE_BENCH_LARGE").is_some();
+    let (spec, roots) = if large {
+        let mut roots = Vec::new();
+        for z in -1..1 {
+            for y in -1..1 {
+                for x in -1..1 {
+                    roots.push(I64Vec3::new(x, y, z));
+                }
             }
         }
-    }
+        (TreeSpec::new(DVec3::ZERO, 0.25, 3).unwrap(), roots)
+    } else {
+        // Domain ±1.25 as in the large case, one level-0 tile of h₀ = 0.5.
+        (
+            TreeSpec::new(DVec3::splat(-1.25), 0.5, 3).unwrap(),
+            vec![I64Vec3::ZERO],
+        )
+    };
     let mut t = TileTree::build(spec, &roots, refine).unwrap();
     t.add_channel(ChannelSpec::new(
         "phi",

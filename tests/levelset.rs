@@ -430,6 +430,29 @@ fn extend_scalar_and_vector_along_normals() {
     let foot = p * (R / p.length());
     let e = (acc.sample(p, Interp::Linear) - f(foot)).abs();
     assert!(e < 0.25, "coarse extension error {e}");
+    // The other side: with φ negated and the outside known, the result is the same field.
+    let mut flipped = band_tree(sphere);
+    flipped.fill(|p| -sphere(p) as f32, "phi").unwrap();
+    flipped
+        .add_channel(ChannelSpec::new(
+            "q",
+            0.0f32,
+            Restriction::Mean,
+            Interp::Linear,
+        ))
+        .unwrap();
+    flipped
+        .fill(|p| if sphere(p) < 0.0 { f(p) } else { 0.0 }, "q")
+        .unwrap();
+    let out = ExtendOptions {
+        known: floe::levelset::Side::Outside,
+        ..opts
+    };
+    extend::<f32>(&mut flipped, "phi", "q", &out).unwrap();
+    assert_eq!(
+        flipped.channel::<f32>("q").unwrap().level(l),
+        tree.channel::<f32>("q").unwrap().level(l)
+    );
     // Bad input: extending the level set itself, or a missing channel.
     assert!(extend::<f32>(&mut tree, "phi", "phi", &opts).is_err());
     assert!(extend::<f32>(&mut tree, "phi", "nope", &opts).is_err());
