@@ -1,0 +1,124 @@
+//! Level-set benchmarks: adaptive vs uniform redistancing of a sphere at the same finest
+//! resolution (125³ equivalent: one level-0 tile of 5³ voxels, 3 levels; 250³ with
+//! `FLOE_BENCH_LARGE=1`, whose uniform case takes minutes per iteration on 2 cores).
+
+use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
+use floe::levelset::{particles_to_levelset, redistance, ParticleOptions, RedistanceOptions};
+use floe::math::{DVec3, I64Vec3, Interp};
+use floe::tree::{ChannelSpec, Restriction, TileTree, TreeSpec};
+use std::hint::black_box;
+
+const R: f64 = 0.8;
+
+fn sphere(p: DVec3) -> f64 {
+    p.length() - R
+}
+
+fn tree(refine: impl Fn(&floe::tree::VoxelInfo) -> bool + Sync) -> TileTree {
+    let large = std::env::var_os("FLOE_BENCH_LARGE").is_some();
+    let (spec, roots) = if large {
+        let mut roots = Vec::new();
+        for z in -1..1 {
+            for y in -1..1 {
+                for x in -1..1 {
+                    roots.push(I64Vec3::new(x, y, z));
+                }
+            }
+        }
+        (TreeSpec::new(DVec3::ZERO, 0.25, 3).unwrap(), roots)
+    } else {
+        // Domain ±1.25 as in the large case, one level-0 tile of h₀ = 0.5.
+        (
+            TreeSpec::new(DVec3::splat(-1.25), 0.5, 3).unwrap(),
+            vec![I64Vec3::ZERO],
+        )
+    };
+    let mut t = TileTree::build(spec, &roots, refine).unwrap();
+    t.add_channel(ChannelSpec::new(
+        "phi",
+        1e3f32,
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    // A distorted sphere: same zero set, |∇φ| between about 0.5 and 2.
+    t.fill(
+        |p| {
+            let d = sphere(p);
+            (d * (1.0 + 0.5 * (4.0 * p.x).sin()) * (1.0 + d.abs())) as f32
+        },
+        "phi",
+    )
+    .unwrap();
+    t
+}
+
+fn leaves(t: &TileTree) -> u64 {
+    t.level_stats().iter().map(|s| s.leaf_voxels as u64).sum()
+}
+
+fn bench_redistance(c: &mut Criterion) {
+    let adaptive = tree(|v| sphere(v.centre).abs() < 1.5 * v.size);
+    let uniform = tree(|_| true);
+    let opts = RedistanceOptions::default();
+    let mut g = c.benchmark_group("levelset/redistance");
+    g.sample_size(10);
+    for (id, t) in [("adaptive", &adaptive), ("uniform", &uniform)] {
+        let n = leaves(t);
+        eprintln!("levelset/redistance/{id}: {n} leaf voxels");
+        g.throughput(Throughput::Elements(n));
+        g.bench_function(id, |b| {
+            b.iter_batched(
+                || t.clone(),
+                |mut t| {
+                    redistance(&mut t, "phi", &opts).unwrap();
+                    black_box(t)
+                },
+                BatchSize::LargeInput,
+            )
+        });
+    }
+    g.finish();
+}
+
+/// 1M particles filling a ball of radius 0.5 (spacing ≈ 0.008, radius 0.01) into a 3-level
+/// tree refined in a band around the ball's surface.
+fn bench_particles(c: &mut Criterion) {
+    let rs = 0.5f64;
+    let n = 1_000_000usize;
+    let spacing = (4.0 / 3.0 * std::f64::consts::PI * rs.powi(3) / n as f64).cbrt();
+    let mut pts = Vec::with_capacity(n);
+    let m = (rs / spacing).ceil() as i64;
+    'fill: for z in -m..m {
+        for y in -m..m {
+            for x in -m..m {
+                let p = (DVec3::new(x as f64, y as f64, z as f64) + DVec3::splat(0.5)) * spacing;
+                if p.length() < rs {
+                    pts.push(p.as_vec3());
+                    if pts.len() == n {
+                        break 'fill;
+                    }
+                }
+            }
+        }
+    }
+    let base = tree(|v| (v.centre.length() - rs).abs() < 1.5 * v.size);
+    let opts = ParticleOptions::with_radius(0.01);
+    let mut g = c.benchmark_group("levelset");
+    g.sample_size(10);
+    g.throughput(Throughput::Elements(pts.len() as u64));
+    g.bench_function("particles_to_sdf", |b| {
+        b.iter_batched(
+            || base.clone(),
+            |mut t| {
+                particles_to_levelset(&mut t, "phi", &pts, None, &opts).unwrap();
+                black_box(t)
+            },
+            BatchSize::LargeInput,
+        )
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench_redistance, bench_particles);
+criterion_main!(benches);
