@@ -1,10 +1,12 @@
 //! Tests of the segmented block-sparse matrix against dense references, and of PCG with the
 //! Jacobi and aggregation-multigrid preconditioners.
 
+use floe::math::{floor_div3, voxel_index, voxel_local, DVec3, I64Vec3, Interp};
 use floe::sparse::{
     dot, norm2, pcg, AmgOptions, AmgPreconditioner, BlockPartition, Identity, Jacobi, PcgOptions,
-    Scalar, SegmentedMatrix, SparseError, TiledGrid,
+    Scalar, SegmentedMatrix, SparseError, TiledGrid, TreePartition,
 };
+use floe::tree::{ChannelSpec, Restriction, TileTree, TreeError, TreeSpec};
 
 /// SplitMix64: a small deterministic generator for test data.
 struct Rng(u64);
@@ -723,4 +725,282 @@ fn results_identical_at_one_and_two_threads() {
     assert_eq!(one.4, two.4, "PCG solution");
     assert_eq!(one.5.to_bits(), two.5.to_bits(), "dot product");
     assert_eq!(one.6, two.6, "iterations");
+}
+
+/// A two-root tree refined around the plane x = 2.5 down to level 2, with an f32 channel
+/// "p" (a smooth function) and a u8 channel "flags" (bit 0 set below y = 0.6).
+fn adaptive_tree() -> TileTree {
+    let spec = TreeSpec::new(DVec3::ZERO, 1.0, 3).unwrap();
+    let roots = [I64Vec3::ZERO, I64Vec3::X];
+    let mut tree = TileTree::build(spec, &roots, |v| {
+        v.level < 2 && (v.centre.x - 2.5).abs() < v.size
+    })
+    .unwrap();
+    tree.add_channel(ChannelSpec::new(
+        "p",
+        0.0f32,
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    tree.fill(|c| (c.x + 10.0 * c.y + 100.0 * c.z) as f32, "p")
+        .unwrap();
+    tree.add_channel(ChannelSpec::new(
+        "flags",
+        0u8,
+        Restriction::Max,
+        Interp::Injection,
+    ))
+    .unwrap();
+    tree.fill(|c| u8::from(c.y < 0.6) | 2, "flags").unwrap();
+    tree
+}
+
+#[test]
+fn tree_partition_maps_selected_voxels_both_ways() {
+    let tree = adaptive_tree();
+    let topo = tree.topology();
+    assert!(
+        topo.num_levels() == 3 && topo.tiles_at(2) > 0,
+        "tree is adaptive"
+    );
+    let flags = tree.channel::<u8>("flags").unwrap();
+    let leaves = TreePartition::leaves(&tree);
+    let liquid = TreePartition::flagged_leaves(&tree, "flags", 1).unwrap();
+    assert_eq!(leaves.num_blocks(), topo.tile_count());
+    let mut leaf_total = 0;
+    let mut liquid_total = 0;
+    for b in 0..leaves.num_blocks() {
+        let t = leaves.tile(b).unwrap();
+        assert_eq!(leaves.block(t), Some(b));
+        assert_eq!(liquid.tile(b), Some(t));
+        let children = topo.child_mask(t).unwrap();
+        let block = &flags.level(t.level)[t.index as usize];
+        let mut want_leaf = 0;
+        let mut want_liquid = 0;
+        for v in 0..125u8 {
+            let is_leaf = children & (1u128 << v) == 0;
+            let is_liquid = is_leaf && block[v as usize] & 1 != 0;
+            want_leaf += usize::from(is_leaf);
+            want_liquid += usize::from(is_liquid);
+            // Both directions of the map, and None exactly for voxels not selected.
+            match leaves.unknown(t, v) {
+                Some(i) => {
+                    assert!(is_leaf && leaves.partition().range(b).contains(&i));
+                    assert_eq!(leaves.voxel(i), Some((t, v)));
+                }
+                None => assert!(!is_leaf),
+            }
+            match liquid.unknown(t, v) {
+                Some(i) => assert!(is_liquid && liquid.voxel(i) == Some((t, v))),
+                None => assert!(!is_liquid),
+            }
+        }
+        assert_eq!(
+            leaves.partition().size(b),
+            want_leaf,
+            "leaf count of block {b}"
+        );
+        assert_eq!(
+            liquid.partition().size(b),
+            want_liquid,
+            "liquid count of block {b}"
+        );
+        leaf_total += want_leaf;
+        liquid_total += want_liquid;
+    }
+    let stats: usize = tree.level_stats().iter().map(|s| s.leaf_voxels).sum();
+    assert_eq!(leaves.len(), leaf_total);
+    assert_eq!(leaf_total, stats);
+    assert_eq!(liquid.len(), liquid_total);
+    assert!(0 < liquid_total && liquid_total < leaf_total);
+    // Unknowns are in tile order, voxels increasing inside a tile.
+    for i in 1..leaves.len() {
+        let (a, b) = (leaves.voxel(i - 1).unwrap(), leaves.voxel(i).unwrap());
+        let (ba, bb) = (leaves.block(a.0).unwrap(), leaves.block(b.0).unwrap());
+        assert!(ba < bb || (ba == bb && a.1 < b.1));
+    }
+    assert_eq!(leaves.voxel(leaves.len()), None);
+    // Selecting by voxel gives the same as by mask.
+    let by_voxel =
+        TreePartition::from_voxels(topo, |t, v| topo.child_mask(t).unwrap() & (1u128 << v) == 0);
+    assert_eq!(by_voxel, leaves);
+    assert!(matches!(
+        TreePartition::flagged_leaves(&tree, "p", 1),
+        Err(SparseError::Tree(TreeError::WrongType { .. }))
+    ));
+    assert!(matches!(
+        TreePartition::flagged_leaves(&tree, "solid", 1),
+        Err(SparseError::Tree(TreeError::NoSuchChannel { .. }))
+    ));
+}
+
+#[test]
+fn tree_partition_scatter_gather_round_trip() {
+    let mut tree = adaptive_tree();
+    let before = tree.channel::<f32>("p").unwrap().clone();
+    let part = TreePartition::flagged_leaves(&tree, "flags", 1).unwrap();
+    let mut x = vec![0.0f64; part.len()];
+    part.gather_from(&tree, "p", &mut x).unwrap();
+    for (i, &xi) in x.iter().enumerate() {
+        let (t, v) = part.voxel(i).unwrap();
+        assert_eq!(xi, before.block(t).unwrap()[v as usize] as f64);
+    }
+    let y: Vec<f64> = x.iter().map(|&v| 2.0 * v + 1.0).collect();
+    part.scatter_into(&y, &mut tree, "p").unwrap();
+    let after = tree.channel::<f32>("p").unwrap();
+    let mut changed = 0;
+    for t in (0..tree.topology().num_levels()).flat_map(|l| tree.topology().level_tiles(l)) {
+        let (a, b) = (after.block(t).unwrap(), before.block(t).unwrap());
+        for v in 0..125u8 {
+            match part.unknown(t, v) {
+                Some(i) => {
+                    assert_eq!(a[v as usize], y[i] as f32);
+                    changed += 1;
+                }
+                None => assert_eq!(a[v as usize], b[v as usize], "unselected voxel kept"),
+            }
+        }
+    }
+    assert_eq!(changed, part.len());
+    let mut back = vec![0.0f32; part.len()];
+    part.gather_from(&tree, "p", &mut back).unwrap();
+    let y32: Vec<f32> = y.iter().map(|&v| v as f32).collect();
+    assert_eq!(back, y32);
+    // Wrong sizes and channels are typed errors.
+    assert!(matches!(
+        part.gather_from(&tree, "p", &mut vec![0.0f64; part.len() + 1]),
+        Err(SparseError::DimensionMismatch { .. })
+    ));
+    assert!(matches!(
+        part.scatter_into(&y[1..], &mut tree, "p"),
+        Err(SparseError::DimensionMismatch { .. })
+    ));
+    assert!(matches!(
+        part.gather_from(&tree, "flags", &mut x),
+        Err(SparseError::Tree(TreeError::WrongType { .. }))
+    ));
+    let other = TileTree::new(
+        TreeSpec::new(DVec3::ZERO, 1.0, 3).unwrap(),
+        &[I64Vec3::ZERO],
+    );
+    let mut other = other.unwrap();
+    other
+        .add_channel(ChannelSpec::new(
+            "p",
+            0.0f32,
+            Restriction::Mean,
+            Interp::Linear,
+        ))
+        .unwrap();
+    assert!(matches!(
+        part.scatter_into(&y, &mut other, "p"),
+        Err(SparseError::DimensionMismatch { .. })
+    ));
+}
+
+/// The 7-point Dirichlet Laplacian on the leaf voxels of a single-level tree (outside the
+/// selected voxels counts as Dirichlet), assembled through the tree partition.
+fn tree_poisson(tree: &TileTree, part: &TreePartition) -> SegmentedMatrix<f32> {
+    let topo = tree.topology();
+    SegmentedMatrix::assemble(part.partition(), part.partition(), |b, asm| {
+        let tile = part.tile(b).unwrap();
+        let origin = topo.tile_origin_voxel(tile).unwrap();
+        for (l, &v) in part.block_voxels(b).iter().enumerate() {
+            let c = origin + voxel_local(v as usize);
+            asm.add(l, part.partition().offset(b) + l, 6.0)?;
+            for d in [
+                I64Vec3::NEG_X,
+                I64Vec3::X,
+                I64Vec3::NEG_Y,
+                I64Vec3::Y,
+                I64Vec3::NEG_Z,
+                I64Vec3::Z,
+            ] {
+                let n = c + d;
+                let tc = floor_div3(n, 5);
+                let lv = n - tc * 5;
+                let neighbour = topo
+                    .find_tile(tile.level, tc)
+                    .and_then(|t| part.unknown(t, voxel_index(lv.x, lv.y, lv.z) as u8));
+                if let Some(j) = neighbour {
+                    asm.add(l, j, -1.0)?;
+                }
+            }
+        }
+        Ok(())
+    })
+    .unwrap()
+}
+
+fn uniform_tree(tiles: i64) -> TileTree {
+    let mut roots = Vec::new();
+    for z in 0..tiles {
+        for y in 0..tiles {
+            for x in 0..tiles {
+                roots.push(I64Vec3::new(x, y, z));
+            }
+        }
+    }
+    TileTree::new(TreeSpec::new(DVec3::ZERO, 1.0, 1).unwrap(), &roots).unwrap()
+}
+
+#[test]
+fn tree_partition_poisson_equals_tiled_grid() {
+    let tree = uniform_tree(4);
+    let part = TreePartition::leaves(&tree);
+    let grid = TiledGrid::new(20).unwrap();
+    assert_eq!(part.partition(), grid.partition());
+    for i in (0..part.len()).step_by(7) {
+        // Same cell for the same unknown.
+        let (t, v) = part.voxel(i).unwrap();
+        let c = tree.topology().tile_origin_voxel(t).unwrap() + voxel_local(v as usize);
+        let (b, l) = grid.partition().locate(i).unwrap();
+        let (x, y, z) = grid.cell(b, l);
+        assert_eq!(c, I64Vec3::new(x as i64, y as i64, z as i64));
+    }
+    let a = tree_poisson(&tree, &part);
+    let g = grid.poisson_dirichlet::<f32>().unwrap();
+    assert_eq!(a.nnz(), g.nnz());
+    assert_eq!(a.num_stored_blocks(), g.num_stored_blocks());
+    assert_eq!(a.to_csr(), g.to_csr());
+}
+
+/// Partition, gather, assembly, solve and scatter on the adaptive tree's liquid voxels.
+fn tree_everything(threads: usize) -> (TreePartition, Vec<f64>, Vec<f64>, Vec<f64>, Vec<f32>) {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
+    pool.install(|| {
+        let mut tree = adaptive_tree();
+        let part = TreePartition::flagged_leaves(&tree, "flags", 1).unwrap();
+        let mut b = vec![0.0f64; part.len()];
+        part.gather_from(&tree, "p", &mut b).unwrap();
+        // Only same-level neighbours couple here; the matrix is still SPD (diagonal 6).
+        let a = tree_poisson(&tree, &part);
+        let mut x = vec![0.0; part.len()];
+        let mut jac = Jacobi::new(&a).unwrap();
+        pcg(&a, &b, &mut x, &mut jac, &PcgOptions::default()).unwrap();
+        part.scatter_into(&x, &mut tree, "p").unwrap();
+        let mut flat = Vec::new();
+        let ch = tree.channel::<f32>("p").unwrap();
+        for l in 0..tree.topology().num_levels() {
+            for block in ch.level(l) {
+                flat.extend_from_slice(block);
+            }
+        }
+        (part, b, a.to_csr().2, x, flat)
+    })
+}
+
+#[test]
+fn tree_partition_identical_at_one_and_two_threads() {
+    let one = tree_everything(1);
+    let two = tree_everything(2);
+    assert_eq!(one.0, two.0, "partition");
+    assert_eq!(one.1, two.1, "gather");
+    assert_eq!(one.2, two.2, "assembled matrix");
+    assert_eq!(one.3, two.3, "PCG solution");
+    assert_eq!(one.4, two.4, "scattered channel");
 }

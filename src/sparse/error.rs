@@ -1,5 +1,6 @@
 //! Typed errors of the sparse module: bad shapes and indices, and solver failures.
 
+use crate::tree::TreeError;
 use std::fmt;
 
 /// Everything that can go wrong in building, combining or solving with segmented matrices.
@@ -49,6 +50,14 @@ pub enum SparseError {
         relative_residual: f64,
         tolerance: f64,
     },
+    /// The tile tree refused a request (missing channel, wrong channel type, bad tile).
+    Tree(TreeError),
+}
+
+impl From<TreeError> for SparseError {
+    fn from(e: TreeError) -> Self {
+        Self::Tree(e)
+    }
 }
 
 impl fmt::Display for SparseError {
@@ -110,6 +119,7 @@ impl fmt::Display for SparseError {
                 "CG did not converge in {iterations} iterations: relative residual \
                  {relative_residual:e} > tolerance {tolerance:e}"
             ),
+            Self::Tree(e) => write!(f, "tile tree: {e}"),
         }
     }
 }

@@ -2,7 +2,8 @@
 //! systems.
 //!
 //! Rows and columns are cut into blocks by a [`BlockPartition`] (one block per tile, at most
-//! 125 unknowns); a [`SegmentedMatrix`] stores only the non-zero blocks, in a generalised CSR
+//! 125 unknowns), which a [`TreePartition`] takes from a tile tree (the selected voxels of
+//! every tile) together with scatter/gather between solver vectors and f32 tree channels; a [`SegmentedMatrix`] stores only the non-zero blocks, in a generalised CSR
 //! over blocks whose payloads are small per-block CSR matrices with u8 local indices. SpMV,
 //! transpose, SpGEMM (and the Galerkin product `Pᵀ A P`), assembly, diagonal extraction and
 //! the symmetry check run in parallel over block rows without locks, and their results do
@@ -29,6 +30,7 @@ mod partition;
 mod pcg;
 mod product;
 mod scalar;
+mod tree_partition;
 mod vector;
 
 pub use self::amg::{AmgOptions, AmgPreconditioner};
@@ -38,4 +40,5 @@ pub use self::matrix::{BlockRef, BlockRowAssembler, SegmentedMatrix};
 pub use self::partition::{BlockPartition, MAX_BLOCK};
 pub use self::pcg::{pcg, Identity, Jacobi, PcgOptions, Preconditioner, SolveReport};
 pub use self::scalar::Scalar;
+pub use self::tree_partition::TreePartition;
 pub use self::vector::{axpy, dot, norm2, xpby};
