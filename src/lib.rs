@@ -12,5 +12,6 @@ pub mod sparse;
 pub mod tree;
 
 pub mod graph;
+pub mod io;
 pub mod ops;
 pub mod script;

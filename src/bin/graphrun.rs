@@ -357,7 +357,7 @@ fn run(
         });
         let path = out_dir.join("manifest.json");
         let body = serde_json::to_vec_pretty(&manifest).unwrap_or_default();
-        floe::ops::write_atomic(&path, &body)
+        floe::io::write_atomic(&path, &body)
             .map_err(|e| GraphError::new(floe::graph::ErrorKind::Io, e.to_string()).file(&path))?;
         if !quiet {
             eprintln!("profile manifest: {}", path.display());

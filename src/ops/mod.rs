@@ -31,7 +31,7 @@ use std::sync::Arc;
 use crate::graph::{EvalContext, Inputs, NodeError, NodeSpec, NodeType, Registry, Value};
 
 pub use self::tree::sphere_band_tree;
-pub use self::write::write_atomic;
+pub use crate::io::write_atomic;
 
 type EvalFn = dyn Fn(&EvalContext<'_>, Inputs<'_>) -> Result<Vec<Value>, NodeError> + Send + Sync;
 

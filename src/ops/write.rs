@@ -2,37 +2,11 @@
 //! atomically (a temporary file in the same folder, then a rename), so an interrupted run
 //! never leaves a half-written frame.
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use super::Op;
 use crate::graph::{EvalContext, NodeError, NodeSpec, PortSpec, PortType, Value};
-
-/// Writes `bytes` to `path` atomically: `path` either keeps its old content or has the new one,
-/// whenever the process is interrupted. (No fsync: surviving a power cut is left to the file
-/// system; a per-frame fsync costs milliseconds on a busy disk.)
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path
-        .parent()
-        .filter(|d| !d.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir)?;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        drop(f);
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
-}
+use crate::io::write_atomic;
 
 fn frame_path(ctx: &EvalContext<'_>, name: &str, ext: &str) -> Result<PathBuf, NodeError> {
     let ok = |s: &str| {
@@ -111,25 +85,4 @@ pub(super) fn ops(out: &mut Vec<Op>) {
             .map_err(|e| NodeError::new(format!("{}: {e}", path.display())))?;
         Ok(vec![Value::string(path.to_string_lossy())])
     }));
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn atomic_write_replaces_and_leaves_no_temporary() {
-        let dir = std::env::temp_dir().join(format!("floe_write_atomic_{}", std::process::id()));
-        let p = dir.join("a.0001.txt");
-        write_atomic(&p, b"one").unwrap();
-        write_atomic(&p, b"two").unwrap();
-        assert_eq!(std::fs::read_to_string(&p).unwrap(), "two");
-        let names: Vec<_> = std::fs::read_dir(&dir)
-            .unwrap()
-            .flatten()
-            .map(|e| e.file_name())
-            .collect();
-        assert_eq!(names.len(), 1, "{names:?}");
-        let _ = std::fs::remove_dir_all(&dir);
-    }
 }
