@@ -431,10 +431,11 @@ fn read_ascii(body: &[u8], file: &str, h: &Header, out: &mut [Columns]) -> Resul
 
 fn read_binary(body: &[u8], file: &str, h: &Header, out: &mut [Columns]) -> Result<(), IoError> {
     let big = h.format == Format::Big;
-    let mut pos = 0usize;
-    let mut read = |t: Scalar, el: &str, row: usize, prop: &str| -> Result<f64, IoError> {
+    let pos = std::cell::Cell::new(0usize);
+    let read = |t: Scalar, el: &str, row: usize, prop: &str| -> Result<f64, IoError> {
         let n = t.size();
-        let Some(b) = body.get(pos..pos + n) else {
+        let at = pos.get();
+        let Some(b) = body.get(at..at + n) else {
             return Err(IoError::Binary {
                 file: file.into(),
                 element: el.into(),
@@ -442,28 +443,43 @@ fn read_binary(body: &[u8], file: &str, h: &Header, out: &mut [Columns]) -> Resu
                 property: prop.into(),
                 message: format!(
                     "file ends, expected {n} more bytes ({} left)",
-                    body.len() - pos.min(body.len())
+                    body.len() - at.min(body.len())
                 ),
             });
         };
-        pos += n;
-        let mut a = [0u8; 8];
-        a[..n].copy_from_slice(b);
-        if big {
-            a[..n].reverse();
-        }
-        Ok(match t {
-            Scalar::I8 => a[0] as i8 as f64,
-            Scalar::U8 => a[0] as f64,
-            Scalar::I16 => i16::from_le_bytes([a[0], a[1]]) as f64,
-            Scalar::U16 => u16::from_le_bytes([a[0], a[1]]) as f64,
-            Scalar::I32 => i32::from_le_bytes([a[0], a[1], a[2], a[3]]) as f64,
-            Scalar::U32 => u32::from_le_bytes([a[0], a[1], a[2], a[3]]) as f64,
-            Scalar::F32 => f32::from_le_bytes([a[0], a[1], a[2], a[3]]) as f64,
-            Scalar::F64 => f64::from_le_bytes(a),
-        })
+        pos.set(at + n);
+        Ok(decode(t, b, big))
     };
     for (e, el) in h.elements.iter().enumerate() {
+        // Rows of scalars only, all present: fixed-size rows, decoded without per-value checks.
+        let types: Option<Vec<Scalar>> = el
+            .props
+            .iter()
+            .map(|p| match p.kind {
+                Kind::Scalar(t) => Some(t),
+                Kind::List(..) => None,
+            })
+            .collect();
+        if let Some(types) = types {
+            let row_size: usize = types.iter().map(|t| t.size()).sum();
+            let at = pos.get();
+            let len = el.count.checked_mul(row_size);
+            if let Some(rows) = len.and_then(|len| body.get(at..at.checked_add(len)?)) {
+                if row_size > 0 {
+                    for row in rows.chunks_exact(row_size) {
+                        let mut o = 0;
+                        for (p, &t) in types.iter().enumerate() {
+                            if let Some(c) = &mut out[e].scalars[p] {
+                                c.push(decode(t, &row[o..o + t.size()], big));
+                            }
+                            o += t.size();
+                        }
+                    }
+                }
+                pos.set(at + rows.len());
+                continue;
+            }
+        }
         for row in 0..el.count {
             for (p, prop) in el.props.iter().enumerate() {
                 match prop.kind {
@@ -500,6 +516,24 @@ fn read_binary(body: &[u8], file: &str, h: &Header, out: &mut [Columns]) -> Resu
         }
     }
     Ok(())
+}
+
+fn decode(t: Scalar, b: &[u8], big: bool) -> f64 {
+    let mut a = [0u8; 8];
+    a[..b.len()].copy_from_slice(b);
+    if big {
+        a[..b.len()].reverse();
+    }
+    match t {
+        Scalar::I8 => a[0] as i8 as f64,
+        Scalar::U8 => a[0] as f64,
+        Scalar::I16 => i16::from_le_bytes([a[0], a[1]]) as f64,
+        Scalar::U16 => u16::from_le_bytes([a[0], a[1]]) as f64,
+        Scalar::I32 => i32::from_le_bytes([a[0], a[1], a[2], a[3]]) as f64,
+        Scalar::U32 => u32::from_le_bytes([a[0], a[1], a[2], a[3]]) as f64,
+        Scalar::F32 => f32::from_le_bytes([a[0], a[1], a[2], a[3]]) as f64,
+        Scalar::F64 => f64::from_le_bytes(a),
+    }
 }
 
 fn content(file: &str, message: String) -> IoError {
