@@ -346,7 +346,7 @@ fn examples_load_with_their_declarations() {
 
 #[test]
 fn every_port_type_name_is_accepted() {
-    for ty in floe::script::PORT_TYPES {
+    for ty in floe::script::port_types() {
         let src = format!(
             "return {{ name = \"n\", inputs = {{ {{ name = \"x\", type = \"{}\", required = false }} }}, kernel = {{ kind = \"force\", fn = function() return 0, 0, 0 end }} }}",
             ty.name()

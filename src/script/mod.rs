@@ -33,7 +33,7 @@ pub use graph_node::{register_lua_dir, to_graph, to_script, GraphMode, LuaNodeTy
 pub use run::{clear_thread_states, CallContext, RefineDecision, BATCH};
 pub use sandbox::{mix_seed, HostRng, Limits};
 pub use spec::{load_dir, KernelForm, KernelKind, LuaNode, PortSpec};
-pub use types::{parse_port_type, PortType, ScriptValue, PORT_TYPES};
+pub use types::{parse_port_type, port_types, PortType, ScriptValue};
 
 /// The prelude every node sees (vec3 math and helpers), built into the binary.
 pub const PRELUDE: &str = include_str!("../../lua/prelude.lua");

@@ -2,7 +2,7 @@
 
 use super::error::{headline, line_in, ScriptError};
 use super::sandbox::{arm_budget, budget_tripped, new_state, Limits};
-use super::types::{describe, is_engine, parse_port_type, PortType, ScriptValue, PORT_TYPES};
+use super::types::{describe, is_engine, parse_port_type, port_types, PortType, ScriptValue};
 use super::PRELUDE;
 
 /// Luau's message for a failed allocation; the sandbox's `pcall` rethrows it.
@@ -582,7 +582,7 @@ fn ports(table: &Table, key: &str, source: &str, file: &str) -> Result<Vec<PortS
             Value::String(s) => {
                 let s = s.to_string_lossy();
                 parse_port_type(&s).ok_or_else(|| {
-                    let names: Vec<&str> = PORT_TYPES.iter().map(|t| t.name()).collect();
+                    let names: Vec<&str> = port_types().iter().map(|t| t.name()).collect();
                     perr(format!(
                         "unknown type name {s:?} (known: {})",
                         names.join(", ")

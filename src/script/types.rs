@@ -6,33 +6,20 @@
 use glam::Vec3;
 use mlua::{Lua, Table, Value};
 
-use crate::graph::EngineKind;
 pub use crate::graph::PortType;
 
 /// The port types a Lua declaration may use: every graph type except `any`, in the order the
 /// docs list them. (`PortType` is the graph engine's own type; `script` only restricts it.)
-pub const PORT_TYPES: [PortType; 16] = [
-    PortType::Bool,
-    PortType::Int,
-    PortType::Float,
-    PortType::Vec3,
-    PortType::String,
-    PortType::BoolArray,
-    PortType::IntArray,
-    PortType::FloatArray,
-    PortType::Vec3Array,
-    PortType::StringArray,
-    PortType::Engine(EngineKind::Tree),
-    PortType::Engine(EngineKind::LevelSet),
-    PortType::Engine(EngineKind::Particles),
-    PortType::Engine(EngineKind::Liquid),
-    PortType::Engine(EngineKind::Mesh),
-    PortType::Engine(EngineKind::Collider),
-];
+pub fn port_types() -> Vec<PortType> {
+    PortType::all()
+        .into_iter()
+        .filter(|t| *t != PortType::Any)
+        .collect()
+}
 
-/// Parses a type name of a Lua declaration; `None` for a name not in [`PORT_TYPES`].
+/// Parses a type name of a Lua declaration; `None` for a name not in [`port_types`].
 pub fn parse_port_type(name: &str) -> Option<PortType> {
-    PORT_TYPES.into_iter().find(|t| t.name() == name)
+    port_types().into_iter().find(|t| t.name() == name)
 }
 
 /// Engine types (tree, particles, ...) never cross into Lua: kernels see their channels as
