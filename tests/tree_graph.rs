@@ -1,6 +1,8 @@
-//! The tile tree in graphs: `graphs/adaptive_sphere.json` builds a band tree per frame, its
-//! samples match the analytic distance, counts do not depend on the thread count, and a bad
-//! channel name fails the sampling node with a message naming it.
+//! The tile tree and colliders in graphs: `graphs/adaptive_sphere.json` builds a band tree per
+//! frame, its samples match the analytic distance, counts do not depend on the thread count,
+//! and a bad channel name fails the sampling node with a message naming it;
+//! `graphs/spinning_torus.json` keeps the analytic volume and area of a moving torus and
+//! reports its material velocity.
 
 use std::path::PathBuf;
 use std::process::{Command, Output};
@@ -127,5 +129,66 @@ fn sampling_a_missing_channel_names_the_node_and_the_channel() {
         "{err}"
     );
     assert!(err.contains("velocity"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn terminal(stdout: &str, frame: u32, name: &str) -> f64 {
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with(&format!("frame {frame}:")))
+        .unwrap_or_else(|| panic!("no frame {frame} line in {stdout}"));
+    let at = line.find(&format!(" {name}=")).expect("terminal printed") + name.len() + 2;
+    line[at..]
+        .split_whitespace()
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
+#[test]
+fn a_moving_torus_keeps_its_volume_and_area_and_reports_its_velocity() {
+    let dir = temp("torus");
+    let out = graphrun(&[
+        "run",
+        "graphs/spinning_torus.json",
+        "--frames",
+        "0..12",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let (major, minor) = (0.5f64, 0.15f64);
+    let pi2 = std::f64::consts::PI.powi(2);
+    let (volume, area) = (2.0 * pi2 * major * minor * minor, 4.0 * pi2 * major * minor);
+    for frame in [0, 6, 12] {
+        let v = terminal(&stdout, frame, "volume");
+        let a = terminal(&stdout, frame, "area");
+        assert!(
+            (v / volume - 1.0).abs() < 0.01,
+            "frame {frame}: volume {v} vs {volume}"
+        );
+        assert!(
+            (a / area - 1.0).abs() < 0.01,
+            "frame {frame}: area {a} vs {area}"
+        );
+    }
+    // Frame 12 (t = 0.5 s): the centre has drifted to the origin; ω = (π, 0, 0) rad/s.
+    let doc: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("probe_velocity.0012.json")).unwrap(),
+    )
+    .unwrap();
+    let v = |k: usize, c: usize| doc["value"][k][c].as_f64().unwrap();
+    let half_pi = std::f64::consts::FRAC_PI_2;
+    assert!(
+        (v(1, 0) - 0.4).abs() < 1e-9 && (v(1, 2) - half_pi).abs() < 1e-5,
+        "{doc}"
+    );
+    assert!((v(2, 1) + half_pi).abs() < 1e-5, "{doc}");
     let _ = std::fs::remove_dir_all(&dir);
 }

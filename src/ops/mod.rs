@@ -1,5 +1,6 @@
 //! Built-in operators: constants, arithmetic and vector math, frame/time, comparisons,
-//! switches, arrays, text, file writers, and the tile-tree nodes (`tree.*`). Each operator is a plain function with its port
+//! switches, arrays, text, file writers, the tile-tree nodes (`tree.*`), and collider SDFs and level-set
+//! measures (`collider.*`, `levelset.*`). Each operator is a plain function with its port
 //! declaration beside it; [`register_builtins`] adds them all to a registry (no global state,
 //! nothing registered before `main`).
 //!
@@ -17,6 +18,7 @@
 //! ```
 
 mod arrays;
+mod collider;
 mod compare;
 mod constants;
 mod math;
@@ -88,6 +90,7 @@ pub fn builtins() -> Vec<Op> {
     arrays::ops(&mut ops);
     text::ops(&mut ops);
     tree::ops(&mut ops);
+    collider::ops(&mut ops);
     write::ops(&mut ops);
     ops
 }

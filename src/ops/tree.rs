@@ -16,7 +16,7 @@ use crate::tree::{ChannelSpec, Restriction, TileTree, TreeSpec};
 /// machine out of memory.
 const MAX_ROOT_TILES: i64 = 1 << 20;
 
-fn tree_input<'a>(i: &'a Inputs<'_>, idx: usize) -> Result<&'a TileTree, NodeError> {
+pub(super) fn tree_input<'a>(i: &'a Inputs<'_>, idx: usize) -> Result<&'a TileTree, NodeError> {
     match i.get(idx)? {
         Value::Engine(e) => e.get::<TileTree>().ok_or_else(|| {
             NodeError::new(format!(
@@ -46,6 +46,30 @@ fn count(n: usize) -> Value {
     Value::Int(n as i64)
 }
 
+/// The level-0 tile coordinates (tiles of `5 h0`, origin at 0) covering the box `lo..hi`,
+/// refusing more than [`MAX_ROOT_TILES`].
+pub(super) fn roots_covering(lo: DVec3, hi: DVec3, h0: f64) -> Result<Vec<I64Vec3>, NodeError> {
+    let tile = 5.0 * h0;
+    let (a, b) = ((lo / tile).floor(), (hi / tile).floor());
+    let n = (b - a + DVec3::ONE).max(DVec3::ZERO);
+    let total = n.x * n.y * n.z;
+    if !total.is_finite() || total > MAX_ROOT_TILES as f64 {
+        return Err(NodeError::new(format!(
+            "the box {lo}..{hi} with h0 {h0} needs {total:.0} level-0 tiles (limit {MAX_ROOT_TILES}): raise h0"
+        )));
+    }
+    let (a, b) = (a.as_i64vec3(), b.as_i64vec3());
+    let mut roots = Vec::with_capacity(total as usize);
+    for z in a.z..=b.z {
+        for y in a.y..=b.y {
+            for x in a.x..=b.x {
+                roots.push(I64Vec3::new(x, y, z));
+            }
+        }
+    }
+    Ok(roots)
+}
+
 /// Builds the band tree of a sphere: level-0 tiles cover the sphere's bounding box grown by
 /// the band; a voxel is refined when the band around the surface reaches into it.
 pub fn sphere_band_tree(
@@ -57,25 +81,11 @@ pub fn sphere_band_tree(
 ) -> Result<TileTree, NodeError> {
     let spec = TreeSpec::new(DVec3::ZERO, h0, levels).map_err(|e| NodeError::new(e.to_string()))?;
     let reach = radius + band * h0;
-    let tile = 5.0 * h0;
-    let lo = ((centre - DVec3::splat(reach)) / tile).floor();
-    let hi = ((centre + DVec3::splat(reach)) / tile).floor();
-    let n = (hi - lo + DVec3::ONE).max(DVec3::ZERO);
-    let total = n.x * n.y * n.z;
-    if !total.is_finite() || total > MAX_ROOT_TILES as f64 {
-        return Err(NodeError::new(format!(
-            "radius {radius} with h0 {h0} needs {total:.0} level-0 tiles (limit {MAX_ROOT_TILES}): raise h0"
-        )));
-    }
-    let (lo, hi) = (lo.as_i64vec3(), hi.as_i64vec3());
-    let mut roots = Vec::with_capacity(total as usize);
-    for z in lo.z..=hi.z {
-        for y in lo.y..=hi.y {
-            for x in lo.x..=hi.x {
-                roots.push(I64Vec3::new(x, y, z));
-            }
-        }
-    }
+    let roots = roots_covering(
+        centre - DVec3::splat(reach),
+        centre + DVec3::splat(reach),
+        h0,
+    )?;
     let sdf = move |p: DVec3| (p - centre).length() - radius;
     // A voxel touches the band when its centre is within band + half a diagonal of the surface.
     let mut tree = TileTree::build(spec, &roots, |v| {
