@@ -8,6 +8,7 @@
 
 pub mod levelset;
 pub mod math;
+pub mod mesh;
 pub mod sparse;
 pub mod tree;
 
