@@ -20,7 +20,7 @@ fn sphere_tree() -> TileTree {
         I64Vec3::new(0, 1, 1),
         I64Vec3::new(1, 1, 1),
     ];
-    let mut tree = TileTree::build(spec, &roots, |v| sdf(v.centre).abs() < 3.0 * v.size).unwrap();
+    let mut tree = TileTree::build(spec, &roots, |v| sdf(v.centre).abs() < 1.2 * v.size).unwrap();
     tree.add_channel(ChannelSpec::new(
         "phi",
         3.0f32,
