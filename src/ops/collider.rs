@@ -6,8 +6,8 @@ use std::sync::Arc;
 
 use glam::EulerRot;
 
-use super::tree::{roots_covering, tree_input};
-use super::Op;
+use super::tree::{band_tree_ports, roots_covering, tree_input};
+use super::{engine_input, Op};
 use crate::graph::{
     EngineKind, EngineValue, EvalContext, Inputs, NodeError, NodeSpec, PortSpec, PortType, Value,
 };
@@ -20,18 +20,7 @@ fn err(e: impl std::fmt::Display) -> NodeError {
 }
 
 fn collider_input<'a>(i: &'a Inputs<'_>, idx: usize) -> Result<&'a Collider, NodeError> {
-    match i.get(idx)? {
-        Value::Engine(e) => e.get::<Collider>().ok_or_else(|| {
-            NodeError::new(format!(
-                "input {idx}: expected a collider, got a {} value",
-                e.kind().name()
-            ))
-        }),
-        other => Err(NodeError::new(format!(
-            "input {idx}: expected a collider, got {}",
-            other.port_type()
-        ))),
-    }
+    engine_input::<Collider>(i, idx, "a collider")
 }
 
 fn points_input(i: &Inputs<'_>, idx: usize) -> Result<Arc<Vec<DVec3>>, NodeError> {
@@ -261,26 +250,8 @@ pub(super) fn ops(out: &mut Vec<Op>) {
             .default_value(DVec3::splat(1.0))
             .doc("upper corner of the domain (m)"),
     )
-    .param(
-        PortSpec::new("h0", PortType::Float)
-            .default_value(0.2)
-            .range(1e-6, 1e6)
-            .doc("voxel size at level 0, the coarsest (m)"),
-    )
-    .param(
-        PortSpec::new("levels", PortType::Int)
-            .default_value(3i64)
-            .range(1.0, 8.0)
-            .doc("number of levels; the finest voxel is h0 / 5^(levels-1)"),
-    )
-    .param(
-        PortSpec::new("band", PortType::Float)
-            .default_value(2.0)
-            .range(0.1, 100.0)
-            .doc("half-width of the refined band, in voxels of each level"),
-    )
-    .output(PortSpec::new("tree", PortType::Engine(EngineKind::Tree)).doc("the tree"))
     .time_dependent();
+    let to_tree = band_tree_ports(to_tree, 0.2, 0.1);
     out.push(Op::new(to_tree, |ctx, i| {
         let c = collider_input(&i, 0)?;
         let (lo, hi) = (i.param_vec3(0)?, i.param_vec3(1)?);

@@ -32,6 +32,26 @@ use std::sync::Arc;
 
 use crate::graph::{EvalContext, Inputs, NodeError, NodeSpec, NodeType, Registry, Value};
 
+/// Input `idx` as an engine payload of type `T` (`what` names it in the error).
+fn engine_input<'a, T: std::any::Any + Send + Sync>(
+    i: &'a Inputs<'_>,
+    idx: usize,
+    what: &str,
+) -> Result<&'a T, NodeError> {
+    match i.get(idx)? {
+        Value::Engine(e) => e.get::<T>().ok_or_else(|| {
+            NodeError::new(format!(
+                "input {idx}: expected {what}, got a {} value",
+                e.kind().name()
+            ))
+        }),
+        other => Err(NodeError::new(format!(
+            "input {idx}: expected {what}, got {}",
+            other.port_type()
+        ))),
+    }
+}
+
 pub use self::tree::sphere_band_tree;
 pub use crate::io::write_atomic;
 

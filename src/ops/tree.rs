@@ -4,7 +4,7 @@
 
 use std::sync::Arc;
 
-use super::Op;
+use super::{engine_input, Op};
 use crate::graph::{
     EngineKind, EngineValue, Inputs, NodeError, NodeSpec, PortSpec, PortType, Value,
 };
@@ -17,18 +17,7 @@ use crate::tree::{ChannelSpec, Restriction, TileTree, TreeSpec};
 const MAX_ROOT_TILES: i64 = 1 << 20;
 
 pub(super) fn tree_input<'a>(i: &'a Inputs<'_>, idx: usize) -> Result<&'a TileTree, NodeError> {
-    match i.get(idx)? {
-        Value::Engine(e) => e.get::<TileTree>().ok_or_else(|| {
-            NodeError::new(format!(
-                "input {idx}: expected a tile tree, got a {} value",
-                e.kind().name()
-            ))
-        }),
-        other => Err(NodeError::new(format!(
-            "input {idx}: expected a tile tree, got {}",
-            other.port_type()
-        ))),
-    }
+    engine_input::<TileTree>(i, idx, "a tile tree")
 }
 
 fn interp_param(name: &str) -> Result<Interp, NodeError> {
@@ -104,6 +93,30 @@ pub fn sphere_band_tree(
     Ok(tree)
 }
 
+/// The parameters every band-tree builder shares (`h0`, `levels`, `band`, in this order) and
+/// its `tree` output.
+pub(super) fn band_tree_ports(spec: NodeSpec, h0: f64, min_band: f64) -> NodeSpec {
+    spec.param(
+        PortSpec::new("h0", PortType::Float)
+            .default_value(h0)
+            .range(1e-6, 1e6)
+            .doc("voxel size at level 0, the coarsest (m); level l has h0 / 5^l"),
+    )
+    .param(
+        PortSpec::new("levels", PortType::Int)
+            .default_value(3i64)
+            .range(1.0, 8.0)
+            .doc("number of levels; the finest voxel is h0 / 5^(levels-1)"),
+    )
+    .param(
+        PortSpec::new("band", PortType::Float)
+            .default_value(2.0)
+            .range(min_band, 100.0)
+            .doc("half-width of the refined band around the surface, in voxels of each level"),
+    )
+    .output(PortSpec::new("tree", PortType::Engine(EngineKind::Tree)).doc("the tree"))
+}
+
 pub(super) fn ops(out: &mut Vec<Op>) {
     let band = NodeSpec::new(
         "tree.sphere_band",
@@ -122,26 +135,8 @@ pub(super) fn ops(out: &mut Vec<Op>) {
             .default_value(1.0)
             .range(1e-6, 1e6)
             .doc("sphere radius (m)"),
-    )
-    .param(
-        PortSpec::new("h0", PortType::Float)
-            .default_value(0.25)
-            .range(1e-6, 1e6)
-            .doc("voxel size at level 0, the coarsest (m); level l has h0 / 5^l"),
-    )
-    .param(
-        PortSpec::new("levels", PortType::Int)
-            .default_value(3i64)
-            .range(1.0, 8.0)
-            .doc("number of levels; the finest voxel is h0 / 5^(levels-1)"),
-    )
-    .param(
-        PortSpec::new("band", PortType::Float)
-            .default_value(2.0)
-            .range(0.0, 100.0)
-            .doc("half-width of the refined band around the surface, in voxels of each level"),
-    )
-    .output(PortSpec::new("tree", PortType::Engine(EngineKind::Tree)).doc("the tree"));
+    );
+    let band = band_tree_ports(band, 0.25, 0.0);
     out.push(Op::new(band, |_, i| {
         let tree = sphere_band_tree(
             i.vec3(0)?,
