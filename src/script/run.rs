@@ -326,29 +326,17 @@ impl LuaNode {
                 ("output", out.len()),
             ],
         )?;
-        let params = self.resolve(ctx, &self.params, params, "parameter")?;
-        self.batches(ctx, out, |st, b, chunk| {
-            let r = b * BATCH..b * BATCH + chunk.len();
-            self.run_batch(
-                st,
-                ctx,
-                &params,
-                b,
-                chunk.len(),
-                t,
-                KernelKind::Force,
-                |scratch, bufs| {
-                    write_vec3(scratch, &bufs[0], &pos[r.clone()]);
-                    write_vec3(scratch, &bufs[1], &vel[r.clone()]);
-                },
-            )?;
-            read_vec3(
-                &mut st.scratch,
-                &st.bufs.as_ref().expect("driver built buffers")[4],
-                chunk,
-            );
-            Ok(())
-        })
+        self.apply_vec3(
+            ctx,
+            params,
+            t,
+            KernelKind::Force,
+            out,
+            |scratch, bufs, r| {
+                write_vec3(scratch, &bufs[0], &pos[r.clone()]);
+                write_vec3(scratch, &bufs[1], &vel[r]);
+            },
+        )
     }
 
     /// Applies a `velocity` kernel: `out[i] = f(pos[i], t)` for every particle (emitters).
@@ -362,6 +350,30 @@ impl LuaNode {
     ) -> Result<(), ScriptError> {
         self.check_kernel(ctx, KernelKind::Velocity)?;
         self.check_len(ctx, &[("positions", pos.len()), ("output", out.len())])?;
+        self.apply_vec3(
+            ctx,
+            params,
+            t,
+            KernelKind::Velocity,
+            out,
+            |scratch, bufs, r| {
+                write_vec3(scratch, &bufs[0], &pos[r]);
+            },
+        )
+    }
+
+    /// The batch driver of the kernels whose result is one `Vec3` per element (force,
+    /// velocity): `fill` stages the inputs of the element range into the batch buffers, and
+    /// the result is read back from buffer 4.
+    fn apply_vec3(
+        &self,
+        ctx: &CallContext,
+        params: &BTreeMap<String, ScriptValue>,
+        t: f32,
+        kind: KernelKind,
+        out: &mut [Vec3],
+        fill: impl Fn(&mut Vec<u8>, &[Buffer; 5], std::ops::Range<usize>) + Sync,
+    ) -> Result<(), ScriptError> {
         let params = self.resolve(ctx, &self.params, params, "parameter")?;
         self.batches(ctx, out, |st, b, chunk| {
             let r = b * BATCH..b * BATCH + chunk.len();
@@ -372,10 +384,8 @@ impl LuaNode {
                 b,
                 chunk.len(),
                 t,
-                KernelKind::Velocity,
-                |scratch, bufs| {
-                    write_vec3(scratch, &bufs[0], &pos[r.clone()]);
-                },
+                kind,
+                |scratch, bufs| fill(scratch, bufs, r),
             )?;
             read_vec3(
                 &mut st.scratch,
