@@ -25,6 +25,7 @@
 
 mod build;
 mod channel;
+pub mod face;
 mod halo;
 mod lod;
 mod topology;
