@@ -37,6 +37,7 @@ fn values(path: PathBuf) -> Vec<f64> {
 #[test]
 fn adaptive_sphere_samples_the_distance_and_counts_do_not_depend_on_threads() {
     let mut stdouts = Vec::new();
+    let mut previews = Vec::new();
     for threads in ["1", "2"] {
         let dir = temp(&format!("t{threads}"));
         let out = graphrun(&[
@@ -75,6 +76,14 @@ fn adaptive_sphere_samples_the_distance_and_counts_do_not_depend_on_threads() {
                 quadratic[k]
             );
         }
+        let png = std::fs::read(dir.join("slice.0000.png")).expect("preview written");
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+        assert_eq!(
+            &png[16..24],
+            &[0, 0, 1, 224, 0, 0, 1, 224],
+            "480×480 (a square domain)"
+        );
+        previews.push(png);
         let levels = values(dir.join("voxels_per_level.0000.json"));
         assert_eq!(levels.len(), 4, "{levels:?}");
         assert!(
@@ -106,6 +115,30 @@ fn adaptive_sphere_samples_the_distance_and_counts_do_not_depend_on_threads() {
     };
     assert!(line(&a).is_some(), "{a}");
     assert_eq!(line(&a), line(&b));
+    assert!(
+        previews[0] == previews[1],
+        "the preview depends on the thread count"
+    );
+}
+
+#[test]
+fn a_bad_preview_axis_names_the_node_and_the_parameter() {
+    let dir = temp("bad_axis");
+    let out = graphrun(&[
+        "run",
+        "graphs/adaptive_sphere.json",
+        "--frames",
+        "0",
+        "--quiet",
+        "--set",
+        "preview.axis=w",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("preview") && err.contains("axis"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

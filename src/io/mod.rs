@@ -1,4 +1,4 @@
-//! File formats: atomic file output, a plain triangle mesh type for I/O ([`TriMesh`]), a
+//! File formats: atomic file output, PNG preview images (slices of the tree, [`preview`]), a plain triangle mesh type for I/O ([`TriMesh`]), a
 //! particle cloud with named attributes ([`Particles`]), and OBJ and PLY writers and readers.
 //! Readers never panic on malformed or truncated input: every problem is an [`IoError`] naming
 //! the file, the line (OBJ, ascii PLY) or element/row/property (binary PLY), and what was
@@ -22,6 +22,8 @@
 
 mod obj;
 mod ply;
+mod png;
+pub mod preview;
 
 use std::fmt;
 use std::io::Write;
@@ -34,6 +36,7 @@ pub use self::ply::{
     parse_ply_mesh, parse_ply_particles, ply_mesh_to_bytes, ply_particles_to_bytes, read_ply_mesh,
     read_ply_particles, write_ply_mesh, write_ply_particles,
 };
+pub use self::png::{png_to_bytes, write_png, RgbImage};
 
 /// A triangle mesh as stored in files: positions, optional per-vertex normals (same length as
 /// `positions`), and triangles as vertex indices.

@@ -22,6 +22,7 @@ mod collider;
 mod compare;
 mod constants;
 mod math;
+mod preview;
 mod text;
 mod time;
 mod tree;
@@ -112,6 +113,7 @@ pub fn builtins() -> Vec<Op> {
     tree::ops(&mut ops);
     collider::ops(&mut ops);
     write::ops(&mut ops);
+    preview::ops(&mut ops);
     ops
 }
 

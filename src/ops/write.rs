@@ -8,7 +8,11 @@ use super::Op;
 use crate::graph::{EvalContext, NodeError, NodeSpec, PortSpec, PortType, Value};
 use crate::io::write_atomic;
 
-fn frame_path(ctx: &EvalContext<'_>, name: &str, ext: &str) -> Result<PathBuf, NodeError> {
+pub(super) fn frame_path(
+    ctx: &EvalContext<'_>,
+    name: &str,
+    ext: &str,
+) -> Result<PathBuf, NodeError> {
     let ok = |s: &str| {
         !s.is_empty()
             && !s.starts_with('.')

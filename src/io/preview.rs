@@ -1,0 +1,344 @@
+//! Preview images of the adaptive tree: an axis-aligned slice where every leaf voxel is shaded
+//! by its level (a checker of its own size makes the voxel size readable), voxel borders are
+//! drawn where the pixel is large enough to show them, the liquid is tinted blue with its zero
+//! set in white, and solids are grey with a black outline — the seed's figure 1 (middle), so a
+//! user sees where the tree spends its resolution.
+//!
+//! ```
+//! use floe::io::preview::{render_slice, SliceView};
+//! use floe::math::{DVec3, I64Vec3};
+//! use floe::tree::TileTree;
+//! use floe::tree::TreeSpec;
+//! let spec = TreeSpec::new(DVec3::ZERO, 1.0, 2).unwrap();
+//! let tree = TileTree::build(spec, &[I64Vec3::ZERO], |v| v.level < 1 && v.centre.x < 2.0).unwrap();
+//! let view = SliceView::covering(&tree, 2, 2.5, 64).unwrap();
+//! let img = render_slice(&tree, &view, None, &[]).unwrap();
+//! assert_eq!((img.width, img.height), (64, 64));
+//! ```
+
+use rayon::prelude::*;
+
+use super::png::RgbImage;
+use crate::math::{DVec3, I64Vec3, Interp, TILE};
+use crate::tree::TileTree;
+
+/// A signed distance to draw as a solid (negative inside).
+pub type SolidSdf<'a> = &'a (dyn Fn(DVec3) -> f64 + Sync);
+
+/// Which slice to draw and at what size.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SliceView {
+    /// Axis normal to the slice (0 = x, 1 = y, 2 = z).
+    pub axis: usize,
+    /// World coordinate of the slice along `axis`.
+    pub position: f64,
+    /// World coordinates of the image's lower-left corner on the in-plane axes.
+    pub min: [f64; 2],
+    /// World coordinates of the image's upper-right corner on the in-plane axes.
+    pub max: [f64; 2],
+    /// Image width in pixels; the height follows the aspect ratio.
+    pub width: u32,
+}
+
+/// The in-plane axes of a slice normal to `axis`, in image (right, up) order: x-normal slices
+/// show (y, z), y-normal (x, z), z-normal (x, y).
+pub fn plane_axes(axis: usize) -> [usize; 2] {
+    match axis {
+        0 => [1, 2],
+        1 => [0, 2],
+        _ => [0, 1],
+    }
+}
+
+impl SliceView {
+    /// The slice through the whole tree (the box of its level-0 tiles).
+    pub fn covering(
+        tree: &TileTree,
+        axis: usize,
+        position: f64,
+        width: u32,
+    ) -> Result<Self, String> {
+        if axis > 2 {
+            return Err(format!("axis must be 0, 1 or 2, got {axis}"));
+        }
+        let (a, b) = tree_box(tree)?;
+        let [u, v] = plane_axes(axis);
+        Ok(Self {
+            axis,
+            position,
+            min: [a[u], a[v]],
+            max: [b[u], b[v]],
+            width,
+        })
+    }
+
+    fn validate(&self) -> Result<u32, String> {
+        if self.axis > 2 {
+            return Err(format!("axis must be 0, 1 or 2, got {}", self.axis));
+        }
+        if !(self.position.is_finite()
+            && self.min.iter().chain(&self.max).all(|v| v.is_finite())
+            && self.max[0] > self.min[0]
+            && self.max[1] > self.min[1])
+        {
+            return Err(format!(
+                "slice at {} from {:?} to {:?}: needs finite values and max > min",
+                self.position, self.min, self.max
+            ));
+        }
+        if !(8..=8192).contains(&self.width) {
+            return Err(format!("width must be 8..=8192 pixels, got {}", self.width));
+        }
+        let h =
+            (self.width as f64 * (self.max[1] - self.min[1]) / (self.max[0] - self.min[0])).round();
+        if !(1.0..=8192.0).contains(&h) {
+            return Err(format!(
+                "the slice's aspect ratio gives a height of {h} pixels (1..=8192)"
+            ));
+        }
+        Ok(h as u32)
+    }
+}
+
+/// World box of the tree's level-0 tiles.
+fn tree_box(tree: &TileTree) -> Result<(DVec3, DVec3), String> {
+    let topo = tree.topology();
+    if topo.tiles_at(0) == 0 {
+        return Err("the tree has no tiles".into());
+    }
+    let spec = topo.spec();
+    let (mut lo, mut hi) = (I64Vec3::MAX, I64Vec3::MIN);
+    for id in topo.level_tiles(0) {
+        let c = topo.tile_coord(id).map_err(|e| e.to_string())?;
+        lo = lo.min(c);
+        hi = hi.max(c + I64Vec3::ONE);
+    }
+    let tile = TILE as f64 * spec.h0;
+    Ok((
+        spec.origin + lo.as_dvec3() * tile,
+        spec.origin + hi.as_dvec3() * tile,
+    ))
+}
+
+/// Colour per level, coarse to fine: cool to warm, so refinement reads as heat.
+const LEVEL_COLOURS: [[f32; 3]; 8] = [
+    [0.23, 0.30, 0.45],
+    [0.20, 0.45, 0.45],
+    [0.30, 0.55, 0.30],
+    [0.60, 0.62, 0.25],
+    [0.78, 0.55, 0.22],
+    [0.80, 0.35, 0.25],
+    [0.70, 0.25, 0.45],
+    [0.55, 0.30, 0.70],
+];
+
+/// Renders the slice. `liquid` names an f32 level-set channel (negative inside) sampled
+/// linearly across resolution jumps; `solids` are signed distances drawn as solids.
+pub fn render_slice(
+    tree: &TileTree,
+    view: &SliceView,
+    liquid: Option<&str>,
+    solids: &[SolidSdf<'_>],
+) -> Result<RgbImage, String> {
+    let height = view.validate()?;
+    if let Some(name) = liquid {
+        tree.accessor::<f32>(name).map_err(|e| e.to_string())?;
+    }
+    let (w, h) = (view.width as usize, height as usize);
+    let [ua, va] = plane_axes(view.axis);
+    let px = [
+        (view.max[0] - view.min[0]) / w as f64,
+        (view.max[1] - view.min[1]) / h as f64,
+    ];
+    let point = |x: usize, y: usize| {
+        let mut p = DVec3::ZERO;
+        p[view.axis] = view.position;
+        p[ua] = view.min[0] + (x as f64 + 0.5) * px[0];
+        // Row 0 is the top of the image.
+        p[va] = view.max[1] - (y as f64 + 0.5) * px[1];
+        p
+    };
+    let topo = tree.topology();
+    let spec = *topo.spec();
+    let (box_lo, box_hi) = tree_box(tree)?;
+
+    // Per pixel: leaf key (level and voxel), liquid distance, solid distance.
+    let mut key = vec![u64::MAX; w * h];
+    let mut level = vec![u8::MAX; w * h];
+    let mut phi = vec![f32::INFINITY; w * h];
+    let mut solid = vec![f32::INFINITY; w * h];
+    key.par_chunks_mut(w)
+        .zip(level.par_chunks_mut(w))
+        .zip(phi.par_chunks_mut(w).zip(solid.par_chunks_mut(w)))
+        .enumerate()
+        .for_each(|(y, ((key, level), (phi, solid)))| {
+            let mut acc = liquid.and_then(|n| tree.accessor::<f32>(n).ok());
+            for x in 0..w {
+                let p = point(x, y);
+                let mut leaf_size = spec.h0;
+                if let Some((tile, voxel)) = topo.locate(p) {
+                    let g = topo.tile_origin_voxel(tile).unwrap_or(I64Vec3::ZERO)
+                        + crate::math::voxel_local(voxel as usize);
+                    level[x] = tile.level;
+                    key[x] = voxel_key(tile.level, g);
+                    leaf_size = spec.voxel_size(tile.level);
+                }
+                if let Some(a) = acc.as_mut() {
+                    // Within half a voxel of the domain's edge the interpolant would blend in
+                    // the background; hold the edge value instead (constant extrapolation).
+                    let half = DVec3::splat(0.5 * leaf_size);
+                    let q = p.clamp(box_lo + half, (box_hi - half).max(box_lo + half));
+                    phi[x] = a.sample(q, Interp::Linear);
+                }
+                solid[x] = solids.iter().map(|s| s(p)).fold(f64::INFINITY, f64::min) as f32;
+            }
+        });
+
+    let mut img = RgbImage::new(w as u32, h as u32);
+    img.pixels
+        .par_chunks_mut(w * 3)
+        .enumerate()
+        .for_each(|(y, row)| {
+            for x in 0..w {
+                let i = y * w + x;
+                let mut c = if level[i] == u8::MAX {
+                    [0.12, 0.12, 0.12]
+                } else {
+                    let l = level[i] as usize;
+                    let base = LEVEL_COLOURS[l.min(7)];
+                    let size = spec.voxel_size(level[i]);
+                    // Checker of the voxel's own size, only where a voxel spans ≥ 2 pixels.
+                    let g = voxel_coord(key[i]);
+                    let k = if size >= 2.0 * px[0].max(px[1]) && (g[ua] + g[va]) % 2 != 0 {
+                        0.88
+                    } else {
+                        1.0
+                    };
+                    base.map(|v| v * k)
+                };
+                let border = |j: usize| key[j] != key[i] && level[j] != u8::MAX;
+                let size_px = if level[i] == u8::MAX {
+                    0.0
+                } else {
+                    spec.voxel_size(level[i]) / px[0].max(px[1])
+                };
+                if size_px >= 4.0 && ((x > 0 && border(i - 1)) || (y > 0 && border(i - w))) {
+                    c = c.map(|v| v * 0.55);
+                }
+                let sign_change = |f: &[f32]| {
+                    let s = f[i] < 0.0;
+                    (x + 1 < w && (f[i + 1] < 0.0) != s) || (y + 1 < h && (f[i + w] < 0.0) != s)
+                };
+                if phi[i] < 0.0 {
+                    c = mix(c, [0.16, 0.43, 0.86], 0.55);
+                }
+                if phi[i].is_finite() && sign_change(&phi) {
+                    c = [0.97, 0.97, 0.97];
+                }
+                if solid[i] < 0.0 {
+                    c = mix(c, [0.62, 0.62, 0.62], 0.75);
+                }
+                if solid[i].is_finite() && sign_change(&solid) {
+                    c = [0.02, 0.02, 0.02];
+                }
+                for (o, v) in row[x * 3..x * 3 + 3].iter_mut().zip(c) {
+                    *o = (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
+                }
+            }
+        });
+    Ok(img)
+}
+
+fn mix(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
+    [0, 1, 2].map(|k| a[k] * (1.0 - t) + b[k] * t)
+}
+
+/// Packs (level, voxel coordinate) into one key; coordinates are 20-bit two's complement per
+/// axis, ample for a preview (distinct neighbours always get distinct keys).
+fn voxel_key(level: u8, g: I64Vec3) -> u64 {
+    let m = (1u64 << 20) - 1;
+    (level as u64) << 60 | (g.x as u64 & m) << 40 | (g.y as u64 & m) << 20 | (g.z as u64 & m)
+}
+
+fn voxel_coord(key: u64) -> [i64; 3] {
+    let m = (1u64 << 20) - 1;
+    [(key >> 40) & m, (key >> 20) & m, key & m].map(|v| v as i64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tree::{ChannelSpec, Restriction, TreeSpec};
+
+    fn pixel(img: &RgbImage, x: u32, y: u32) -> [u8; 3] {
+        let i = ((y * img.width + x) * 3) as usize;
+        [img.pixels[i], img.pixels[i + 1], img.pixels[i + 2]]
+    }
+
+    #[test]
+    fn levels_liquid_and_solids_show_where_they_are() {
+        // Two level-0 tiles along x; the left half refined once.
+        let spec = TreeSpec::new(DVec3::ZERO, 1.0, 2).unwrap();
+        let mut tree = TileTree::build(spec, &[I64Vec3::ZERO, I64Vec3::new(1, 0, 0)], |v| {
+            v.level < 1 && v.centre.x < 5.0
+        })
+        .unwrap();
+        tree.add_channel(ChannelSpec::new(
+            "phi",
+            1.0f32,
+            Restriction::Mean,
+            Interp::Linear,
+        ))
+        .unwrap();
+        // Liquid below y = 1.5.
+        tree.fill(|p| (p.y - 1.5) as f32, "phi").unwrap();
+        let ball = |p: DVec3| (p - DVec3::new(8.0, 3.5, 2.5)).length() - 1.0;
+        let view = SliceView::covering(&tree, 2, 2.5, 200).unwrap();
+        assert_eq!((view.min, view.max), ([0.0, 0.0], [10.0, 5.0]));
+        let img = render_slice(&tree, &view, Some("phi"), &[&ball]).unwrap();
+        assert_eq!((img.width, img.height), (200, 100));
+        // 20 px per metre; row 0 is y = 5.
+        let at = |x: f64, y: f64| pixel(&img, (x * 20.0) as u32, ((5.0 - y) * 20.0) as u32);
+        let fine_dry = at(2.3, 3.3);
+        let coarse_dry = at(6.7, 3.3);
+        assert_ne!(fine_dry, coarse_dry, "levels must be told apart");
+        let wet = at(6.7, 0.6);
+        assert!(wet[2] > wet[0] + 60, "liquid is blue, got {wet:?}");
+        let rock = at(8.0, 3.5);
+        assert!(
+            rock[0].abs_diff(rock[2]) < 30 && rock[0] > 100,
+            "solid is grey, got {rock:?}"
+        );
+        // The liquid surface y = 1.5 is a white line across the image.
+        let row = ((5.0 - 1.5) * 20.0) as u32;
+        let white = (0..img.width)
+            .filter(|&x| {
+                [row - 1, row]
+                    .iter()
+                    .any(|&y| pixel(&img, x, y) == [247, 247, 247])
+            })
+            .count();
+        assert_eq!(white, 200, "the surface line has gaps");
+    }
+
+    #[test]
+    fn bad_views_are_errors() {
+        let spec = TreeSpec::new(DVec3::ZERO, 1.0, 1).unwrap();
+        let tree = TileTree::build(spec, &[I64Vec3::ZERO], |_| false).unwrap();
+        assert!(SliceView::covering(&tree, 3, 0.0, 64)
+            .unwrap_err()
+            .contains("axis"));
+        let mut v = SliceView::covering(&tree, 2, 1.0, 64).unwrap();
+        v.width = 2;
+        assert!(render_slice(&tree, &v, None, &[])
+            .unwrap_err()
+            .contains("width"));
+        v.width = 64;
+        v.position = f64::NAN;
+        assert!(render_slice(&tree, &v, None, &[])
+            .unwrap_err()
+            .contains("finite"));
+        v.position = 1.0;
+        assert!(render_slice(&tree, &v, Some("nope"), &[]).is_err());
+    }
+}
