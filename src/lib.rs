@@ -6,6 +6,7 @@
 //! `math ← tree ← {sparse, levelset, particles} ← pde ← flip`, `graph` knows no core module
 //! except for value payload types, `ops` adapts graph values to core calls.
 
+pub mod flip;
 pub mod levelset;
 pub mod math;
 pub mod mesh;

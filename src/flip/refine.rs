@@ -1,0 +1,390 @@
+//! The refinement criterion of the liquid step: per leaf voxel keep / coarsen / refine from the
+//! distance to the liquid surface, the distance to chosen colliders (each with its own band and
+//! finest level), and depth (a floor on the level inside the liquid). Bands are counted in
+//! voxels of each level's own size, so resolution falls off geometrically (×5 per level) away
+//! from the surface; a uniform tree is the same scene with [`Adaptivity::Uniform`].
+//!
+//! Decisions are made from the level-of-detail values of signed-distance channels already on
+//! the tree, all at once (lock-free, per tile in parallel), and then applied by
+//! `TileTree::restructure`: see [`refine_tree`].
+
+use rayon::prelude::*;
+
+use crate::math::{voxel_local, Aabb};
+use crate::tree::{Action, RestructureStats, TileId, TileTree, TreeError};
+
+/// A collider that attracts resolution: its signed-distance channel on the tree, the band
+/// (voxels of each level's size) and the finest level it asks for.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ColliderBand {
+    pub channel: String,
+    pub band: f64,
+    pub finest_level: u8,
+}
+
+/// Adaptive (the criterion) or uniform (adaptivity off: every leaf at one level).
+#[derive(Clone, Debug, PartialEq)]
+pub enum Adaptivity {
+    Adaptive {
+        /// Band around the liquid surface, in voxels of each level's own size.
+        surface_band: f64,
+        /// Finest level at the liquid surface.
+        finest_level: u8,
+        /// Inside the liquid no leaf is coarser than this level (depth floor); 0 = no floor.
+        min_liquid_level: u8,
+        colliders: Vec<ColliderBand>,
+    },
+    Uniform {
+        level: u8,
+    },
+}
+
+/// How far past the refinement band a voxel's parent must be before the tile coarsens
+/// (hysteresis, so a surface moving back and forth by a voxel does not flip tiles each step).
+pub const COARSEN_MARGIN: f64 = 1.25;
+
+/// The criterion with its liquid level-set channel (f32, negative inside).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RefineCriterion {
+    pub liquid_channel: String,
+    pub adaptivity: Adaptivity,
+    /// The simulation box: voxels whose centre lies outside never refine. The tree's level-0
+    /// tiles should cover it grown by one level-0 voxel, so that grading never has to add
+    /// level-0 tiles (which would grow the domain step after step).
+    pub domain: Option<Aabb>,
+}
+
+/// Whether a voxel of size `h` at `level`, whose centre distance is `d` (its parent's distance
+/// `dp`, parent size `hp`), should be at least one level finer, may go one level coarser, or
+/// neither, for one band criterion.
+fn band_vote(d: f64, dp: Option<(f64, f64)>, level: u8, finest: u8, band: f64, h: f64) -> Action {
+    if level < finest && d.abs() < band * h {
+        return Action::Refine;
+    }
+    match dp {
+        Some((dp, hp)) if level > finest || dp.abs() >= COARSEN_MARGIN * band * hp => {
+            Action::Coarsen
+        }
+        _ => Action::Keep,
+    }
+}
+
+/// Refinement wins over keep, keep over coarsen.
+fn combine(a: Action, b: Action) -> Action {
+    match (a, b) {
+        (Action::Refine, _) | (_, Action::Refine) => Action::Refine,
+        (Action::Keep, _) | (_, Action::Keep) => Action::Keep,
+        _ => Action::Coarsen,
+    }
+}
+
+impl RefineCriterion {
+    /// Checks levels and bands against the tree.
+    pub fn validate(&self, tree: &TileTree) -> Result<(), String> {
+        let levels = tree.spec().levels;
+        let check_level = |what: &str, l: u8| {
+            if l >= levels {
+                Err(format!(
+                    "{what} {l} is past the tree's finest level {}",
+                    levels - 1
+                ))
+            } else {
+                Ok(())
+            }
+        };
+        let check_band = |what: &str, b: f64| {
+            if b.is_finite() && b > 0.0 {
+                Ok(())
+            } else {
+                Err(format!("{what} must be finite and > 0 voxels, got {b}"))
+            }
+        };
+        let has = |c: &str| {
+            if tree.channel::<f32>(c).is_ok() {
+                Ok(())
+            } else {
+                Err(format!("the tree has no f32 channel \"{c}\""))
+            }
+        };
+        has(&self.liquid_channel)?;
+        match &self.adaptivity {
+            Adaptivity::Uniform { level } => check_level("uniform level", *level),
+            Adaptivity::Adaptive {
+                surface_band,
+                finest_level,
+                min_liquid_level,
+                colliders,
+            } => {
+                check_band("surface band", *surface_band)?;
+                check_level("finest level", *finest_level)?;
+                check_level("minimum liquid level", *min_liquid_level)?;
+                for c in colliders {
+                    has(&c.channel)?;
+                    check_band(
+                        &format!("band of collider channel \"{}\"", c.channel),
+                        c.band,
+                    )?;
+                    check_level(
+                        &format!("finest level of collider channel \"{}\"", c.channel),
+                        c.finest_level,
+                    )?;
+                }
+                Ok(())
+            }
+        }
+    }
+
+    /// The decision for every voxel of every tile (`[level][tile][voxel]`); only leaf voxels'
+    /// decisions matter to the restructure.
+    pub fn decide(&self, tree: &TileTree) -> Result<Vec<Vec<[Action; 125]>>, TreeError> {
+        let topo = tree.topology();
+        let liquid = tree.channel::<f32>(&self.liquid_channel)?;
+        let colliders = match &self.adaptivity {
+            Adaptivity::Adaptive { colliders, .. } => colliders
+                .iter()
+                .map(|c| Ok((tree.channel::<f32>(&c.channel)?, c)))
+                .collect::<Result<Vec<_>, TreeError>>()?,
+            Adaptivity::Uniform { .. } => Vec::new(),
+        };
+        (0..topo.num_levels())
+            .map(|l| {
+                let h = topo.voxel_size(l);
+                (0..topo.tiles_at(l) as u32)
+                    .into_par_iter()
+                    .map(|t| {
+                        let id = TileId::new(l, t);
+                        let parent = topo.parent(id)?;
+                        let origin = topo.tile_origin_voxel(id)?;
+                        let mut out = [Action::Keep; 125];
+                        for (v, a) in out.iter_mut().enumerate() {
+                            if let Some(b) = &self.domain {
+                                let c = tree.spec().voxel_centre(l, origin + voxel_local(v));
+                                if !b.contains(c) {
+                                    *a = if l > 0 { Action::Coarsen } else { Action::Keep };
+                                    continue;
+                                }
+                            }
+                            let at = |ch: &crate::tree::Channel<f32>| -> Result<_, TreeError> {
+                                let d = ch.block(id)?[v] as f64;
+                                let dp = match parent {
+                                    Some((p, pv)) => Some((
+                                        ch.block(p)?[pv as usize] as f64,
+                                        topo.voxel_size(l - 1),
+                                    )),
+                                    None => None,
+                                };
+                                Ok((d, dp))
+                            };
+                            *a = match &self.adaptivity {
+                                Adaptivity::Uniform { level } => match l.cmp(level) {
+                                    std::cmp::Ordering::Less => Action::Refine,
+                                    std::cmp::Ordering::Equal => Action::Keep,
+                                    std::cmp::Ordering::Greater => Action::Coarsen,
+                                },
+                                Adaptivity::Adaptive {
+                                    surface_band,
+                                    finest_level,
+                                    min_liquid_level,
+                                    ..
+                                } => {
+                                    let (d, dp) = at(liquid)?;
+                                    let mut a =
+                                        band_vote(d, dp, l, *finest_level, *surface_band, h);
+                                    // Depth floor: deep liquid stays at least this fine.
+                                    if d < 0.0 && l < *min_liquid_level {
+                                        a = Action::Refine;
+                                    } else if d < 0.0 && l == *min_liquid_level {
+                                        a = combine(a, Action::Keep);
+                                    }
+                                    for (ch, c) in &colliders {
+                                        let (d, dp) = at(ch)?;
+                                        a = combine(
+                                            a,
+                                            band_vote(d, dp, l, c.finest_level, c.band, h),
+                                        );
+                                    }
+                                    a
+                                }
+                            };
+                        }
+                        Ok(out)
+                    })
+                    .collect::<Result<Vec<_>, TreeError>>()
+            })
+            .collect()
+    }
+}
+
+/// Applies the criterion once (one refine or coarsen step per voxel; call again to move more
+/// than one level). Returns what the restructure did.
+pub fn refine_tree(
+    tree: &mut TileTree,
+    criterion: &RefineCriterion,
+) -> Result<RestructureStats, String> {
+    criterion.validate(tree)?;
+    let decisions = criterion.decide(tree).map_err(|e| e.to_string())?;
+    tree.restructure(|v| decisions[v.level as usize][v.tile.index as usize][v.voxel as usize])
+        .map_err(|e| e.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::math::{DVec3, I64Vec3, Interp};
+    use crate::tree::{ChannelSpec, Restriction, TreeSpec};
+
+    /// A 2×2×1-tile box of 1 m level-0 voxels with a flat liquid surface at `surface` (height
+    /// y) and a sphere collider channel.
+    fn scene(surface: f64) -> TileTree {
+        let spec = TreeSpec::new(DVec3::ZERO, 1.0, 3).unwrap();
+        let roots: Vec<I64Vec3> = vec![
+            I64Vec3::new(0, 0, 0),
+            I64Vec3::new(1, 0, 0),
+            I64Vec3::new(0, 1, 0),
+            I64Vec3::new(1, 1, 0),
+        ];
+        let mut tree = TileTree::new(spec, &roots).unwrap();
+        for name in ["phi", "ball"] {
+            tree.add_channel(ChannelSpec::new(
+                name,
+                1e3f32,
+                Restriction::Mean,
+                Interp::Linear,
+            ))
+            .unwrap();
+        }
+        fill(&mut tree, surface);
+        tree
+    }
+
+    /// The simulation box: the tiles inset by one level-0 voxel.
+    fn domain() -> Aabb {
+        Aabb::new(DVec3::new(1.0, 1.0, 1.0), DVec3::new(9.0, 9.0, 4.0))
+    }
+
+    fn fill(tree: &mut TileTree, surface: f64) {
+        tree.fill(|p| (p.y - surface) as f32, "phi").unwrap();
+        tree.fill(
+            |p| ((p - DVec3::new(7.0, 7.0, 2.5)).length() - 1.0) as f32,
+            "ball",
+        )
+        .unwrap();
+    }
+
+    fn adaptive(colliders: Vec<ColliderBand>, min_liquid_level: u8) -> RefineCriterion {
+        RefineCriterion {
+            liquid_channel: "phi".into(),
+            domain: Some(domain()),
+            adaptivity: Adaptivity::Adaptive {
+                surface_band: 2.0,
+                finest_level: 2,
+                min_liquid_level,
+                colliders,
+            },
+        }
+    }
+
+    /// Refines to a fixed point (each call moves at most one level): the topology stops
+    /// changing (tiles the grading rule keeps may be coarsened and re-added every call).
+    fn settle(tree: &mut TileTree, c: &RefineCriterion, surface: f64) {
+        for _ in 0..8 {
+            let before = tree.topology().to_sets();
+            refine_tree(tree, c).unwrap();
+            fill(tree, surface);
+            if tree.topology().to_sets() == before {
+                return;
+            }
+        }
+        panic!("the criterion did not settle");
+    }
+
+    fn leaf_level_at(tree: &TileTree, p: DVec3) -> u8 {
+        tree.topology().locate(p).unwrap().0.level
+    }
+
+    #[test]
+    fn resolution_follows_the_surface_and_falls_off_with_distance() {
+        let mut tree = scene(4.6);
+        let c = adaptive(vec![], 0);
+        settle(&mut tree, &c, 4.6);
+        tree.topology().check_grading().unwrap();
+        assert_eq!(tree.topology().tiles_at(0), 4, "the domain must not grow");
+        // Bands of 2 voxels: level 2 (4 cm) within 8 cm of the surface, level 1 (20 cm)
+        // within 40 cm, level 0 beyond 2 m.
+        assert_eq!(leaf_level_at(&tree, DVec3::new(3.3, 4.61, 2.1)), 2);
+        assert_eq!(leaf_level_at(&tree, DVec3::new(3.3, 4.6 + 0.5, 2.1)), 1);
+        assert_eq!(leaf_level_at(&tree, DVec3::new(3.3, 1.5, 2.1)), 0);
+        // Every finest tile lies within the band (plus a tile of grading) of the surface.
+        let h2 = tree.spec().voxel_size(2);
+        assert!(tree.topology().tiles_at(2) > 0);
+        for id in tree.topology().level_tiles(2) {
+            let o = tree.topology().tile_origin_voxel(id).unwrap();
+            let y = tree.spec().voxel_centre(2, o).y;
+            assert!((y - 4.6).abs() < 12.0 * h2, "fine tile at y {y}");
+        }
+    }
+
+    #[test]
+    fn the_surface_moving_away_coarsens_and_uniform_switches_adaptivity_off() {
+        let mut tree = scene(4.6);
+        let c = adaptive(vec![], 0);
+        settle(&mut tree, &c, 4.6);
+        fill(&mut tree, 1.3);
+        settle(&mut tree, &c, 1.3);
+        // The old surface region is coarse again, the new one fine.
+        assert_eq!(leaf_level_at(&tree, DVec3::new(3.3, 4.61, 2.1)), 0);
+        assert_eq!(leaf_level_at(&tree, DVec3::new(3.3, 1.31, 2.1)), 2);
+        let u = RefineCriterion {
+            liquid_channel: "phi".into(),
+            adaptivity: Adaptivity::Uniform { level: 1 },
+            domain: None,
+        };
+        settle(&mut tree, &u, 1.3);
+        let stats = tree.level_stats();
+        assert_eq!(tree.topology().tiles_at(2), 0);
+        assert_eq!(stats[1].leaf_voxels, 10 * 10 * 5 * 125, "{stats:?}");
+    }
+
+    #[test]
+    fn colliders_and_depth_ask_for_their_own_levels() {
+        let mut tree = scene(4.6);
+        let c = adaptive(
+            vec![ColliderBand {
+                channel: "ball".into(),
+                band: 1.0,
+                finest_level: 1,
+            }],
+            1,
+        );
+        settle(&mut tree, &c, 4.6);
+        // On the ball's surface (above the liquid): level 1, not finer.
+        assert_eq!(leaf_level_at(&tree, DVec3::new(8.0, 7.0, 2.5)), 1);
+        // Deep in the liquid: the depth floor.
+        assert_eq!(leaf_level_at(&tree, DVec3::new(3.3, 1.5, 2.1)), 1);
+        // Far in air: coarse.
+        assert_eq!(leaf_level_at(&tree, DVec3::new(1.0, 9.5, 0.5)), 0);
+    }
+
+    #[test]
+    fn bad_criteria_are_named() {
+        let tree = scene(4.6);
+        let mut c = adaptive(vec![], 0);
+        c.liquid_channel = "nope".into();
+        assert!(c.validate(&tree).unwrap_err().contains("\"nope\""));
+        let c = adaptive(
+            vec![ColliderBand {
+                channel: "ball".into(),
+                band: -1.0,
+                finest_level: 2,
+            }],
+            0,
+        );
+        assert!(c.validate(&tree).unwrap_err().contains("ball"));
+        let c = RefineCriterion {
+            liquid_channel: "phi".into(),
+            adaptivity: Adaptivity::Uniform { level: 9 },
+            domain: None,
+        };
+        assert!(c.validate(&tree).unwrap_err().contains("finest level 2"));
+    }
+}
