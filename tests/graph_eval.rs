@@ -638,3 +638,59 @@ fn the_example_in_the_format_doc_runs() {
     assert!(dir.join("x.0023.json").is_file());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn an_unconnected_optional_engine_input_arrives_absent_and_a_connected_one_present() {
+    let reg = {
+        let mut reg = state_registry(Arc::new(AtomicUsize::new(0)));
+        let liquid = PortType::Engine(EngineKind::Liquid);
+        let probe = NodeSpec::new(
+            "test.optional_state",
+            "test",
+            "reports whether a state came",
+        )
+        .input(PortSpec::new("state", liquid).doc("optional"))
+        .output(PortSpec::new("steps", PortType::Int));
+        reg.register(floe::ops::Op::arc(probe, |_, i| match i.get(0)? {
+            Value::Engine(e) if e.is_absent() => {
+                assert!(e.get::<State>().is_none());
+                Ok(vec![Value::Int(-1)])
+            }
+            Value::Engine(e) => Ok(vec![Value::Int(
+                e.get::<State>().map_or(-2, |s| s.steps as i64),
+            )]),
+            _ => Err(NodeError::new("not an engine value")),
+        }))
+        .unwrap();
+        reg
+    };
+    let alone = plan(
+        &reg,
+        r#"{"format": "floe-graph", "version": 1,
+        "nodes": [{"id": "p", "type": "test.optional_state"}],
+        "terminals": {"steps": "p.steps"}}"#,
+    );
+    let mut ex = Executor::new(&alone, ExecOptions::default()).unwrap();
+    assert_eq!(
+        ex.run_frame(0).unwrap().terminals[0].1,
+        Some(Value::Int(-1))
+    );
+    let fed = plan(
+        &reg,
+        r#"{"format": "floe-graph", "version": 1,
+        "nodes": [{"id": "init", "type": "test.make_state"}, {"id": "a", "type": "test.step_state"},
+                  {"id": "p", "type": "test.optional_state"}],
+        "connections": [{"from": "init.state", "to": "a.state"}, {"from": "a.state", "to": "p.state"}],
+        "terminals": {"steps": "p.steps"}}"#,
+    );
+    let mut ex = Executor::new(&fed, ExecOptions::default()).unwrap();
+    assert_eq!(ex.run_frame(0).unwrap().terminals[0].1, Some(Value::Int(1)));
+    // A connection of the wrong engine kind is still a type error.
+    let text = r#"{"format": "floe-graph", "version": 1,
+        "nodes": [{"id": "t", "type": "tree.sphere_band", "params": {"radius": 1.0}},
+                  {"id": "p", "type": "test.optional_state"}],
+        "connections": [{"from": "t.tree", "to": "p.state"}],
+        "terminals": {"steps": "p.steps"}}"#;
+    let errs = floe::graph::compile_str(text, None, &reg).unwrap_err();
+    assert!(errs.iter().any(|e| e.to_string().contains("p")), "{errs:?}");
+}

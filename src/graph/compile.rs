@@ -27,7 +27,7 @@ use super::hash::StableHasher;
 use super::registry::{Entry, Registry};
 use super::spec::{NodeSpec, NodeType, PortSpec};
 use super::types::{Conversion, PortType};
-use super::value::Value;
+use super::value::{EngineValue, Value};
 
 /// A parameter or literal value: constant, or keyframed per frame.
 #[derive(Clone, Debug)]
@@ -1100,8 +1100,14 @@ impl Expander<'_> {
                     strong
                 };
                 let src = match srcs.as_slice() {
-                    [] => match &p.default {
-                        Some(d) if !p.required => InputSource::Value(Param::constant(d.clone())),
+                    [] => match (&p.default, p.ty) {
+                        (Some(d), _) if !p.required => {
+                            InputSource::Value(Param::constant(d.clone()))
+                        }
+                        // An optional engine input (a collider, an effect) left unconnected.
+                        (None, PortType::Engine(kind)) if !p.required => InputSource::Value(
+                            Param::constant(Value::Engine(EngineValue::absent(kind))),
+                        ),
                         _ => {
                             self.errors.push(
                                 at(GraphError::new(

@@ -17,6 +17,7 @@ fn port_row(s: &mut String, p: &PortSpec) {
     let default = match &p.default {
         Some(v) => format!("`{}`", v.to_plain_json()),
         None if p.required => "required".to_string(),
+        None if matches!(p.ty, super::types::PortType::Engine(_)) => "optional".to_string(),
         None => "—".to_string(),
     };
     let range = p

@@ -317,6 +317,9 @@ impl fmt::Display for Value {
     }
 }
 
+/// Payload of [`EngineValue::absent`].
+struct Absent;
+
 /// An opaque engine payload: a core module's type (a level set, a liquid state, ...) behind an
 /// `Arc`, tagged with its [`EngineKind`].
 ///
@@ -341,6 +344,26 @@ impl EngineValue {
             payload: Arc::new(payload),
             hash: 0,
         }
+    }
+
+    /// The value an optional engine input receives when nothing is connected: of the port's
+    /// kind, with no payload (`get` returns `None`, [`EngineValue::is_absent`] is true) and a
+    /// fixed hash, so caching treats "not connected" like any other constant.
+    pub fn absent(kind: EngineKind) -> Self {
+        let mut h = super::hash::StableHasher::new();
+        h.str("absent");
+        h.str(kind.name());
+        Self {
+            kind,
+            payload_type: "absent",
+            payload: Arc::new(Absent),
+            hash: h.finish(),
+        }
+    }
+
+    /// True for the value of an optional engine input left unconnected.
+    pub fn is_absent(&self) -> bool {
+        (*self.payload).is::<Absent>()
     }
 
     /// The engine kind.

@@ -53,6 +53,19 @@ fn engine_input<'a, T: std::any::Any + Send + Sync>(
     }
 }
 
+/// An optional engine input: `None` when it is left unconnected (the compiler passes an absent
+/// value of the port's kind), otherwise as [`engine_input`].
+fn engine_opt<'a, T: std::any::Any + Send + Sync>(
+    i: &'a Inputs<'_>,
+    idx: usize,
+    what: &str,
+) -> Result<Option<&'a T>, NodeError> {
+    match i.get(idx)? {
+        Value::Engine(e) if e.is_absent() => Ok(None),
+        _ => engine_input(i, idx, what).map(Some),
+    }
+}
+
 pub use self::tree::sphere_band_tree;
 pub use crate::io::write_atomic;
 

@@ -2,7 +2,7 @@
 //! liquid and solids drawn (`io::preview` renders; this adapts graph values to it).
 
 use super::write::frame_path;
-use super::{engine_input, tree::tree_input, Op};
+use super::{engine_opt, tree::tree_input, Op};
 use crate::graph::{EngineKind, NodeError, NodeSpec, PortSpec, PortType, Value};
 use crate::io::preview::{render_slice, SliceView, SolidSdf};
 use crate::io::{png_to_bytes, write_atomic};
@@ -24,9 +24,8 @@ pub(super) fn ops(out: &mut Vec<Op>) {
             .doc("the tree to draw"),
     )
     .input(
-        PortSpec::new("collider", PortType::Any)
-            .default_value(false)
-            .doc("a collider to draw at the current time (leave unconnected for none)"),
+        PortSpec::new("collider", PortType::Engine(EngineKind::Collider))
+            .doc("a collider to draw at the current time (optional)"),
     )
     .param(
         PortSpec::new("channel", PortType::String)
@@ -59,10 +58,7 @@ pub(super) fn ops(out: &mut Vec<Op>) {
     .time_dependent();
     out.push(Op::new(spec, |ctx, i| {
         let tree = tree_input(&i, 0)?;
-        let collider: Option<&Collider> = match i.get(1)? {
-            Value::Bool(false) => None,
-            _ => Some(engine_input::<Collider>(&i, 1, "a collider")?),
-        };
+        let collider: Option<&Collider> = engine_opt(&i, 1, "a collider")?;
         let channel = i.param_string(0)?;
         let axis = match &*i.param_string(1)? {
             "x" => 0,
