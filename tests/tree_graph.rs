@@ -84,6 +84,19 @@ fn adaptive_sphere_samples_the_distance_and_counts_do_not_depend_on_threads() {
             "480×480 (a square domain)"
         );
         previews.push(png);
+        let csv = std::fs::read_to_string(dir.join("stats.csv")).expect("stats table");
+        let lines: Vec<&str> = csv.lines().collect();
+        assert_eq!(
+            lines[0],
+            "frame,time,leaf_voxels_level0,leaf_voxels_level1,leaf_voxels_level2,leaf_voxels_level3"
+        );
+        assert_eq!(lines.len(), 3, "a row per frame: {csv}");
+        for (k, l) in lines[1..].iter().enumerate() {
+            let cells: Vec<f64> = l.split(',').map(|c| c.parse().unwrap()).collect();
+            assert_eq!(cells[0], k as f64);
+            assert!((cells[1] - k as f64 / 24.0).abs() < 1e-12);
+            assert!(cells[2..].iter().all(|&v| v > 0.0), "{l}");
+        }
         let levels = values(dir.join("voxels_per_level.0000.json"));
         assert_eq!(levels.len(), 4, "{levels:?}");
         assert!(
@@ -119,6 +132,29 @@ fn adaptive_sphere_samples_the_distance_and_counts_do_not_depend_on_threads() {
         previews[0] == previews[1],
         "the preview depends on the thread count"
     );
+}
+
+#[test]
+fn a_stats_table_with_too_few_column_names_names_the_node_and_the_counts() {
+    let dir = temp("bad_columns");
+    let out = graphrun(&[
+        "run",
+        "graphs/adaptive_sphere.json",
+        "--frames",
+        "0",
+        "--quiet",
+        "--set",
+        r#"level_names.value=["a","b","c"]"#,
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("write_stats") && err.contains("3 names but 4 values"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
