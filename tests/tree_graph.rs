@@ -134,9 +134,10 @@ fn adaptive_sphere_samples_the_distance_and_counts_do_not_depend_on_threads() {
     );
 }
 
-#[test]
-fn a_stats_table_with_too_few_column_names_names_the_node_and_the_counts() {
-    let dir = temp("bad_columns");
+/// Runs frame 0 of the main graph with one `--set` override that must fail; the message must
+/// contain every needle.
+fn fails_with(name: &str, set: &str, needles: &[&str]) {
+    let dir = temp(name);
     let out = graphrun(&[
         "run",
         "graphs/adaptive_sphere.json",
@@ -144,61 +145,39 @@ fn a_stats_table_with_too_few_column_names_names_the_node_and_the_counts() {
         "0",
         "--quiet",
         "--set",
-        r#"level_names.value=["a","b","c"]"#,
+        set,
         "--out",
         dir.to_str().unwrap(),
     ]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("write_stats") && err.contains("3 names but 4 values"),
-        "{err}"
-    );
-    let _ = std::fs::remove_dir_all(&dir);
-}
-
-#[test]
-fn a_bad_preview_axis_names_the_node_and_the_parameter() {
-    let dir = temp("bad_axis");
-    let out = graphrun(&[
-        "run",
-        "graphs/adaptive_sphere.json",
-        "--frames",
-        "0",
-        "--quiet",
-        "--set",
-        "preview.axis=w",
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("preview") && err.contains("axis"), "{err}");
+    for n in needles {
+        assert!(err.contains(n), "expected {n:?} in: {err}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn sampling_a_missing_channel_names_the_node_and_the_channel() {
-    let dir = temp("bad_channel");
-    let out = graphrun(&[
-        "run",
-        "graphs/adaptive_sphere.json",
-        "--frames",
-        "0",
-        "--quiet",
-        "--set",
+    fails_with(
+        "bad_channel",
         "linear.channel=velocity",
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("linear") && err.contains("tree.sample"),
-        "{err}"
+        &["linear", "tree.sample", "velocity"],
     );
-    assert!(err.contains("velocity"), "{err}");
-    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_stats_table_with_too_few_column_names_names_the_node_and_the_counts() {
+    fails_with(
+        "bad_columns",
+        r#"level_names.value=["a","b","c"]"#,
+        &["write_stats", "3 names but 4 values"],
+    );
+}
+
+#[test]
+fn a_bad_preview_axis_names_the_node_and_the_parameter() {
+    fails_with("bad_axis", "preview.axis=w", &["preview", "axis"]);
 }
 
 fn terminal(stdout: &str, frame: u32, name: &str) -> f64 {
