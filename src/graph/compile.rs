@@ -920,13 +920,15 @@ impl Expander<'_> {
         map
     }
 
-    fn resolve_out(
+    /// Splits `endpoint` and finds its node; reports a malformed endpoint or an unknown node.
+    /// `None` also for a node already reported as unknown.
+    fn endpoint<'m, 'e>(
         &mut self,
-        endpoint: &str,
-        map: &BTreeMap<String, Resolved>,
+        endpoint: &'e str,
+        map: &'m BTreeMap<String, Resolved>,
         ctx: &Ctx,
         pos: Option<(usize, usize)>,
-    ) -> Option<(usize, usize, PortType)> {
+    ) -> Option<(&'e str, &'e str, &'m Resolved)> {
         let Some((id, port)) = split_endpoint(endpoint) else {
             self.errors.push(ctx.err(
                 ErrorKind::BadEndpoint,
@@ -941,47 +943,67 @@ impl Expander<'_> {
                 None
             }
             Some(Resolved::Unknown) => None,
-            Some(Resolved::Op(n)) => {
-                let spec = self.nodes[*n].op.spec();
+            Some(r) => Some((id, port, r)),
+        }
+    }
+
+    /// Reports that node `id` (of type `spec`) has no `kind` port named `port`.
+    #[allow(clippy::too_many_arguments)]
+    fn no_port(
+        &mut self,
+        ctx: &Ctx,
+        pos: Option<(usize, usize)>,
+        id: &str,
+        spec: &NodeSpec,
+        kind: &str,
+        port: &str,
+        hint: &str,
+        ports: &[PortSpec],
+    ) {
+        let e = ctx
+            .err(
+                ErrorKind::UnknownPort,
+                format!(
+                    "{} has no {kind} \"{port}\"{hint} ({kind}s: {})",
+                    spec.name,
+                    port_names(ports)
+                ),
+                pos,
+            )
+            .node(id)
+            .port(port);
+        self.errors.push(e);
+    }
+
+    fn resolve_out(
+        &mut self,
+        endpoint: &str,
+        map: &BTreeMap<String, Resolved>,
+        ctx: &Ctx,
+        pos: Option<(usize, usize)>,
+    ) -> Option<(usize, usize, PortType)> {
+        let (id, port, r) = self.endpoint(endpoint, map, ctx, pos)?;
+        match r {
+            Resolved::Op(n) => {
+                let op = self.nodes[*n].op.clone();
+                let spec = op.spec();
                 match spec.output_index(port) {
                     Some(p) => Some((*n, p, spec.outputs[p].ty)),
                     None => {
-                        let e = ctx
-                            .err(
-                                ErrorKind::UnknownPort,
-                                format!(
-                                    "{} has no output \"{port}\" (outputs: {})",
-                                    spec.name,
-                                    port_names(&spec.outputs)
-                                ),
-                                pos,
-                            )
-                            .node(&self.nodes[*n].id)
-                            .port(port);
-                        self.errors.push(e);
+                        let flat = self.nodes[*n].id.clone();
+                        self.no_port(ctx, pos, &flat, spec, "output", port, "", &spec.outputs);
                         None
                     }
                 }
             }
-            Some(Resolved::Compound { spec, outs, .. }) => match spec.output_index(port) {
+            Resolved::Compound { spec, outs, .. } => match spec.output_index(port) {
                 Some(p) => outs[p],
                 None => {
-                    self.errors.push(
-                        ctx.err(
-                            ErrorKind::UnknownPort,
-                            format!(
-                                "{} has no output \"{port}\" (outputs: {})",
-                                spec.name,
-                                port_names(&spec.outputs)
-                            ),
-                            pos,
-                        )
-                        .node(id)
-                        .port(port),
-                    );
+                    self.no_port(ctx, pos, id, spec, "output", port, "", &spec.outputs);
                     None
                 }
             },
+            Resolved::Unknown => None,
         }
     }
 
@@ -992,66 +1014,33 @@ impl Expander<'_> {
         ctx: &Ctx,
         pos: Option<(usize, usize)>,
     ) -> Option<(Vec<(usize, usize)>, PortType)> {
-        let Some((id, port)) = split_endpoint(endpoint) else {
-            self.errors.push(ctx.err(
-                ErrorKind::BadEndpoint,
-                format!("\"{endpoint}\" is not of the form \"node.port\""),
-                pos,
-            ));
-            return None;
-        };
-        match map.get(id) {
-            None => {
-                self.errors.push(unknown_node(ctx, endpoint, map, pos));
-                None
-            }
-            Some(Resolved::Unknown) => None,
-            Some(Resolved::Op(n)) => {
-                let spec = self.nodes[*n].op.spec();
+        let (id, port, r) = self.endpoint(endpoint, map, ctx, pos)?;
+        match r {
+            Resolved::Op(n) => {
+                let op = self.nodes[*n].op.clone();
+                let spec = op.spec();
                 match spec.input_index(port) {
                     Some(p) => Some((vec![(*n, p)], spec.inputs[p].ty)),
                     None => {
                         let hint = if spec.param_index(port).is_some() {
-                            " (it is a parameter: set it in \"params\")".to_string()
+                            " (it is a parameter: set it in \"params\")"
                         } else {
-                            String::new()
+                            ""
                         };
-                        let e = ctx
-                            .err(
-                                ErrorKind::UnknownPort,
-                                format!(
-                                    "{} has no input \"{port}\"{hint} (inputs: {})",
-                                    spec.name,
-                                    port_names(&spec.inputs)
-                                ),
-                                pos,
-                            )
-                            .node(&self.nodes[*n].id)
-                            .port(port);
-                        self.errors.push(e);
+                        let flat = self.nodes[*n].id.clone();
+                        self.no_port(ctx, pos, &flat, spec, "input", port, hint, &spec.inputs);
                         None
                     }
                 }
             }
-            Some(Resolved::Compound { spec, ins, .. }) => match spec.input_index(port) {
+            Resolved::Compound { spec, ins, .. } => match spec.input_index(port) {
                 Some(p) => Some((ins[p].clone(), spec.inputs[p].ty)),
                 None => {
-                    self.errors.push(
-                        ctx.err(
-                            ErrorKind::UnknownPort,
-                            format!(
-                                "{} has no input \"{port}\" (inputs: {})",
-                                spec.name,
-                                port_names(&spec.inputs)
-                            ),
-                            pos,
-                        )
-                        .node(id)
-                        .port(port),
-                    );
+                    self.no_port(ctx, pos, id, spec, "input", port, "", &spec.inputs);
                     None
                 }
             },
+            Resolved::Unknown => None,
         }
     }
 
