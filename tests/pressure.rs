@@ -112,9 +112,10 @@ struct Errors {
 }
 
 /// Solves A p = −∇²p_exact V with the ghost-fluid Dirichlet condition on the sphere.
-fn poisson_errors(t: &TileTree) -> Errors {
+fn poisson_errors(t: &TileTree, jump_interpolation: bool) -> Errors {
     let opts = PressureOptions {
         rel_tol: 1e-10,
+        jump_interpolation,
         ..PressureOptions::default()
     };
     let sys = PressureSystem::assemble(&problem(t, false, None), &opts).unwrap();
@@ -233,33 +234,37 @@ fn poisson_on_a_sphere_converges_uniform_and_across_jumps() {
                 sphere_phi,
                 None,
             );
-            poisson_errors(&t)
+            poisson_errors(&t, true)
         })
         .collect();
     print_table("uniform", &uniform);
-    // Adaptive: level 0 at N = 10, 15, 20, refined 5x in the quarter x > 0, y > 0, so jump
-    // planes x = 0 and y = 0 (and their edge) cut the liquid where the gradient is large.
+    // Adaptive: level 0 at N = 20, 30, 40, refined 5x in the box x > 0.2, |y|, |z| < 0.2
+    // (bounds on grid lines of all three resolutions), so jump planes cut the liquid and the
+    // sphere where the gradient is largest. Also with the plain Losasso coupling, to compare.
+    let adaptive_tree = |n: i64| {
+        tree(
+            origin,
+            2.0 / (5 * n) as f64,
+            2,
+            [n; 3],
+            |v| {
+                v.level == 0 && v.centre.x > 0.2 && v.centre.y.abs() < 0.2 && v.centre.z.abs() < 0.2
+            },
+            sphere_phi,
+            None,
+        )
+    };
     let adaptive: Vec<Errors> = [4i64, 6, 8]
         .iter()
-        .map(|&n| {
-            let t = tree(
-                origin,
-                2.0 / (5 * n) as f64,
-                2,
-                [n; 3],
-                |v| {
-                    v.level == 0
-                        && v.centre.x > 0.2
-                        && v.centre.y.abs() < 0.2
-                        && v.centre.z.abs() < 0.2
-                },
-                sphere_phi,
-                None,
-            );
-            poisson_errors(&t)
-        })
+        .map(|&n| poisson_errors(&adaptive_tree(n), true))
         .collect();
     print_table("adaptive", &adaptive);
+    let losasso: Vec<Errors> = [4i64, 6, 8]
+        .iter()
+        .map(|&n| poisson_errors(&adaptive_tree(n), false))
+        .collect();
+    print_table("adaptive, plain Losasso coupling", &losasso);
+    assert!(losasso[2].g_jump_inner > 2.0 * adaptive[2].g_jump_inner);
     let rate = |rows: &[Errors], f: fn(&Errors) -> f64| {
         order(f(&rows[0]), f(&rows[2]), rows[0].h, rows[2].h)
     };

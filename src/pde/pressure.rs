@@ -61,6 +61,10 @@ pub struct PressureOptions {
     /// Smallest ghost-fluid interface fraction θ (keeps `1/θ` bounded; 0 < θ_min ≤ 1).
     pub theta_min: f64,
     pub preconditioner: PressurePreconditioner,
+    /// Across a resolution jump, interpolate the coarse pressures to each fine face's lateral
+    /// position (true, the default: consistent in ∇p), or take the coarse voxel's own value
+    /// (false: the plain Losasso et al. 2004 coupling, kept for comparison).
+    pub jump_interpolation: bool,
 }
 
 impl Default for PressureOptions {
@@ -70,6 +74,7 @@ impl Default for PressureOptions {
             max_iter: 500,
             theta_min: 0.01,
             preconditioner: PressurePreconditioner::Amg,
+            jump_interpolation: true,
         }
     }
 }
@@ -206,6 +211,7 @@ struct Ctx<'a> {
     solid: Option<&'a Channel<f32>>,
     partition: &'a TreePartition,
     theta_min: f64,
+    jump_interpolation: bool,
 }
 
 impl Ctx<'_> {
@@ -272,7 +278,7 @@ impl Ctx<'_> {
         let mut nl = 0;
         for b in [(axis + 1) % 3, (axis + 2) % 3] {
             let o = g_fine[b] - 5 * floor_div(g_fine[b], 5) - 2;
-            if o != 0 {
+            if o != 0 && self.jump_interpolation {
                 laterals[nl] = (b, o.unsigned_abs() as f64 / 5.0, o.signum());
                 nl += 1;
             }
@@ -608,6 +614,7 @@ impl PressureSystem {
             solid,
             partition: &partition,
             theta_min: options.theta_min,
+            jump_interpolation: options.jump_interpolation,
         };
         let tiles = partition.num_blocks();
         let built: Vec<[Vec<RowBuild>; FACE_BLOCKS_PER_TILE]> = (0..tiles)
