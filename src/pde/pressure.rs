@@ -232,8 +232,8 @@ impl Ctx<'_> {
     }
 
     /// The side of a face at level-`tile.level` coordinate `g`; `None` when that voxel is
-    /// refined (the face is then represented at the finer level). `lateral` is the fine
-    /// coordinate of the face across its normal (for the interpolation on a coarse side).
+    /// refined (the face is then represented at the finer level). `g` also gives the fine face's
+    /// lateral position for the interpolation on a coarse side; `axis` is the face normal.
     fn side(&self, tile: TileId, g: I64Vec3, axis: usize) -> Option<Side> {
         match cover(self.topo, tile, g) {
             Cover::Same { refined: true, .. } => None,
@@ -488,8 +488,8 @@ impl Ctx<'_> {
         out
     }
 
-    /// Whether the tile or one of its 26 same-level neighbours, its parent's neighbourhood
-    /// or its children hold an unknown (otherwise none of its faces touches liquid).
+    /// Whether the tile, one of its 26 same-level neighbours (slot 13 is the tile itself) or a
+    /// tile around its parent holds an unknown; otherwise none of its faces has a liquid side.
     fn near_liquid(&self, tile: TileId) -> bool {
         let has = |t: TileId| {
             self.partition
