@@ -10,6 +10,7 @@ pub mod flip;
 pub mod levelset;
 pub mod math;
 pub mod mesh;
+pub mod pde;
 pub mod sparse;
 pub mod tree;
 
