@@ -4,14 +4,19 @@
 //! Every primitive's distance is exact (Euclidean, negative inside). A uniformly scaled,
 //! rotated and translated primitive stays exact: `d(p) = s · d_local(R⁻¹(p − x) / s)`.
 //! Non-uniform scale is not offered, because it would make the distance only a bound.
+//! A triangle mesh ([`Primitive::Mesh`]) is a primitive too: its distance is the exact distance
+//! to the nearest triangle, signed by the generalised winding number (see `mesh_sdf`).
 
+use std::sync::Arc;
+
+use super::mesh_sdf::{sample_mesh_sdf, MeshSdf};
 use super::LevelSetError;
 use crate::math::{DVec3, I64Vec3, Interp};
 use crate::tree::{ChannelSpec, Restriction, TileTree, TreeSpec};
 pub use glam::DQuat;
 
-/// An analytic shape in its local frame (centred at the origin; axes along local y).
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// A shape in its local frame (analytic ones centred at the origin, axes along local y).
+#[derive(Clone, Debug, PartialEq)]
 pub enum Primitive {
     Sphere {
         radius: f64,
@@ -39,6 +44,9 @@ pub enum Primitive {
     Plane {
         normal: DVec3,
     },
+    /// A triangle mesh in its own coordinates, shared (building its hierarchy is the costly
+    /// part, so animated copies of a collider share one).
+    Mesh(Arc<MeshSdf>),
 }
 
 impl Primitive {
@@ -77,6 +85,8 @@ impl Primitive {
                 pos("minor", minor)
             }
             Self::Plane { normal } => pos("normal length", normal.length()),
+            // Checked when the mesh was built (at least one triangle, finite positions).
+            Self::Mesh(_) => Ok(()),
         }
     }
 
@@ -108,6 +118,7 @@ impl Primitive {
                 (r * r + p.y * p.y).sqrt() - minor
             }
             Self::Plane { normal } => normal.normalize().dot(p),
+            Self::Mesh(ref mesh) => mesh.signed_distance(p),
         }
     }
 }
@@ -172,7 +183,7 @@ impl Motion {
 }
 
 /// A primitive with its motion: the "collider SDF" node's payload.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct Collider {
     pub shape: Primitive,
     pub motion: Motion,
@@ -195,6 +206,15 @@ impl Collider {
     pub fn distance(&self, p: DVec3, t: f64) -> f64 {
         let tr = self.motion.at(t);
         tr.scale * self.shape.distance(tr.to_local(p))
+    }
+    /// Whether the collider's surface at time `t` comes within distance `r` of world point
+    /// `p`. For a mesh this stops at the first triangle in reach and skips the sign.
+    pub fn surface_within(&self, p: DVec3, t: f64, r: f64) -> bool {
+        let tr = self.motion.at(t);
+        match &self.shape {
+            Primitive::Mesh(mesh) => mesh.surface_within(tr.to_local(p), r / tr.scale),
+            shape => (tr.scale * shape.distance(tr.to_local(p))).abs() < r,
+        }
     }
     /// Velocity of the collider's material at world point `p` and time `t`:
     /// `v + ω × r + (ṡ/s) r`, with `r = p − translation(t)`.
@@ -223,7 +243,11 @@ pub fn sample_collider(
             Interp::Linear,
         ))?;
     }
-    tree.fill(|p| collider.distance(p, t) as f32, name)?;
+    match &collider.shape {
+        // Per tile, each voxel's nearest-triangle search starts from its neighbour's.
+        Primitive::Mesh(mesh) => sample_mesh_sdf(tree, name, mesh, &collider.motion.at(t))?,
+        _ => tree.fill(|p| collider.distance(p, t) as f32, name)?,
+    }
     Ok(())
 }
 
@@ -246,7 +270,7 @@ pub fn collider_tree(
         });
     }
     let mut tree = TileTree::build(spec, roots, |v| {
-        collider.distance(v.centre, t).abs() < band * v.size
+        collider.surface_within(v.centre, t, band * v.size)
     })?;
     sample_collider(&mut tree, name, collider, t)?;
     Ok(tree)

@@ -1,8 +1,9 @@
 //! Level sets on the tile tree: adaptive fast-sweeping redistancing (`redistance`) and
 //! extension of channels along the normals (`extend`), CSG (`csg`), offsets and smoothing
 //! (`offset`, `smooth`), measures (`measure`: volume and area) and animated collider SDFs
-//! (`Collider`, `collider_tree`, `sample_collider`), and particles → level set
-//! (`particles_to_levelset`).
+//! (`Collider`, `collider_tree`, `sample_collider`), triangle meshes → signed distance
+//! (`MeshSdf`, `sample_mesh_sdf`; a mesh is also a collider primitive), and particles → level
+//! set (`particles_to_levelset`).
 //!
 //! Everything works on the adaptive tree directly, level by level, through haloed tiles —
 //! never through a uniform narrow band. A level set is an `f32` channel, negative inside
@@ -28,12 +29,14 @@
 
 mod collider;
 mod extend;
+mod mesh_sdf;
 mod ops;
 mod particles;
 mod redistance;
 
 pub use collider::{collider_tree, sample_collider, Collider, DQuat, Motion, Primitive, Transform};
 pub use extend::{extend, ExtendOptions, Side};
+pub use mesh_sdf::{sample_mesh_sdf, MeshSdf, FAR_FIELD_BETA};
 pub use ops::{csg, measure, offset, smooth, CsgOp, Measures};
 pub use particles::{particles_to_levelset, ParticleOptions};
 pub use redistance::{redistance, LevelReport, RedistanceOptions};
