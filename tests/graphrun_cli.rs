@@ -31,6 +31,7 @@ fn every_example_graph_checks() {
     for e in std::fs::read_dir(Path::new(ROOT).join("graphs"))
         .unwrap()
         .flatten()
+        .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
     {
         let p = e.path();
         let out = graphrun(&["check", p.to_str().unwrap()]);
@@ -52,6 +53,7 @@ fn every_example_graph_runs_with_no_lua_warning() {
     for e in std::fs::read_dir(Path::new(ROOT).join("graphs"))
         .unwrap()
         .flatten()
+        .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
     {
         let p = e.path();
         let stem = p.file_stem().unwrap().to_string_lossy().into_owned();

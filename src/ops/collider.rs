@@ -1,8 +1,12 @@
-//! Collider SDF operators: analytic primitives with an animated rigid motion (the `collider`
-//! engine value), their distance and velocity at points, their band tree, and level-set
-//! measures. Adapters over `crate::levelset`; no geometry is computed here.
+//! Collider SDF operators: analytic primitives and triangle meshes read from OBJ/PLY with an
+//! animated rigid motion (the `collider` engine value), their distance and velocity at points,
+//! their band tree, and level-set measures. Adapters over `crate::levelset`; no geometry is
+//! computed here.
 
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::SystemTime;
 
 use glam::EulerRot;
 
@@ -11,7 +15,10 @@ use super::{engine_input, Op};
 use crate::graph::{
     EngineKind, EngineValue, EvalContext, Inputs, NodeError, NodeSpec, PortSpec, PortType, Value,
 };
-use crate::levelset::{collider_tree, measure, Collider, DQuat, Motion, Primitive, Transform};
+use crate::io::{read_obj, read_ply_mesh, TriMesh};
+use crate::levelset::{
+    collider_tree, measure, Collider, DQuat, MeshSdf, Motion, Primitive, Transform,
+};
 use crate::math::DVec3;
 use crate::tree::TreeSpec;
 
@@ -111,6 +118,69 @@ fn primitive_op(
     })
 }
 
+/// Reads an OBJ or PLY mesh by its extension; errors name the parameter and the file.
+pub(super) fn read_mesh_file(path: &Path) -> Result<TriMesh, NodeError> {
+    let ext = path
+        .extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_default();
+    let read = match ext.as_str() {
+        "obj" => read_obj(path),
+        "ply" => read_ply_mesh(path),
+        _ => {
+            return Err(NodeError::new(format!(
+                "parameter file \"{}\": expected a .obj or .ply file",
+                path.display()
+            )))
+        }
+    };
+    read.map_err(|e| NodeError::new(format!("parameter file: cannot read the mesh: {e}")))
+}
+
+/// Prepared meshes by file, reused while the file's length and modification time are
+/// unchanged: an animated `collider.mesh` re-evaluates every frame, but reads its file once.
+#[derive(Default)]
+struct MeshCache {
+    entries: Mutex<HashMap<PathBuf, (u64, Option<SystemTime>, Arc<MeshSdf>)>>,
+}
+
+/// Files remembered at once (a graph rarely reads more meshes than this).
+const MESH_CACHE_FILES: usize = 16;
+
+impl MeshCache {
+    fn get(&self, path: &Path) -> Result<Arc<MeshSdf>, NodeError> {
+        let meta = std::fs::metadata(path).map_err(|e| {
+            NodeError::new(format!(
+                "parameter file \"{}\": cannot read the mesh: {e}",
+                path.display()
+            ))
+        })?;
+        let stamp = (meta.len(), meta.modified().ok());
+        if let Ok(map) = self.entries.lock() {
+            if let Some((len, time, sdf)) = map.get(path) {
+                if (*len, *time) == stamp && stamp.1.is_some() {
+                    return Ok(sdf.clone());
+                }
+            }
+        }
+        let mesh = read_mesh_file(path)?;
+        let sdf = Arc::new(MeshSdf::new(&mesh.positions, &mesh.triangles).map_err(|e| {
+            let why = match e {
+                crate::levelset::LevelSetError::BadParameter { why, .. } => why,
+                other => other.to_string(),
+            };
+            NodeError::new(format!("parameter file \"{}\": {why}", path.display()))
+        })?);
+        if let Ok(mut map) = self.entries.lock() {
+            if map.len() >= MESH_CACHE_FILES {
+                map.clear();
+            }
+            map.insert(path.to_path_buf(), (stamp.0, stamp.1, sdf.clone()));
+        }
+        Ok(sdf)
+    }
+}
+
 fn length(name: &str, default: f64, doc: &str) -> PortSpec {
     PortSpec::new(name, PortType::Float)
         .default_value(default)
@@ -196,6 +266,33 @@ pub(super) fn ops(out: &mut Vec<Op>) {
             .doc("outward normal in the local frame (normalised on use)")],
         |i| Ok(Primitive::Plane { normal: i.vec3(0)? }),
     ));
+
+    let mesh = NodeSpec::new(
+        "collider.mesh",
+        "collider",
+        "A triangle-mesh collider read from an OBJ or PLY file (relative paths from the working \
+         directory): exact distance to the nearest triangle, negative where the generalised \
+         winding number exceeds ½, so meshes with holes still have an inside. The file is read \
+         once and reused while it is unchanged.",
+    )
+    .param(
+        PortSpec::new("file", PortType::String)
+            .required()
+            .doc("path of a .obj or .ply triangle mesh (in the collider's local frame)"),
+    );
+    let cache = MeshCache::default();
+    out.push(Op::new(with_motion(mesh), move |_, i| {
+        let file = i.param_string(0)?;
+        let collider = Collider {
+            shape: Primitive::Mesh(cache.get(Path::new(&*file))?),
+            motion: motion(&i, 0)?,
+        };
+        collider.validate(0.0).map_err(err)?;
+        Ok(vec![Value::Engine(EngineValue::new(
+            EngineKind::Collider,
+            collider,
+        ))])
+    }));
 
     let distance = NodeSpec::new(
         "collider.distance",

@@ -1,6 +1,7 @@
 //! Built-in operators: constants, arithmetic and vector math, frame/time, comparisons,
-//! switches, arrays, text, file writers, the tile-tree nodes (`tree.*`), and collider SDFs and level-set
-//! measures (`collider.*`, `levelset.*`). Each operator is a plain function with its port
+//! switches, arrays, text, file writers, the tile-tree nodes (`tree.*`), collider SDFs (analytic
+//! and triangle meshes) and level-set measures (`collider.*`, `levelset.*`), and surface
+//! meshes with their mesh and particle writers (`mesh.*`, `export.*`). Each operator is a plain function with its port
 //! declaration beside it; [`register_builtins`] adds them all to a registry (no global state,
 //! nothing registered before `main`).
 //!
@@ -21,6 +22,7 @@ mod arrays;
 mod collider;
 mod compare;
 mod constants;
+mod export;
 mod math;
 mod text;
 mod time;
@@ -111,6 +113,7 @@ pub fn builtins() -> Vec<Op> {
     text::ops(&mut ops);
     tree::ops(&mut ops);
     collider::ops(&mut ops);
+    export::ops(&mut ops);
     write::ops(&mut ops);
     ops
 }
