@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use floe::levelset::{
     collider_tree, sample_mesh_sdf, Collider, DQuat, LevelSetError, MeshSdf, Motion, Primitive,
-    Transform,
+    Transform, EXACT_VOXELS, FAR_RELATIVE,
 };
 use floe::math::{voxel_local, DVec3, I64Vec3, Vec3};
 use floe::tree::{TileTree, TreeSpec};
@@ -138,6 +138,24 @@ fn each_voxel(tree: &TileTree, mut f: impl FnMut(u8, DVec3, f32)) {
     }
 }
 
+/// Checks a stored distance `d` at level `l` against `exact` (allowing `tol`): equal within
+/// the exact band, a lower bound within `FAR_RELATIVE` beyond it. Returns whether the voxel is
+/// in the exact band.
+fn check(tree: &TileTree, l: u8, x: DVec3, d: f32, exact: f64, tol: f64) -> bool {
+    let band = (1.0 - FAR_RELATIVE) * EXACT_VOXELS * tree.spec().voxel_size(l);
+    let d = d as f64;
+    if exact.abs() + tol <= band {
+        assert!((d - exact).abs() <= tol, "level {l} at {x}: {d} vs {exact}");
+        true
+    } else {
+        assert!(
+            d.abs() <= exact.abs() + tol && d.abs() >= (1.0 - FAR_RELATIVE) * exact.abs() - tol,
+            "level {l} at {x}: {d} vs {exact} (beyond the exact band)"
+        );
+        false
+    }
+}
+
 fn placed(shape: Primitive, base: Transform) -> Collider {
     Collider {
         shape,
@@ -173,11 +191,12 @@ fn cube_mesh_matches_the_analytic_box() {
         let e = exact.distance(x, 0.0);
         let err = (d as f64 - e).abs();
         // f32 storage: a relative error of a few ulps.
-        assert!(err < 1e-6 * (1.0 + e.abs()), "level {l} at {x}: {d} vs {e}");
+        if check(&tree, l, x, d, e, 1e-6 * (1.0 + e.abs())) {
+            worst = worst.max(err);
+        }
         if e.abs() > 1e-6 {
             assert_eq!(d < 0.0, e < 0.0, "sign at {x}: {d} vs {e}");
         }
-        worst = worst.max(err);
         if e.abs() < finest {
             worst_near = worst_near.max(err);
             near += 1;
@@ -186,7 +205,7 @@ fn cube_mesh_matches_the_analytic_box() {
     });
     assert!(near > 10_000, "{near} voxels near the surface");
     println!(
-        "cube mesh vs box: {n} voxels, max |error| {worst:.2e} m; {near} voxels within 1 finest \
+        "cube mesh vs box: {n} voxels, max |error| in the exact band {worst:.2e} m; {near} voxels within 1 finest \
          voxels of the surface: max |error| {:.2e} finest voxels",
         worst_near / finest
     );
@@ -210,7 +229,7 @@ fn cube_with_a_hole_still_has_an_inside() {
     let finest = tree.spec().voxel_size(2);
     let (mut n, mut wrong, mut worst_far_side) = (0, 0, 0f64);
     let mut closest_wrong = f64::INFINITY;
-    each_voxel(&tree, |_, x, d| {
+    each_voxel(&tree, |l, x, d| {
         let e = closed.distance(x, 0.0);
         n += 1;
         if (d < 0.0) != (e < 0.0) && e.abs() > 1e-6 {
@@ -218,7 +237,7 @@ fn cube_with_a_hole_still_has_an_inside() {
             closest_wrong = closest_wrong.min(e.abs());
         }
         // On the closed side the nearest point of the box is on a face the mesh still has.
-        if x.x < 0.0 {
+        if x.x < 0.0 && check(&tree, l, x, d, e, 1e-6) {
             worst_far_side = worst_far_side.max((d as f64 - e).abs());
         }
     });
@@ -268,11 +287,12 @@ fn icosphere_matches_the_sphere_within_its_facet_gap() {
     each_voxel(&tree, |l, x, d| {
         let e = sphere.distance(x, 0.0);
         let err = (d as f64 - e).abs();
-        assert!(err <= bound, "level {l} at {x}: {d} vs {e} (gap {bound})");
+        if check(&tree, l, x, d, e, bound) {
+            worst = worst.max(err);
+        }
         if e.abs() > bound {
             assert_eq!(d < 0.0, e < 0.0, "sign at {x}");
         }
-        worst = worst.max(err);
         if e.abs() < finest {
             near += 1;
             worst_near = worst_near.max(err);
@@ -280,7 +300,7 @@ fn icosphere_matches_the_sphere_within_its_facet_gap() {
     });
     println!(
         "icosphere (5120 triangles) vs sphere: facet gap {:.3} finest voxels; max |error| \
-         {:.3} finest voxels everywhere, {:.3} within 1 voxel of the surface ({near} voxels)",
+         {:.3} finest voxels in the exact band, {:.3} within 1 voxel of the surface ({near} voxels)",
         bound / finest,
         worst / finest,
         worst_near / finest

@@ -41,6 +41,11 @@ const LEAF_SIZE: usize = 4;
 /// A cluster's far-field expansion is used when the query point is more than this many
 /// cluster radii from the cluster's centre (Barill et al. use 2).
 pub const FAR_FIELD_BETA: f64 = 2.0;
+/// [`sample_mesh_sdf`] computes the exact distance out to this many voxels of each voxel's own
+/// level; farther out it may return a lower bound within [`FAR_RELATIVE`] of the distance.
+pub const EXACT_VOXELS: f64 = 8.0;
+/// Relative accuracy of the (conservative, never too large) distance beyond the exact band.
+pub const FAR_RELATIVE: f64 = 0.1;
 /// Deeper than any median-split hierarchy over `u32` triangles (depth ≤ 31) needs.
 const STACK: usize = 96;
 
@@ -161,7 +166,7 @@ impl MeshSdf {
 
     /// Distance from `p` to the nearest triangle.
     pub fn unsigned_distance(&self, p: DVec3) -> f64 {
-        self.nearest(p, 0).0.sqrt()
+        self.nearest(p, 0, f64::INFINITY, 0.0).0.sqrt()
     }
 
     /// The generalised winding number at `p`: 1 inside a closed outward-oriented mesh, 0
@@ -205,7 +210,21 @@ impl MeshSdf {
     /// this structure's order, as returned): returns the distance and the nearest triangle,
     /// which makes a good hint for a neighbouring point.
     pub fn signed_distance_from(&self, p: DVec3, hint: u32) -> (f64, u32) {
-        let (d2, t) = self.nearest(p, hint);
+        self.signed_distance_banded(p, hint, f64::INFINITY, 0.0)
+    }
+
+    /// [`Self::signed_distance_from`], exact where the distance is at most `exact_within`;
+    /// farther out the magnitude may be a lower bound `(1 − relative) d ≤ |result| ≤ d`. The
+    /// nearest-triangle search far from a surface (the middle of a sphere is equally far from
+    /// every triangle) otherwise visits most of the hierarchy.
+    pub fn signed_distance_banded(
+        &self,
+        p: DVec3,
+        hint: u32,
+        exact_within: f64,
+        relative: f64,
+    ) -> (f64, u32) {
+        let (d2, t) = self.nearest(p, hint, exact_within, relative);
         let d = d2.sqrt();
         let inside = self.winding_number(p) > 0.5;
         (if inside { -d } else { d }, t)
@@ -238,26 +257,35 @@ impl MeshSdf {
 
     /// Squared distance to the nearest triangle and its index, branch and bound from `hint`.
     /// The minimum is over exactly computed per-triangle values, so it does not depend on the
-    /// hint or the visiting order.
-    fn nearest(&self, p: DVec3, hint: u32) -> (f64, u32) {
+    /// hint or the visiting order. While the best distance exceeds `exact_within`, nodes
+    /// closer than the best by less than the factor `1 − relative` are skipped too; if such a
+    /// skip may have mattered, the result is shrunk by that factor, a lower bound.
+    fn nearest(&self, p: DVec3, hint: u32, exact_within: f64, relative: f64) -> (f64, u32) {
         let hint = if (hint as usize) < self.tris.len() {
             hint
         } else {
             0
         };
+        let exact2 = exact_within * exact_within;
+        let shrink2 = (1.0 - relative.clamp(0.0, 0.9)).powi(2);
         let mut best = tri_dist2(&self.tris[hint as usize], p);
         let mut best_t = hint;
+        let mut relaxed = false;
         let mut stack = [0u32; STACK];
-        let mut top = 0;
-        if box_dist2(&self.nodes[0], p) < best {
-            top = 1;
-        }
+        let mut top = 1;
+        stack[0] = 0;
         while top > 0 {
             top -= 1;
-            let node = self.nodes[stack[top] as usize];
-            if box_dist2(&node, p) >= best {
+            let n = stack[top] as usize;
+            let bd = box_dist2(&self.nodes[n], p);
+            if bd >= best {
                 continue;
             }
+            if best > exact2 && bd >= shrink2 * best {
+                relaxed = true;
+                continue;
+            }
+            let node = self.nodes[n];
             if node.count > 0 {
                 for t in node.start..node.start + node.count {
                     let d = tri_dist2(&self.tris[t as usize], p);
@@ -271,20 +299,16 @@ impl MeshSdf {
                 let da = box_dist2(&self.nodes[a as usize], p);
                 let db = box_dist2(&self.nodes[b as usize], p);
                 // Nearer child on top of the stack, so it is searched first.
-                let (near, dn, far, df) = if da <= db {
-                    (a, da, b, db)
-                } else {
-                    (b, db, a, da)
-                };
-                if df < best {
-                    stack[top] = far;
-                    top += 1;
-                }
-                if dn < best {
-                    stack[top] = near;
-                    top += 1;
-                }
+                let (near, far) = if da <= db { (a, b) } else { (b, a) };
+                stack[top] = far;
+                stack[top + 1] = near;
+                top += 2;
             }
+        }
+        // A skipped node was at least `shrink2 · best` away; if the best is below
+        // `shrink2 · exact2` no skip can have hidden a nearer triangle.
+        if relaxed && best > shrink2 * exact2 {
+            best *= shrink2;
         }
         (best, best_t)
     }
@@ -413,17 +437,23 @@ fn moments(nodes: &[Node], tris: &[[Vec3; 3]]) -> Vec<Moments> {
         ms[n] = m;
     }
     ms.iter()
-        .map(|m| {
+        .enumerate()
+        .map(|(n, m)| {
             let mut first = [0f32; 9];
             for k in 0..3 {
                 for j in 0..3 {
                     first[3 * k + j] = m.first[k][j] as f32;
                 }
             }
+            // The merged radius grows with every level; the box's farthest corner also
+            // bounds every vertex, and is tighter high up in the hierarchy.
+            let (lo, hi) = (d3(nodes[n].lo), d3(nodes[n].hi));
+            let corner = (m.centre - lo).abs().max((hi - m.centre).abs()).length();
+            let radius = m.radius.min(corner);
             Moments {
                 centre: m.centre.as_vec3(),
                 // Rounding the centre to f32 moves it by < 1 ulp: widen the radius to cover it.
-                radius: (m.radius * (1.0 + 1e-6) + 1e-30) as f32,
+                radius: (radius * (1.0 + 1e-6) + 1e-30) as f32,
                 dipole: m.dipole.as_vec3(),
                 first,
             }
@@ -524,7 +554,10 @@ fn seg_dist2(a: DVec3, b: DVec3, p: DVec3) -> f64 {
 /// Writes the signed distance of `mesh` placed by `placement` (world = translation + rotation
 /// · scale · local) into every voxel (level of detail included) of the `f32` channel `name`,
 /// creating it (background 1e30, Mean, Linear) if missing. Tiles of each level in parallel;
-/// the values do not depend on the thread count.
+/// the values do not depend on the thread count. The distance is exact within
+/// [`EXACT_VOXELS`] voxels (of the voxel's own level) of the surface; farther out it is a lower
+/// bound within [`FAR_RELATIVE`] of the distance (conservative: never too large). The sign is
+/// the winding number's everywhere.
 pub fn sample_mesh_sdf(
     tree: &mut TileTree,
     name: &str,
@@ -547,6 +580,7 @@ pub fn sample_mesh_sdf(
         ))?;
     }
     let spec = *tree.spec();
+    let exact_local = EXACT_VOXELS / s;
     for level in 0..spec.levels {
         let topo = tree.topology();
         let origins = topo
@@ -558,7 +592,12 @@ pub fn sample_mesh_sdf(
             let mut hint = 0;
             for (v, x) in block.iter_mut().enumerate() {
                 let p = spec.voxel_centre(level, origin + voxel_local(v));
-                let (d, t) = mesh.signed_distance_from(placement.to_local(p), hint);
+                let (d, t) = mesh.signed_distance_banded(
+                    placement.to_local(p),
+                    hint,
+                    exact_local * spec.voxel_size(level),
+                    FAR_RELATIVE,
+                );
                 hint = t;
                 *x = (s * d) as f32;
             }
