@@ -141,8 +141,11 @@ pub(super) fn read_mesh_file(path: &Path) -> Result<TriMesh, NodeError> {
 /// unchanged: an animated `collider.mesh` re-evaluates every frame, but reads its file once.
 #[derive(Default)]
 struct MeshCache {
-    entries: Mutex<HashMap<PathBuf, (u64, Option<SystemTime>, Arc<MeshSdf>)>>,
+    entries: Mutex<HashMap<PathBuf, CachedMesh>>,
 }
+
+/// A prepared mesh with the file length and modification time it was read at.
+type CachedMesh = (u64, Option<SystemTime>, Arc<MeshSdf>);
 
 /// Files remembered at once (a graph rarely reads more meshes than this).
 const MESH_CACHE_FILES: usize = 16;
