@@ -10,11 +10,12 @@
 //! starting its nearest-triangle search from its predecessor's triangle. The result is a pure
 //! function of the voxel centre, so it is identical at any thread count.
 //!
-//! Accuracy: the distance is exact (f64 arithmetic on the f32 vertices) at every voxel, near
-//! and far; only the sign is approximated, and only far from the surface (a cluster of
-//! triangles is replaced by its dipole and first moment when the query is more than
-//! [`FAR_FIELD_BETA`] cluster radii away), where the winding number of a closed mesh is 0 or 1
-//! and the expansion error is a few hundredths.
+//! Accuracy: point queries give the exact distance (f64 arithmetic on the f32 vertices);
+//! [`sample_mesh_sdf`] is exact within [`EXACT_VOXELS`] voxels of the surface (at each voxel's
+//! level) and a lower bound within [`FAR_RELATIVE`] beyond. The winding number is exact for
+//! clusters near the query and replaced by a cluster's dipole and first moment when the query
+//! is more than [`FAR_FIELD_BETA`] cluster radii away (an error of a few hundredths, against
+//! the 0 / 1 of a closed mesh).
 //!
 //! ```
 //! use floe::levelset::MeshSdf;
