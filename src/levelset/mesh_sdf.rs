@@ -190,7 +190,7 @@ impl MeshSdf {
             let node = self.nodes[n];
             if node.count > 0 {
                 for t in &self.tris[node.start as usize..(node.start + node.count) as usize] {
-                    w += solid_angle(t, p);
+                    w += triangle_winding(t, p);
                 }
             } else {
                 stack[top] = node.start;
@@ -477,6 +477,27 @@ fn far_field(m: &Moments, x: DVec3, d: f64) -> f64 {
         }
     }
     dip + trace * d3inv - 3.0 * xmx * d3inv / (d * d)
+}
+
+/// A triangle's solid angle from `q`: its dipole at the centroid when `q` is more than
+/// [`FAR_FIELD_BETA`] circumradii away (the first moment about the centroid vanishes, so this
+/// is the same first-order expansion as for clusters), exact otherwise.
+#[inline]
+fn triangle_winding(t: &[Vec3; 3], q: DVec3) -> f64 {
+    let (a, b, c) = (d3(t[0]), d3(t[1]), d3(t[2]));
+    let centre = (a + b + c) / 3.0;
+    let r2 = (a - centre)
+        .length_squared()
+        .max((b - centre).length_squared())
+        .max((c - centre).length_squared());
+    let x = centre - q;
+    let d2 = x.length_squared();
+    if d2 > FAR_FIELD_BETA * FAR_FIELD_BETA * r2 {
+        let area = 0.5 * (b - a).cross(c - a);
+        area.dot(x) / (d2 * d2.sqrt())
+    } else {
+        solid_angle(t, q)
+    }
 }
 
 /// Signed solid angle of a triangle seen from `q` (Van Oosterom & Strackee 1983): positive
