@@ -9,6 +9,7 @@
 pub mod levelset;
 pub mod math;
 pub mod mesh;
+pub mod particles;
 pub mod sparse;
 pub mod tree;
 

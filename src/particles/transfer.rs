@@ -1,0 +1,393 @@
+//! Particle → grid (P2G) as a lock-free gather per destination tile, and grid → particle
+//! (G2P) updates: PIC, FLIP with a blend ratio, APIC.
+
+use super::sample::{check_faces, FaceField};
+use super::storage::{split_lengths, Blocking, Particles, AFFINE};
+use super::ParticleError;
+use crate::math::{floor_div3, voxel_index, voxel_local, DVec3, I64Vec3, Vec3, TILE, TILE_VOXELS};
+use crate::tree::face::{face_index, FaceBlock, FaceChannel, FACE_BLOCK};
+use crate::tree::{neighbor_slot, slot_offset, TileId, Topology, NONE};
+use rayon::prelude::*;
+use std::ops::Range;
+
+/// The result of [`p2g`]: the face velocities and the weight sum behind each face: the
+/// particle-volume-weighted hat integral in units of the face's voxel volume, about 1 where the
+/// hat is filled with liquid particles, less near the surface, zero where no particle lies
+/// within the hat (the step extrapolates into those faces). Both are
+/// restricted (level of detail) and their mirrors are in sync.
+#[derive(Clone, Debug)]
+pub struct Grid {
+    pub velocity: FaceChannel,
+    pub weight: FaceChannel,
+}
+
+/// How [`g2p`] updates particle velocities from the grid.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Transfer {
+    /// The grid velocity at the particle.
+    Pic,
+    /// `ratio · (v_p + u_new − u_old) + (1 − ratio) · u_new` (ratio in [0, 1]; 1 is pure
+    /// FLIP, 0 is PIC).
+    Flip { ratio: f32 },
+    /// The grid velocity and its gradient, stored in the affine columns [`AFFINE`] that
+    /// [`p2g`] with `affine = true` uses.
+    Apic,
+}
+
+const FULL: u128 = (1u128 << TILE_VOXELS) - 1;
+
+/// Local coordinate `q` (each component in −1..=5, relative to the tile) to the index of the
+/// 7³ neighbourhood buffer.
+#[inline]
+fn ring_index(q: I64Vec3) -> usize {
+    (((q.z + 1) * 7 + (q.y + 1)) * 7 + (q.x + 1)) as usize
+}
+
+/// Calls `f` with the particle range and level of every leaf voxel in the subtree of `id`.
+fn subtree(topo: &Topology, b: &Blocking, id: TileId, f: &mut impl FnMut(Range<usize>, u8)) {
+    let mask = topo.child_mask(id).unwrap_or(0);
+    for v in 0..TILE_VOXELS {
+        if mask >> v & 1 == 0 {
+            f(b.voxel(id, v), id.level);
+        } else if let Ok(Some(c)) = topo.child(id, v as u8) {
+            subtree(topo, b, c, f);
+        }
+    }
+}
+
+/// Particles → faces. Every authoritative face at level l (a face between two leaves of level
+/// l, or between a level-l leaf and a coarser leaf) gathers the particles within its level-l
+/// trilinear hat, whichever leaf tile they live in (same level, coarser or finer), and takes
+/// the weighted mean of their velocity component, each particle weighted by its hat value times
+/// its share of its leaf voxel's volume (voxel volume / particles in the voxel); with `affine`, APIC's `v_a + c_a·(x_f − x_p)`
+/// from the [`AFFINE`] columns (missing columns count as zero). Faces touching a refined voxel
+/// are then filled by [`FaceChannel::restrict`] (the mean of the 25 fine faces).
+///
+/// Each destination tile accumulates into its own buffer, so no locks and no atomics; the
+/// particle order is fixed by the blocking, so the result is independent of the thread count.
+pub fn p2g(particles: &Particles, topo: &Topology, affine: bool) -> Result<Grid, ParticleError> {
+    let b = particles.blocking_for(topo)?;
+    let aff = if affine { particles.affine() } else { None };
+    let mut velocity = FaceChannel::new("velocity", topo, 0.0);
+    let mut weight = FaceChannel::new("weight", topo, 0.0);
+    let spec = *topo.spec();
+    for l in 0..topo.num_levels() {
+        let h = spec.voxel_size(l);
+        velocity
+            .level_mut(l)
+            .par_iter_mut()
+            .zip(weight.level_mut(l).par_iter_mut())
+            .enumerate()
+            .for_each(|(i, (vb, wb))| {
+                let id = TileId::new(l, i as u32);
+                gather_tile(particles, aff, b, topo, id, h, vb, wb);
+            });
+    }
+    velocity.restrict(topo);
+    weight.restrict(topo);
+    Ok(Grid { velocity, weight })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn gather_tile(
+    particles: &Particles,
+    aff: Option<[&[Vec3]; 3]>,
+    b: &Blocking,
+    topo: &Topology,
+    id: TileId,
+    h: f64,
+    vb: &mut FaceBlock,
+    wb: &mut FaceBlock,
+) {
+    let mask = topo.child_mask(id).unwrap_or(FULL);
+    if mask == FULL {
+        return;
+    }
+    let Ok(&nb) = topo.neighbors(id) else { return };
+    let masks: [u128; 27] = std::array::from_fn(|s| {
+        if nb[s] == NONE {
+            0
+        } else {
+            topo.child_mask(TileId::new(id.level, nb[s])).unwrap_or(0)
+        }
+    });
+    let refined = |q: I64Vec3| -> bool {
+        let tq = floor_div3(q, TILE);
+        let s = neighbor_slot(tq);
+        let lq = q - tq * TILE;
+        nb[s] != NONE && masks[s] >> voxel_index(lq.x, lq.y, lq.z) & 1 == 1
+    };
+    // Authoritative faces and the voxels their hats reach (7³ around the tile).
+    let mut auth = [false; FACE_BLOCK];
+    let mut reach = [false; 343];
+    for axis in 0..3 {
+        let mut up = I64Vec3::ZERO;
+        up[axis] = 1;
+        let last = if nb[neighbor_slot(up)] == NONE { 5 } else { 4 };
+        for z in 0..5 + up.z {
+            for y in 0..5 + up.y {
+                for x in 0..5 + up.x {
+                    let c = I64Vec3::new(x, y, z);
+                    if c[axis] > last || refined(c) || refined(c - up) {
+                        continue;
+                    }
+                    auth[face_index(axis, x, y, z)] = true;
+                    let (b1, b2) = ((axis + 1) % 3, (axis + 2) % 3);
+                    for da in -1..=0 {
+                        for d1 in -1..=1 {
+                            for d2 in -1..=1 {
+                                let mut q = c;
+                                q[axis] += da;
+                                q[b1] += d1;
+                                q[b2] += d2;
+                                reach[ring_index(q)] = true;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let origin_voxel = topo.tile_origin_voxel(id).unwrap_or(I64Vec3::ZERO);
+    let spec = topo.spec();
+    let base = spec.origin + origin_voxel.as_dvec3() * h;
+    let mut acc = [[0.0f64; 2]; FACE_BLOCK];
+    let pos = &particles.positions;
+    let vel = &particles.velocities;
+    // A particle stands for an equal share of its leaf voxel's volume (in level-l voxels), so
+    // the 125× denser particles of a finer neighbour do not outweigh coarse ones: the weighted
+    // mean is a quadrature of the velocity over the hat, whatever the levels it covers.
+    let mut add = |r: Range<usize>, level: u8| {
+        if r.is_empty() {
+            return;
+        }
+        let vol = 125f64.powi(id.level as i32 - level as i32) / r.len() as f64;
+        for i in r {
+            let x = (pos[i].as_dvec3() - base) / h;
+            if x.min_element() < -1.0 || x.max_element() > 6.0 {
+                continue;
+            }
+            for axis in 0..3 {
+                let mut lo = I64Vec3::ZERO;
+                let mut t = DVec3::ZERO;
+                for d in 0..3 {
+                    let y = if d == axis { x[d] } else { x[d] - 0.5 };
+                    let f = y.floor();
+                    lo[d] = f as i64;
+                    t[d] = y - f;
+                }
+                let va = vel[i][axis] as f64;
+                let c = aff.map(|a| a[axis][i].as_dvec3());
+                for k in 0..2i64 {
+                    let z = lo.z + k;
+                    let wz = if k == 0 { 1.0 - t.z } else { t.z };
+                    for j in 0..2i64 {
+                        let y = lo.y + j;
+                        let wy = if j == 0 { 1.0 - t.y } else { t.y };
+                        for ii in 0..2i64 {
+                            let xx = lo.x + ii;
+                            let c3 = I64Vec3::new(xx, y, z);
+                            let mut top = I64Vec3::splat(4);
+                            top[axis] = 5;
+                            if c3.min_element() < 0 || c3.cmpgt(top).any() {
+                                continue;
+                            }
+                            let wx = if ii == 0 { 1.0 - t.x } else { t.x };
+                            let w = wx * wy * wz * vol;
+                            if w == 0.0 {
+                                continue;
+                            }
+                            let mut u = va;
+                            if let Some(c) = c {
+                                let mut fp = c3.as_dvec3() + DVec3::splat(0.5);
+                                fp[axis] -= 0.5;
+                                u += c.dot((fp - x) * h);
+                            }
+                            let a = &mut acc[face_index(axis, xx, y, z)];
+                            a[0] += w * u;
+                            a[1] += w;
+                        }
+                    }
+                }
+            }
+        }
+    };
+    for (s, &n) in nb.iter().enumerate() {
+        let d = slot_offset(s);
+        if n != NONE {
+            let nid = TileId::new(id.level, n);
+            for v in 0..TILE_VOXELS {
+                let q = d * TILE + voxel_local(v);
+                if q.min_element() < -1 || q.max_element() > 5 || !reach[ring_index(q)] {
+                    continue;
+                }
+                if masks[s] >> v & 1 == 0 {
+                    add(b.voxel(nid, v), id.level);
+                } else if let Ok(Some(c)) = topo.child(nid, v as u8) {
+                    subtree(topo, b, c, &mut add);
+                }
+            }
+        } else if id.level > 0 {
+            // The region is a coarser leaf: the level-(l−1) voxel this absent tile would
+            // refine (a tile's coordinate is its parent voxel's coordinate).
+            let any = (0..TILE_VOXELS).any(|v| {
+                let q = d * TILE + voxel_local(v);
+                q.min_element() >= -1 && q.max_element() <= 5 && reach[ring_index(q)]
+            });
+            if !any {
+                continue;
+            }
+            let g = origin_voxel / TILE + d;
+            let tc = floor_div3(g, TILE);
+            if let Some(p) = topo.find_tile(id.level - 1, tc) {
+                let lv = g - tc * TILE;
+                let v = voxel_index(lv.x, lv.y, lv.z);
+                if topo.child_mask(p).unwrap_or(0) >> v & 1 == 0 {
+                    add(b.voxel(p, v), id.level - 1);
+                }
+            }
+        }
+    }
+    for f in 0..FACE_BLOCK {
+        let [wu, w] = acc[f];
+        if auth[f] && w > 0.0 {
+            vb[f] = (wu / w) as f32;
+            wb[f] = w as f32;
+        }
+    }
+}
+
+/// Grid → particles: new velocities (and for APIC the affine columns, added if missing) from
+/// the interpolant of `new` ([`FaceField`]); FLIP also needs `old`, the field P2G produced
+/// before forces and pressure.
+pub fn g2p(
+    particles: &mut Particles,
+    topo: &Topology,
+    new: &FaceChannel,
+    old: Option<&FaceChannel>,
+    transfer: Transfer,
+) -> Result<(), ParticleError> {
+    particles.blocking_for(topo)?;
+    let new_field = FaceField::new(topo, new)?;
+    let ratio = match transfer {
+        Transfer::Flip { ratio } => {
+            if !(0.0..=1.0).contains(&ratio) {
+                return Err(ParticleError::BadParameter {
+                    name: "flip ratio",
+                    why: format!("must be in [0, 1], got {ratio}"),
+                });
+            }
+            if old.is_none() {
+                return Err(ParticleError::BadParameter {
+                    name: "old",
+                    why: "FLIP needs the grid velocity before the update".into(),
+                });
+            }
+            ratio as f64
+        }
+        _ => 0.0,
+    };
+    let old_field = match (transfer, old) {
+        (Transfer::Flip { .. }, Some(o)) => Some(FaceField::new(topo, o)?),
+        _ => None,
+    };
+    let apic = transfer == Transfer::Apic;
+    if apic {
+        particles.add_affine()?;
+    }
+    let b = particles.blocking_for(topo)?.clone();
+    let tiles: Vec<(TileId, usize)> = (0..topo.num_levels())
+        .flat_map(|l| topo.level_tiles(l))
+        .map(|id| (id, b.tile(id).len()))
+        .collect();
+    let pos = &particles.positions;
+    let n = pos.len();
+    let mut out = vec![[Vec3::ZERO; 4]; if apic { n } else { 0 }];
+    let mut vel = std::mem::take(&mut particles.velocities);
+    {
+        let vs = split_lengths(&mut vel, tiles.iter().map(|t| t.1));
+        let os = split_lengths(&mut out, tiles.iter().map(|t| if apic { t.1 } else { 0 }));
+        vs.into_par_iter()
+            .zip(os)
+            .zip(tiles.par_iter())
+            .for_each_init(
+                || (new_field.sampler(), old_field.as_ref().map(|f| f.sampler())),
+                |(sn, so), ((vs, os), &(id, _))| {
+                    let r0 = b.tile(id).start;
+                    for v in 0..TILE_VOXELS {
+                        for i in b.voxel(id, v) {
+                            let p = pos[i].as_dvec3();
+                            let k = i - r0;
+                            if apic {
+                                let mut g = [DVec3::ZERO; 3];
+                                let u = sn.sample_in(id, v as u8, p, Some(&mut g));
+                                vs[k] = u.as_vec3();
+                                os[k] =
+                                    [u.as_vec3(), g[0].as_vec3(), g[1].as_vec3(), g[2].as_vec3()];
+                            } else {
+                                let u = sn.sample_in(id, v as u8, p, None);
+                                vs[k] = match so {
+                                    Some(so) => {
+                                        let u0 = so.sample_in(id, v as u8, p, None);
+                                        let flip = vs[k].as_dvec3() + u - u0;
+                                        (flip * ratio + u * (1.0 - ratio)).as_vec3()
+                                    }
+                                    None => u.as_vec3(),
+                                };
+                            }
+                        }
+                    }
+                },
+            );
+    }
+    particles.velocities = vel;
+    if apic {
+        for (a, name) in AFFINE.iter().enumerate() {
+            let col = particles.vector_mut(name)?;
+            col.par_iter_mut()
+                .zip(out.par_iter())
+                .for_each(|(c, o)| *c = o[a + 1]);
+        }
+    }
+    Ok(())
+}
+
+/// The largest face speed of a face channel: the length of the vector of per-axis maxima of
+/// |value| over every face of every level (an upper bound of the grid speed). A non-finite
+/// value is an error naming its level and tile.
+pub fn max_face_speed(topo: &Topology, faces: &FaceChannel) -> Result<f64, ParticleError> {
+    check_faces(topo, faces)?;
+    let mut m = [0.0f32; 3];
+    for l in 0..topo.num_levels() {
+        let per: Vec<Result<[f32; 3], u32>> = faces
+            .level(l)
+            .par_iter()
+            .enumerate()
+            .map(|(t, blk)| {
+                let mut m = [0.0f32; 3];
+                for (a, ma) in m.iter_mut().enumerate() {
+                    for &v in &blk[a * 150..(a + 1) * 150] {
+                        if !v.is_finite() {
+                            return Err(t as u32);
+                        }
+                        *ma = ma.max(v.abs());
+                    }
+                }
+                Ok(m)
+            })
+            .collect();
+        for r in per {
+            match r {
+                Ok(t) => (0..3).for_each(|a| m[a] = m[a].max(t[a])),
+                Err(tile) => {
+                    return Err(ParticleError::NonFiniteVelocity {
+                        channel: faces.name().to_string(),
+                        level: l,
+                        tile,
+                    })
+                }
+            }
+        }
+    }
+    Ok(DVec3::new(m[0] as f64, m[1] as f64, m[2] as f64).length())
+}

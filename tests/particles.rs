@@ -1,0 +1,583 @@
+//! Adaptive particles: re-blocking, reseed/delete bands, transfers across resolution jumps,
+//! advection, collider projection and bad input (issue 8, "Adaptive particles").
+
+use floe::math::{DVec3, I64Vec3, Vec3};
+use floe::particles::{
+    advect, g2p, p2g, reseed, AdvectOptions, FaceField, Liquid, ParticleError, Particles,
+    ReseedOptions, Scheme, Transfer, AFFINE,
+};
+use floe::tree::face::FaceChannel;
+use floe::tree::{TileId, TileTree, Topology, TreeSpec};
+
+const C: DVec3 = DVec3::new(2.5, 2.5, 2.5);
+
+/// One level-0 tile ([0,5]³, h0 = 1); level 1 within 1.2 of the centre, level 2 within 0.3 of
+/// (2.5, 2.5, 2.1): leaves at all three levels, jumps 0→1 and 1→2.
+fn tree() -> TileTree {
+    let spec = TreeSpec::new(DVec3::ZERO, 1.0, 3).unwrap();
+    TileTree::build(spec, &[I64Vec3::ZERO], |v| {
+        (v.level == 0 && (v.centre - C).length() < 1.2)
+            || (v.level == 1 && (v.centre - DVec3::new(2.5, 2.5, 2.1)).length() < 0.3)
+    })
+    .unwrap()
+}
+
+fn in_pool<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap()
+        .install(f)
+}
+
+/// Deterministic pseudo-random points in a box.
+fn points(n: usize, lo: DVec3, hi: DVec3, seed: u64) -> Vec<Vec3> {
+    let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+    let mut next = move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 11) as f64 / (1u64 << 53) as f64
+    };
+    (0..n)
+        .map(|_| (lo + DVec3::new(next(), next(), next()) * (hi - lo)).as_vec3())
+        .collect()
+}
+
+fn all_tiles(topo: &Topology) -> Vec<TileId> {
+    (0..topo.num_levels())
+        .flat_map(|l| topo.level_tiles(l))
+        .collect()
+}
+
+/// Every leaf voxel of every level has 8 particles in the band.
+fn seeded(topo: &Topology) -> Particles {
+    let mut p = Particles::new();
+    p.reblock(topo).unwrap();
+    let zero = FaceChannel::new("u", topo, 0.0);
+    let opts = ReseedOptions::default();
+    reseed(&mut p, topo, &zero, &Liquid::Everywhere, &[], &opts).unwrap();
+    p
+}
+
+#[test]
+fn reblock_puts_every_particle_in_its_leaf_and_is_deterministic() {
+    let t = tree();
+    let topo = t.topology();
+    let mut pos = points(60_000, DVec3::splat(-0.5), DVec3::splat(5.5), 1);
+    pos[7] = Vec3::new(f32::NAN, 1.0, 1.0);
+    pos[9] = Vec3::new(1.0, f32::INFINITY, 1.0);
+    let outside = pos
+        .iter()
+        .filter(|p| p.is_finite() && (p.min_element() < 0.0 || p.max_element() >= 5.0))
+        .count();
+    let vel: Vec<Vec3> = (0..pos.len()).map(|i| Vec3::splat(i as f32)).collect();
+    let mut runs = Vec::new();
+    for threads in [1, 2] {
+        let mut p = Particles::from_positions(pos.clone(), vel.clone()).unwrap();
+        p.add_scalar("id", 0.0).unwrap();
+        for (i, x) in p.scalar_mut("id").unwrap().iter_mut().enumerate() {
+            *x = i as f32;
+        }
+        let stats = in_pool(threads, || p.reblock(topo)).unwrap();
+        assert_eq!(stats.dropped_nonfinite, 2);
+        assert_eq!(stats.dropped_outside, outside);
+        assert_eq!(stats.kept + stats.dropped_outside + 2, pos.len());
+        assert_eq!(p.len(), stats.kept);
+        runs.push(p);
+    }
+    assert_eq!(runs[0], runs[1], "order differs between 1 and 2 threads");
+    let p = &runs[0];
+    // Every particle lies in the voxel whose range holds it; ranges tile the arrays.
+    let mut seen = 0;
+    let mut per_level = [0usize; 3];
+    for id in all_tiles(topo) {
+        for v in 0..125u8 {
+            let r = p.voxel_range(topo, id, v).unwrap();
+            assert_eq!(r.start, seen);
+            seen = r.end;
+            for i in r.clone() {
+                let got = topo.locate(p.positions()[i].as_dvec3()).unwrap();
+                assert_eq!(got, (id, v), "particle {i}");
+                per_level[id.level as usize] += 1;
+            }
+            // Stable: ties keep the original order, and attributes moved with the particle.
+            let ids = &p.scalar("id").unwrap()[r.clone()];
+            assert!(ids.windows(2).all(|w| w[0] < w[1]));
+            for i in r {
+                assert_eq!(p.velocities()[i].x, p.scalar("id").unwrap()[i]);
+            }
+        }
+    }
+    assert_eq!(seen, p.len());
+    assert!(per_level.iter().all(|&n| n > 0), "{per_level:?}");
+    // Re-blocking a blocked store changes nothing.
+    let mut q = p.clone();
+    q.reblock(topo).unwrap();
+    assert_eq!(&q, p);
+}
+
+#[test]
+fn reseed_and_delete_keep_counts_in_band_at_every_level_only_in_liquid() {
+    let t = tree();
+    let topo = t.topology();
+    let spec = *topo.spec();
+    // Dense clumps and empty regions: 30 000 particles crowded into x < 2.6, none elsewhere.
+    let pos = points(
+        30_000,
+        DVec3::new(1.0, 1.0, 1.0),
+        DVec3::new(2.6, 4.0, 4.0),
+        3,
+    );
+    let mut p = Particles::from_positions(pos.clone(), vec![Vec3::ZERO; pos.len()]).unwrap();
+    p.reblock(topo).unwrap();
+    let before = p.clone();
+    let sdf = |x: DVec3| x.y - 3.0; // liquid below y = 3
+    let mut u = FaceChannel::new("u", topo, 0.0);
+    u.fill(topo, |a, _| a as f32 + 1.0);
+    let opts = ReseedOptions::default();
+    let run = |threads| {
+        let mut q = before.clone();
+        let s = in_pool(threads, || {
+            reseed(&mut q, topo, &u, &Liquid::Sdf(&sdf), &[], &opts).unwrap()
+        });
+        (q, s)
+    };
+    let (q, stats) = run(1);
+    let (q2, stats2) = run(2);
+    assert_eq!(q, q2, "reseed differs between 1 and 2 threads");
+    assert_eq!(stats, stats2);
+    assert!(stats.added > 1000 && stats.deleted > 1000, "{stats:?}");
+    assert_eq!(q.len(), before.len() + stats.added - stats.deleted);
+    let mut checked = [0usize; 3];
+    for id in all_tiles(topo) {
+        let mask = topo.child_mask(id).unwrap();
+        let o = topo.tile_origin_voxel(id).unwrap();
+        for v in 0..125u8 {
+            if mask >> v & 1 == 1 {
+                continue;
+            }
+            let local = floe::math::voxel_local(v as usize);
+            let centre = spec.voxel_centre(id.level, o + local);
+            let n = q.voxel_range(topo, id, v).unwrap().len();
+            let n0 = before.voxel_range(topo, id, v).unwrap().len();
+            if sdf(centre) < 0.0 {
+                assert!((4..=16).contains(&n), "level {} voxel {v}: {n}", id.level);
+                if !(4..=16).contains(&n0) {
+                    assert_eq!(n, 8, "a fixed voxel holds the target");
+                }
+                checked[id.level as usize] += 1;
+            } else {
+                assert_eq!(n, n0, "a dry voxel changed");
+            }
+            for i in q.voxel_range(topo, id, v).unwrap() {
+                assert_eq!(topo.locate(q.positions()[i].as_dvec3()), Some((id, v)));
+            }
+        }
+    }
+    assert!(checked.iter().all(|&c| c > 0), "{checked:?}");
+    // New particles carry the grid velocity ((1, 2, 3) inside, less within half a voxel of
+    // the domain edge where the field falls to zero); kept ones keep theirs (zero).
+    let fresh = q.velocities().iter().filter(|v| **v != Vec3::ZERO).count();
+    assert_eq!(fresh, stats.added);
+    let mut inner = q
+        .positions()
+        .iter()
+        .zip(q.velocities())
+        .filter(|(x, v)| **v != Vec3::ZERO && x.min_element() > 0.5 && x.max_element() < 4.5);
+    assert!(inner.clone().count() > stats.added / 2);
+    assert!(inner.all(|(_, v)| (*v - Vec3::new(1.0, 2.0, 3.0)).length() < 1e-5));
+    // Deletion thins the crowded sub-cells: within a thinned voxel, sub-cell counts differ by
+    // at most one from the most even split that the original counts allow.
+    let id = topo.locate(DVec3::new(1.5, 1.5, 1.5)).unwrap();
+    let r = q.voxel_range(topo, id.0, id.1).unwrap();
+    assert_eq!(r.len(), 8);
+    let mut sub = [0; 8];
+    let c = spec.voxel_centre(0, I64Vec3::new(1, 1, 1));
+    for i in r {
+        let x = q.positions()[i].as_dvec3();
+        sub[(x.x >= c.x) as usize | ((x.y >= c.y) as usize) << 1 | ((x.z >= c.z) as usize) << 2] +=
+            1;
+    }
+    assert!(sub.iter().all(|&s| s == 1), "{sub:?}");
+}
+
+/// A linear velocity field u = A x + b.
+fn linear(x: DVec3) -> DVec3 {
+    DVec3::new(
+        0.3 + 0.5 * x.x - 0.2 * x.y + 0.1 * x.z,
+        -0.4 + 0.1 * x.x + 0.3 * x.y - 0.25 * x.z,
+        0.2 - 0.15 * x.x + 0.05 * x.y + 0.4 * x.z,
+    )
+}
+fn gradient(a: usize) -> Vec3 {
+    [
+        Vec3::new(0.5, -0.2, 0.1),
+        Vec3::new(0.1, 0.3, -0.25),
+        Vec3::new(-0.15, 0.05, 0.4),
+    ][a]
+}
+
+/// Points on both sides of every resolution jump and elsewhere, away from the domain edge.
+fn probe_points() -> Vec<DVec3> {
+    let mut pts: Vec<DVec3> = points(4000, DVec3::splat(0.8), DVec3::splat(4.2), 11)
+        .iter()
+        .map(|p| p.as_dvec3())
+        .collect();
+    // Straddle the 0→1 jump plane near x = 1.5..3.5 and the 1→2 jump around (2.5,2.5,2.1).
+    for k in 0..200 {
+        let t = k as f64 / 200.0;
+        for e in [-1e-5, 1e-5] {
+            pts.push(DVec3::new(1.5 + e, 2.0 + t, 2.0 + 0.7 * t));
+            pts.push(DVec3::new(2.3 + 0.4 * t, 2.5 + 0.3 * t, 1.8 + e));
+        }
+    }
+    pts
+}
+
+#[test]
+fn interpolant_reproduces_constant_and_linear_fields_across_jumps_and_is_continuous() {
+    let t = tree();
+    let topo = t.topology();
+    let mut u = FaceChannel::new("u", topo, 0.0);
+    u.fill(topo, |a, x| linear(x)[a] as f32);
+    u.restrict(topo);
+    let field = FaceField::new(topo, &u).unwrap();
+    let mut s = field.sampler();
+    let pts = probe_points();
+    let mut worst = 0.0f64;
+    for &x in &pts {
+        let (v, g) = s.sample_with_gradient(x);
+        worst = worst.max((v - linear(x)).length());
+        for (a, ga) in g.iter().enumerate() {
+            assert!(
+                (*ga - gradient(a).as_dvec3()).length() < 1e-4,
+                "∇u{a} at {x}: {ga}"
+            );
+        }
+    }
+    assert!(worst < 2e-6, "linear field error {worst}");
+    // Continuity: both sides of each jump plane agree to the field's variation over 2e-4.
+    for q in pts[4000..].chunks(4) {
+        for (x, y) in [(q[0], q[2]), (q[1], q[3])] {
+            let (a, b) = (s.sample(x), s.sample(y));
+            assert!((a - b).length() < 1e-4, "{x} vs {y}");
+        }
+    }
+    // A field that is not linear: still continuous across the jumps.
+    let mut w = FaceChannel::new("w", topo, 0.0);
+    w.fill(topo, |a, x| {
+        ((x.x * 2.0).sin() + (x.y * x.z) + a as f64) as f32
+    });
+    w.restrict(topo);
+    let field = FaceField::new(topo, &w).unwrap();
+    let mut s = field.sampler();
+    for q in pts[4000..].chunks(4) {
+        for (x, y) in [(q[0], q[2]), (q[1], q[3])] {
+            let (a, b) = (s.sample(x), s.sample(y));
+            assert!((a - b).length() < 5e-4, "{x} vs {y}: {a} {b}");
+        }
+    }
+}
+
+#[test]
+fn p2g_then_g2p_reproduces_constant_and_linear_fields_across_jumps() {
+    let t = tree();
+    let topo = t.topology();
+    let mut p = seeded(topo);
+    let n = p.len();
+    assert!(n > 20_000, "{n}");
+    // One coarse voxel away from the domain edge (where faces see particles on one side).
+    let pts: Vec<DVec3> = probe_points()
+        .into_iter()
+        .filter(|x| x.min_element() > 1.0 && x.max_element() < 4.0)
+        .collect();
+    let errors = |p: &Particles, affine: bool| -> (f64, f64) {
+        let grid = p2g(p, topo, affine).unwrap();
+        let field = FaceField::new(topo, &grid.velocity).unwrap();
+        let mut s = field.sampler();
+        let (mut worst, mut sum) = (0.0f64, 0.0f64);
+        for &x in &pts {
+            let e = (s.sample(x) - linear(x)).length();
+            worst = worst.max(e);
+            sum += e;
+        }
+        (worst, sum / pts.len() as f64)
+    };
+    // Constant field, PIC weights: exact.
+    for v in p.velocities_mut() {
+        *v = Vec3::new(1.0, -2.0, 0.5);
+    }
+    let grid = p2g(&p, topo, false).unwrap();
+    let field = FaceField::new(topo, &grid.velocity).unwrap();
+    let mut s = field.sampler();
+    for &x in &pts {
+        let e = (s.sample(x) - DVec3::new(1.0, -2.0, 0.5)).length();
+        assert!(e < 1e-5, "constant field at {x}: error {e}");
+    }
+    // Every face inside the seeded region has weight.
+    for l in 0..topo.num_levels() {
+        assert!(grid.weight.level(l).iter().flatten().any(|&w| w > 0.0));
+    }
+    // Linear field: plain P2G is a weighted mean, biased by O(h |∇u|) where the particle
+    // distribution is one-sided; APIC's affine columns make it exact.
+    let pos: Vec<DVec3> = p.positions().iter().map(|x| x.as_dvec3()).collect();
+    for (v, x) in p.velocities_mut().iter_mut().zip(&pos) {
+        *v = linear(*x).as_vec3();
+    }
+    let (worst, mean) = errors(&p, false);
+    // Unweighted means (fine particles outweighing coarse ones 125:1) give 0.36 / 0.096 here.
+    assert!(
+        worst < 0.1 && mean < 0.02,
+        "PIC linear: worst {worst}, mean {mean}"
+    );
+    p.add_affine().unwrap();
+    for (a, name) in AFFINE.iter().enumerate() {
+        p.vector_mut(name).unwrap().fill(gradient(a));
+    }
+    let (worst, mean) = errors(&p, true);
+    assert!(worst < 2e-5, "APIC linear: worst {worst}, mean {mean}");
+    // G2P with APIC recovers the affine columns; P2G is the same at 1 and 2 threads.
+    let grid = p2g(&p, topo, true).unwrap();
+    let mut q = p.clone();
+    for name in AFFINE {
+        q.vector_mut(name).unwrap().fill(Vec3::ZERO);
+    }
+    g2p(&mut q, topo, &grid.velocity, None, Transfer::Apic).unwrap();
+    for (a, name) in AFFINE.iter().enumerate() {
+        for (c, x) in q.vector(name).unwrap().iter().zip(q.positions()) {
+            if x.min_element() > 1.0 && x.max_element() < 4.0 {
+                assert!((*c - gradient(a)).length() < 1e-3, "{name}: {c}");
+            }
+        }
+    }
+    let one = in_pool(1, || p2g(&p, topo, true).unwrap());
+    let two = in_pool(2, || p2g(&p, topo, true).unwrap());
+    for l in 0..topo.num_levels() {
+        assert_eq!(one.velocity.level(l), two.velocity.level(l));
+        assert_eq!(one.weight.level(l), two.weight.level(l));
+    }
+}
+
+#[test]
+fn flip_pic_blend() {
+    let t = tree();
+    let topo = t.topology();
+    let mut p = seeded(topo);
+    for v in p.velocities_mut() {
+        *v = Vec3::new(5.0, 0.0, 0.0);
+    }
+    let mut old = FaceChannel::new("old", topo, 0.0);
+    old.fill(topo, |a, _| if a == 1 { 1.0 } else { 0.0 });
+    let mut new = FaceChannel::new("new", topo, 0.0);
+    new.fill(topo, |a, _| if a == 1 { 3.0 } else { 0.0 });
+    // Away from the domain edge, where the field falls to zero within half a voxel.
+    let keep: Vec<usize> = (0..p.len())
+        .filter(|&i| {
+            let x = p.positions()[i];
+            x.min_element() > 1.0 && x.max_element() < 4.0
+        })
+        .collect();
+    let mut flip = p.clone();
+    g2p(
+        &mut flip,
+        topo,
+        &new,
+        Some(&old),
+        Transfer::Flip { ratio: 0.75 },
+    )
+    .unwrap();
+    // 0.75 · ((5,0,0) + (0,2,0)) + 0.25 · (0,3,0)
+    for &i in &keep {
+        let v = flip.velocities()[i];
+        assert!((v - Vec3::new(3.75, 2.25, 0.0)).length() < 1e-5, "{v}");
+    }
+    let mut pic = p.clone();
+    g2p(&mut pic, topo, &new, None, Transfer::Pic).unwrap();
+    for &i in &keep {
+        let v = pic.velocities()[i];
+        assert!((v - Vec3::new(0.0, 3.0, 0.0)).length() < 1e-5, "{v}");
+    }
+    let e = g2p(&mut p, topo, &new, None, Transfer::Flip { ratio: 0.9 }).unwrap_err();
+    assert!(matches!(e, ParticleError::BadParameter { name: "old", .. }));
+    let e = g2p(
+        &mut p,
+        topo,
+        &new,
+        Some(&old),
+        Transfer::Flip { ratio: 1.5 },
+    )
+    .unwrap_err();
+    assert!(matches!(e, ParticleError::BadParameter { .. }));
+}
+
+#[test]
+fn rigid_rotation_returns_particles_to_their_start() {
+    let t = tree();
+    let topo = t.topology();
+    let w = 2.0;
+    let mut u = FaceChannel::new("u", topo, 0.0);
+    // Rotation about the z axis through the centre: u = ω × (x − c).
+    u.fill(topo, |a, x| {
+        let d = x - C;
+        [-w * d.y, w * d.x, 0.0][a] as f32
+    });
+    u.restrict(topo);
+    let start: Vec<Vec3> = points(
+        3000,
+        DVec3::new(1.2, 1.2, 1.0),
+        DVec3::new(3.8, 3.8, 4.0),
+        5,
+    )
+    .into_iter()
+    .filter(|p| (p.as_dvec3() - C).truncate().length() < 1.3)
+    .collect();
+    for scheme in [Scheme::Rk2, Scheme::Rk3] {
+        let mut p =
+            Particles::from_positions(start.clone(), vec![Vec3::ZERO; start.len()]).unwrap();
+        p.add_scalar("id", 0.0).unwrap();
+        for (i, x) in p.scalar_mut("id").unwrap().iter_mut().enumerate() {
+            *x = i as f32;
+        }
+        p.reblock(topo).unwrap();
+        let opts = AdvectOptions {
+            scheme,
+            ..AdvectOptions::default()
+        };
+        let frames = 24;
+        let dt = std::f64::consts::TAU / w / frames as f64;
+        let mut substeps = 0;
+        for _ in 0..frames {
+            let s = advect(&mut p, topo, &u, dt, &[], &opts).unwrap();
+            substeps += s.substeps;
+            assert!(!p.is_blocked_for(topo));
+            assert_eq!(p.reblock(topo).unwrap().kept, start.len());
+        }
+        // CFL 1 on the finest voxel (0.04) at |u| ≤ ω · 2.5√2.
+        assert!(substeps > 24 * 15, "{substeps} substeps");
+        let ids = p.scalar("id").unwrap();
+        let worst = p
+            .positions()
+            .iter()
+            .zip(ids)
+            .map(|(x, &i)| (*x - start[i as usize]).length())
+            .fold(0.0f32, f32::max);
+        let tol = if scheme == Scheme::Rk2 { 2e-3 } else { 2e-4 };
+        assert!(worst < tol, "{scheme:?}: worst return error {worst}");
+    }
+}
+
+#[test]
+fn colliders_keep_particles_outside() {
+    let t = tree();
+    let topo = t.topology();
+    let mut u = FaceChannel::new("u", topo, 0.0);
+    u.fill(topo, |a, _| if a == 0 { 1.0 } else { 0.0 });
+    let centre = DVec3::new(3.0, 2.5, 2.5);
+    let sphere = move |x: DVec3| (x - centre).length() - 0.6;
+    let floor = |x: DVec3| x.z - 1.0;
+    // Particles upstream of the sphere and some starting inside it or below the floor.
+    let mut pos = points(
+        6000,
+        DVec3::new(1.0, 1.8, 0.8),
+        DVec3::new(3.0, 3.2, 3.2),
+        9,
+    );
+    pos.push(centre.as_vec3());
+    let mut p = Particles::from_positions(pos.clone(), vec![Vec3::ZERO; pos.len()]).unwrap();
+    p.reblock(topo).unwrap();
+    let colliders: [&(dyn Fn(DVec3) -> f64 + Sync); 2] = [&sphere, &floor];
+    let mut projected = 0;
+    for _ in 0..10 {
+        projected += advect(&mut p, topo, &u, 0.1, &colliders, &AdvectOptions::default())
+            .unwrap()
+            .projected;
+        p.reblock(topo).unwrap();
+        for x in p.positions() {
+            let x = x.as_dvec3();
+            assert!(
+                sphere(x) >= 0.0 && floor(x) >= 0.0,
+                "{x} inside: {}",
+                sphere(x)
+            );
+        }
+    }
+    assert!(projected > 500, "{projected}");
+}
+
+#[test]
+fn empty_trees_no_particles_nan_and_mismatches_give_errors_or_counted_drops() {
+    // Empty tree: everything is outside and dropped; transfers work on nothing.
+    let spec = TreeSpec::new(DVec3::ZERO, 1.0, 2).unwrap();
+    let empty = TileTree::new(spec, &[]).unwrap();
+    let et = empty.topology();
+    let mut p = Particles::from_positions(vec![Vec3::ONE; 5], vec![Vec3::ZERO; 5]).unwrap();
+    let s = p.reblock(et).unwrap();
+    assert_eq!((s.kept, s.dropped_outside), (0, 5));
+    let grid = p2g(&p, et, false).unwrap();
+    assert_eq!(grid.velocity.bytes(), 0);
+    let zero = FaceChannel::new("u", et, 0.0);
+    advect(&mut p, et, &zero, 0.1, &[], &AdvectOptions::default()).unwrap();
+
+    let t = tree();
+    let topo = t.topology();
+    // No particles: P2G gives zero weights everywhere, G2P and advection are no-ops.
+    let mut none = Particles::new();
+    none.reblock(topo).unwrap();
+    let grid = p2g(&none, topo, false).unwrap();
+    assert!(grid.weight.level(0).iter().flatten().all(|&w| w == 0.0));
+    g2p(&mut none, topo, &grid.velocity, None, Transfer::Pic).unwrap();
+    advect(
+        &mut none,
+        topo,
+        &grid.velocity,
+        0.1,
+        &[],
+        &AdvectOptions::default(),
+    )
+    .unwrap();
+
+    // Not blocked (new, moved, other tree): a clear error.
+    let mut p = Particles::from_positions(vec![Vec3::splat(2.0)], vec![Vec3::ZERO]).unwrap();
+    assert_eq!(p2g(&p, topo, false).unwrap_err(), ParticleError::NotBlocked);
+    p.reblock(topo).unwrap();
+    p.positions_mut()[0] = Vec3::splat(f32::NAN);
+    assert_eq!(p2g(&p, topo, false).unwrap_err(), ParticleError::NotBlocked);
+    assert_eq!(p.reblock(topo).unwrap().dropped_nonfinite, 1);
+    assert!(p.is_empty());
+    let other = TileTree::new(spec, &[I64Vec3::ZERO, I64Vec3::X]).unwrap();
+    assert_eq!(
+        p2g(&p, other.topology(), false).unwrap_err(),
+        ParticleError::NotBlocked
+    );
+    // A face channel of another tree, non-finite grid velocity, bad parameters.
+    let wrong = FaceChannel::new("u", other.topology(), 0.0);
+    let e = advect(&mut p, topo, &wrong, 0.1, &[], &AdvectOptions::default()).unwrap_err();
+    assert!(
+        matches!(e, ParticleError::FaceChannelMismatch { .. }),
+        "{e}"
+    );
+    let mut nan = FaceChannel::new("u", topo, 0.0);
+    nan.level_mut(1)[3][17] = f32::NAN;
+    let e = advect(&mut p, topo, &nan, 0.1, &[], &AdvectOptions::default()).unwrap_err();
+    assert_eq!(
+        e,
+        ParticleError::NonFiniteVelocity {
+            channel: "u".into(),
+            level: 1,
+            tile: 3
+        }
+    );
+    let u = FaceChannel::new("u", topo, 0.0);
+    assert!(advect(&mut p, topo, &u, f64::NAN, &[], &AdvectOptions::default()).is_err());
+    let bad = ReseedOptions {
+        min: 9,
+        ..ReseedOptions::default()
+    };
+    assert!(reseed(&mut p, topo, &u, &Liquid::Everywhere, &[], &bad).is_err());
+    assert!(Particles::from_positions(vec![Vec3::ZERO; 2], vec![]).is_err());
+    assert!(p.add_scalar("a", 0.0).is_ok() && p.add_scalar("a", 1.0).is_err());
+    assert!(p.scalar("missing").is_err() && p.vector("a").is_err());
+    // Messages name what went wrong.
+    assert!(ParticleError::NotBlocked.to_string().contains("reblock"));
+}
