@@ -14,7 +14,7 @@
 use super::reblock::Locator;
 use super::ParticleError;
 use crate::math::{
-    floor_div3, prolongation_weights, voxel_index, voxel_local, DVec3, I64Vec3, Interp, TILE,
+    floor_div3, pow5, prolongation_weights, voxel_index, voxel_local, DVec3, I64Vec3, Interp, TILE,
     TILE_VOXELS,
 };
 use crate::tree::face::{face_index, FaceChannel};
@@ -173,6 +173,18 @@ impl FaceSampler<'_> {
             }
         }
         if level == 0 {
+            return 0.0;
+        }
+        // Outside the level-0 tiles on both sides: the background, without descending the
+        // 8^level prolongation stencils that would all end there.
+        let p5 = pow5(level as u32);
+        let mut below = g;
+        below[axis] -= 1;
+        if self.tile(0, floor_div3(floor_div3(g, p5), TILE)).is_none()
+            && self
+                .tile(0, floor_div3(floor_div3(below, p5), TILE))
+                .is_none()
+        {
             return 0.0;
         }
         // Trilinear interpolation of the coarser face lattice at this face's centre.
