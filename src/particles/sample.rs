@@ -235,6 +235,26 @@ impl FaceSampler<'_> {
         let mut val = 0.0;
         let mut g = DVec3::ZERO;
         let want = grad.is_some();
+        // Fast path: all 8 faces in one existing tile (about 2 stencils in 3), read directly.
+        let tc = floor_div3(base, TILE);
+        let local = base - tc * TILE;
+        let mut vals = [0.0f64; 8];
+        let across = (0..3).all(|d| d == axis || local[d] < 4);
+        match self.tile(s, tc).filter(|_| across) {
+            Some(t) => {
+                let blk = &self.field.faces.level(s)[t as usize];
+                for (n, v) in vals.iter_mut().enumerate() {
+                    let c = local + I64Vec3::new(n as i64 & 1, (n as i64 >> 1) & 1, n as i64 >> 2);
+                    *v = blk[face_index(axis, c.x, c.y, c.z)] as f64;
+                }
+            }
+            None => {
+                for (n, v) in vals.iter_mut().enumerate() {
+                    let o = I64Vec3::new(n as i64 & 1, (n as i64 >> 1) & 1, n as i64 >> 2);
+                    *v = self.face_value(s, axis, base + o);
+                }
+            }
+        }
         for k in 0..2 {
             let (wz, dz) = if k == 0 {
                 (1.0 - t.z, -1.0)
@@ -253,7 +273,7 @@ impl FaceSampler<'_> {
                     } else {
                         (t.x, 1.0)
                     };
-                    let v = self.face_value(s, axis, base + I64Vec3::new(i, j, k));
+                    let v = vals[(k * 4 + j * 2 + i) as usize];
                     val += wx * wy * wz * v;
                     if want {
                         g += DVec3::new(dx * wy * wz, wx * dy * wz, wx * wy * dz) * v;
