@@ -168,38 +168,34 @@ fn gather_tile(
                 continue;
             }
             for axis in 0..3 {
-                let mut lo = I64Vec3::ZERO;
-                let mut t = DVec3::ZERO;
+                // Per dimension, the (up to) two stencil nodes inside the tile's face range.
+                let mut nodes = [[(0i64, 0.0f64); 2]; 3];
+                let mut count = [0usize; 3];
                 for d in 0..3 {
-                    let y = if d == axis { x[d] } else { x[d] - 0.5 };
+                    let (y, top) = if d == axis {
+                        (x[d], 5)
+                    } else {
+                        (x[d] - 0.5, 4)
+                    };
                     let f = y.floor();
-                    lo[d] = f as i64;
-                    t[d] = y - f;
+                    let (lo, t) = (f as i64, y - f);
+                    for (k, w) in [(lo, 1.0 - t), (lo + 1, t)] {
+                        if (0..=top).contains(&k) && w != 0.0 {
+                            nodes[d][count[d]] = (k, w);
+                            count[d] += 1;
+                        }
+                    }
                 }
                 let va = vel[i][axis] as f64;
                 let c = aff.map(|a| a[axis][i].as_dvec3());
-                for k in 0..2i64 {
-                    let z = lo.z + k;
-                    let wz = if k == 0 { 1.0 - t.z } else { t.z };
-                    for j in 0..2i64 {
-                        let y = lo.y + j;
-                        let wy = if j == 0 { 1.0 - t.y } else { t.y };
-                        for ii in 0..2i64 {
-                            let xx = lo.x + ii;
-                            let c3 = I64Vec3::new(xx, y, z);
-                            let mut top = I64Vec3::splat(4);
-                            top[axis] = 5;
-                            if c3.min_element() < 0 || c3.cmpgt(top).any() {
-                                continue;
-                            }
-                            let wx = if ii == 0 { 1.0 - t.x } else { t.x };
+                for &(z, wz) in &nodes[2][..count[2]] {
+                    for &(y, wy) in &nodes[1][..count[1]] {
+                        for &(xx, wx) in &nodes[0][..count[0]] {
                             let w = wx * wy * wz * vol;
-                            if w == 0.0 {
-                                continue;
-                            }
                             let mut u = va;
                             if let Some(c) = c {
-                                let mut fp = c3.as_dvec3() + DVec3::splat(0.5);
+                                let mut fp =
+                                    DVec3::new(xx as f64, y as f64, z as f64) + DVec3::splat(0.5);
                                 fp[axis] -= 0.5;
                                 u += c.dot((fp - x) * h);
                             }
