@@ -11,6 +11,7 @@ pub mod levelset;
 pub mod math;
 pub mod mesh;
 pub mod pde;
+pub mod particles;
 pub mod sparse;
 pub mod tree;
 
