@@ -9,6 +9,7 @@
 pub mod levelset;
 pub mod math;
 pub mod mesh;
+pub mod pde;
 pub mod sparse;
 pub mod tree;
 
