@@ -1,5 +1,5 @@
 //! One implicit viscosity solve (assembly + preconditioner setup + PCG) on a 64³ liquid block
-//! (free surface on all sides), with the multigrid and the Jacobi preconditioner.
+//! (free surface on all sides), with the Jacobi (default) and the multigrid preconditioner.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use floe::math::{DVec3, I64Vec3, Interp};
@@ -53,12 +53,18 @@ fn velocity(tree: &TileTree) -> FaceChannel {
 fn bench(c: &mut Criterion) {
     let tree = block_tree(64);
     let u0 = velocity(&tree);
-    let mut params = ViscosityParams::new(1.0 / 24.0, 1000.0, Viscosity::Constant(1.0), "phi");
+    // FLOE_BENCH_MU sets μ (Pa·s, default 1) to compare the preconditioners at higher
+    // viscosity.
+    let mu = std::env::var("FLOE_BENCH_MU")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1.0);
+    let mut params = ViscosityParams::new(1.0 / 24.0, 1000.0, Viscosity::Constant(mu), "phi");
     let mut g = c.benchmark_group("pde/viscosity");
     g.sample_size(10);
     for (id, pre) in [
-        ("uniform_64", ViscosityPreconditioner::Amg),
-        ("uniform_64_jacobi", ViscosityPreconditioner::Jacobi),
+        ("uniform_64", ViscosityPreconditioner::Jacobi),
+        ("uniform_64_amg", ViscosityPreconditioner::Amg),
     ] {
         params.preconditioner = pre;
         let t = Instant::now();

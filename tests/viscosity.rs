@@ -118,6 +118,8 @@ fn poiseuille(refine: bool) -> (f64, usize) {
         velocity: Some(&wall),
     });
     params.rel_tol = 1e-9;
+    // Steps far beyond the viscous time scale: the multigrid's regime.
+    params.preconditioner = ViscosityPreconditioner::Amg;
     for _ in 0..4 {
         // Body force, explicitly: u* = u + Δt g on the x faces.
         for l in 0..topo.num_levels() {
@@ -191,6 +193,8 @@ fn film_on_incline_has_traction_free_surface() {
         velocity: Some(&wall),
     });
     params.rel_tol = 1e-9;
+    // Steps far beyond the viscous time scale: the multigrid's regime.
+    params.preconditioner = ViscosityPreconditioner::Amg;
     for _ in 0..4 {
         for b in u.level_mut(0) {
             for v in &mut b[..150] {

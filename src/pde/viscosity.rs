@@ -1,7 +1,7 @@
 //! Implicit (backward Euler) viscosity on the tile tree: the variational discretisation of
 //! Batty & Bridson (2008) on face velocities ([`FaceChannel`]), extended to 5:1 resolution
-//! jumps, assembled as a [`SegmentedMatrix`] and solved with PCG (aggregation multigrid or
-//! Jacobi).
+//! jumps, assembled as a [`SegmentedMatrix`] and solved with PCG (Jacobi by default, or the
+//! aggregation multigrid for steps far beyond the viscous time scale).
 //!
 //! The new velocity minimises
 //! `Σ ρ/2 |u − u*|² V + Δt Σ μ |ε(u)|² V` over the liquid faces, with the strain rate's
@@ -84,7 +84,9 @@ pub struct ViscosityParams<'a> {
 }
 
 impl<'a> ViscosityParams<'a> {
-    /// Defaults: no solid, tolerance 1e-6, at most 500 iterations, multigrid.
+    /// Defaults: no solid, tolerance 1e-6, at most 500 iterations, Jacobi (the mass term
+    /// makes the matrix diagonally dominant at practical steps: 9 Jacobi-PCG iterations on the
+    /// 64³ benchmark, 30× faster than the multigrid's setup; see docs/viscosity.md).
     pub fn new(dt: f64, density: f64, viscosity: Viscosity<'a>, liquid_phi: &'a str) -> Self {
         Self {
             dt,
@@ -94,7 +96,7 @@ impl<'a> ViscosityParams<'a> {
             solid: None,
             rel_tol: 1e-6,
             max_iter: 500,
-            preconditioner: ViscosityPreconditioner::Amg,
+            preconditioner: ViscosityPreconditioner::Jacobi,
         }
     }
 }
