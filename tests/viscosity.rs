@@ -145,6 +145,10 @@ fn poiseuille(refine: bool) -> (f64, usize) {
 #[test]
 fn plane_poiseuille_uniform_matches_parabola() {
     let (rel, n) = poiseuille(false);
+    println!(
+        "uniform Poiseuille: max error {:.2e} of u_max over {n} faces",
+        rel
+    );
     assert!(n > 20, "only {n} faces checked");
     assert!(rel < 0.02, "relative error {rel}");
 }
@@ -211,6 +215,10 @@ fn film_on_incline_has_traction_free_surface() {
         exact,
     );
     assert!(n > 50, "only {n} faces checked");
+    println!(
+        "film: max error {:.2e} of the surface speed over {n} faces",
+        err / u_top
+    );
     assert!(err / u_top < 0.02, "relative error {}", err / u_top);
 }
 
@@ -228,12 +236,23 @@ fn blob_tree() -> TileTree {
     tree
 }
 
+/// Largest |u| over the faces inside the liquid sphere.
 fn max_abs(tree: &TileTree, u: &FaceChannel) -> f64 {
     let topo = tree.topology();
-    (0..topo.num_levels())
-        .flat_map(|l| u.level(l).iter().flat_map(|b| b.iter()))
-        .map(|v| v.abs() as f64)
-        .fold(0.0, f64::max)
+    let mut m = 0.0f64;
+    for l in 0..topo.num_levels() {
+        for id in topo.level_tiles(l) {
+            let o = topo.tile_origin_voxel(id).unwrap();
+            for i in 0..450 {
+                let (axis, c) = floe::tree::face::face_local(i);
+                let p = floe::tree::face::face_centre(topo.spec(), l, axis, o + c);
+                if (p - DVec3::splat(0.5)).length() < 0.3 {
+                    m = m.max((u.block(id).unwrap()[i] as f64).abs());
+                }
+            }
+        }
+    }
+    m
 }
 
 #[test]
@@ -284,6 +303,7 @@ fn rigid_rotation_of_a_blob_is_not_slowed_across_jumps() {
     };
     let rigid = change(&rotation);
     let sheared = change(&shear);
+    println!("rigid rotation changed by {rigid:.2e}, shear by {sheared:.2e} of the speed");
     assert!(rigid < 1e-4, "rigid rotation changed by {rigid}");
     // The same blob in shear is damped: the check above can fail.
     assert!(sheared > 1e-2, "shear changed by only {sheared}");
@@ -322,7 +342,7 @@ fn very_high_viscosity_at_one_step_per_frame_is_stable_and_dissipative() {
         last = r.kinetic_energy_after;
         let m = max_abs(&tree, &u);
         println!("step {step}: max |u| {m:.4} (start {start:.4}), energy {last:.4e}");
-        assert!(m <= start * 1.5, "velocity grew from {start} to {m}");
+        assert!(m <= start * 1.0001, "velocity grew from {start} to {m}");
     }
     assert!(last < 0.5 * first, "energy {first} -> {last}");
 }

@@ -86,7 +86,7 @@ pub struct ViscosityParams<'a> {
 impl<'a> ViscosityParams<'a> {
     /// Defaults: no solid, tolerance 1e-6, at most 500 iterations, Jacobi (the mass term
     /// makes the matrix diagonally dominant at practical steps: 9 Jacobi-PCG iterations on the
-    /// 64³ benchmark, 30× faster than the multigrid's setup; see docs/viscosity.md).
+    /// 64³ benchmark, whose solve is 19–30× faster than the multigrid's; docs/viscosity.md).
     pub fn new(dt: f64, density: f64, viscosity: Viscosity<'a>, liquid_phi: &'a str) -> Self {
         Self {
             dt,
