@@ -10,8 +10,8 @@ pub mod flip;
 pub mod levelset;
 pub mod math;
 pub mod mesh;
-pub mod pde;
 pub mod particles;
+pub mod pde;
 pub mod sparse;
 pub mod tree;
 

@@ -1,12 +1,13 @@
-//! The adaptive PDEs on the tile tree (SEED §5): the pressure projection (this file's
-//! [`project`]) and its discretisation ([`PressureSystem`]), assembled as segmented sparse
+//! The adaptive PDEs on the tile tree (SEED §5): the pressure projection ([`project`]) and its
+//! discretisation ([`PressureSystem`]), and implicit viscosity ([`viscosity`]), assembled as segmented sparse
 //! matrices over the tree's tiles and solved with the `sparse` module's CG and multigrid.
 //!
 //! Pressure unknowns sit at the centres of liquid leaf voxels; velocities on faces
 //! ([`crate::tree::face::FaceChannel`]). The discretisation is variational (`A = Bᵀ W B`,
 //! symmetric by construction), the 7-point stencil where resolution is uniform, consistent in
 //! ∇p across 5:1 jumps (coarse pressures interpolated to every fine sub-face), with ghost-fluid
-//! free surfaces and cut-cell solids. See `docs/numerical-methods.md`.
+//! free surfaces and cut-cell solids. See `docs/numerical-methods.md`; viscosity (variational,
+//! Batty & Bridson 2008, on the same face channels) in `docs/viscosity.md`.
 //!
 //! ```
 //! use floe::math::{DVec3, I64Vec3, Interp};
@@ -31,6 +32,7 @@
 mod cells;
 mod error;
 mod pressure;
+pub mod viscosity;
 
 pub use self::cells::{cover, voxel_near, Cover};
 pub use self::error::PdeError;
