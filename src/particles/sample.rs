@@ -13,13 +13,9 @@
 
 use super::reblock::Locator;
 use super::ParticleError;
-use crate::math::{
-    floor_div3, pow5, prolongation_weights, voxel_index, voxel_local, DVec3, I64Vec3, Interp, TILE,
-    TILE_VOXELS,
-};
+use crate::math::{floor_div3, pow5, prolongation_weights, DVec3, I64Vec3, Interp, TILE};
 use crate::tree::face::{face_index, FaceChannel};
-use crate::tree::{neighbor_slot, TileId, Topology, MAX_LEVELS, NONE};
-use rayon::prelude::*;
+use crate::tree::{TileId, Topology, MAX_LEVELS, NONE};
 
 /// A face channel prepared for sampling: checked against its topology, with the per-voxel
 /// "a neighbour is refined" masks that choose the sampling level. Shared by all threads;
@@ -51,16 +47,8 @@ impl<'a> FaceField<'a> {
         check_faces(topo, faces)?;
         let near_finer = (0..topo.num_levels())
             .map(|l| {
-                let masks: Vec<u128> = topo
-                    .level_tiles(l)
-                    .map(|id| topo.child_mask(id).unwrap_or(0))
-                    .collect();
-                (0..topo.tiles_at(l) as u32)
-                    .into_par_iter()
-                    .map(|i| {
-                        let nb = topo.neighbors(TileId::new(l, i)).map_or([NONE; 27], |n| *n);
-                        near_finer_mask(&nb, &masks)
-                    })
+                topo.level_tiles(l)
+                    .map(|id| topo.near_finer(id).unwrap_or(0))
                     .collect()
             })
             .collect();
@@ -94,35 +82,6 @@ impl<'a> FaceField<'a> {
             id.level
         }
     }
-}
-
-/// Bit v set: voxel v or one of its 26 neighbours (in the 27 tiles around) is refined.
-fn near_finer_mask(nb: &[u32; 27], masks: &[u128]) -> u128 {
-    if nb.iter().all(|&n| n == NONE || masks[n as usize] == 0) {
-        return 0;
-    }
-    let mut out = 0u128;
-    for v in 0..TILE_VOXELS {
-        let p = voxel_local(v);
-        'search: for dz in -1..=1 {
-            for dy in -1..=1 {
-                for dx in -1..=1 {
-                    let q = p + I64Vec3::new(dx, dy, dz);
-                    let tq = floor_div3(q, TILE);
-                    let n = nb[neighbor_slot(tq)];
-                    if n == NONE {
-                        continue;
-                    }
-                    let lq = q - tq * TILE;
-                    if masks[n as usize] >> voxel_index(lq.x, lq.y, lq.z) & 1 == 1 {
-                        out |= 1u128 << v;
-                        break 'search;
-                    }
-                }
-            }
-        }
-    }
-    out
 }
 
 /// Per-thread sampler of a [`FaceField`]: leaf location and tile lookups are cached (a

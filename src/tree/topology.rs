@@ -406,6 +406,11 @@ impl Topology {
     pub fn child_mask(&self, id: TileId) -> Result<u128, TreeError> {
         Ok(self.check(id)?.child_mask[id.index as usize])
     }
+    /// Bit v set: voxel v of `id` or one of its 26 neighbours (in the 27 tiles around) is
+    /// refined — where sampling must look one level finer to stay continuous across a jump.
+    pub fn near_finer(&self, id: TileId) -> Result<u128, TreeError> {
+        Ok(self.check(id)?.near_finer[id.index as usize])
+    }
     /// The child tile of voxel `voxel` of `id`, if refined.
     pub fn child(&self, id: TileId, voxel: u8) -> Result<Option<TileId>, TreeError> {
         let l = self.check(id)?;
