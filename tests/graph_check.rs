@@ -340,6 +340,7 @@ fn mutated_documents_never_panic() {
     let mut seeds: Vec<String> = std::fs::read_dir(dir)
         .unwrap()
         .flatten()
+        .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
         .map(|e| std::fs::read_to_string(e.path()).unwrap())
         .collect();
     seeds.sort();
