@@ -1,6 +1,8 @@
 //! Level-set benchmarks: adaptive vs uniform redistancing of a sphere at the same finest
-//! resolution (125³ equivalent: one level-0 tile of 5³ voxels, 3 levels; 250³ with
-//! `FLOE_BENCH_LARGE=1`, whose uniform case takes minutes per iteration on 2 cores).
+//! resolution over ±1.25: 125³ equivalent by default (one level-0 tile of 5³ voxels, 3
+//! levels); `FLOE_BENCH_SIZE=200` runs 200³ (3 levels, finest h = 0.0125; the uniform tree
+//! refines every voxel inside the box) and `FLOE_BENCH_SIZE=250` 250³ — their uniform cases
+//! take minutes per iteration on 2 cores. Particles → SDF and mesh → SDF use the 125³ tree.
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
 use floe::levelset::{
@@ -17,9 +19,44 @@ fn sphere(p: DVec3) -> f64 {
     p.length() - R
 }
 
+/// Which redistancing tree: 125³, 200³ or 250³ equivalent over ±1.25.
+#[derive(Clone, Copy, PartialEq)]
+enum Size {
+    S125,
+    S200,
+    S250,
+}
+
+fn redistance_size() -> Size {
+    match std::env::var("FLOE_BENCH_SIZE").as_deref() {
+        Ok("200") => Size::S200,
+        Ok("250") => Size::S250,
+        _ if std::env::var_os("FLOE_BENCH_LARGE").is_some() => Size::S250,
+        _ => Size::S125,
+    }
+}
+
 fn tree(refine: impl Fn(&floe::tree::VoxelInfo) -> bool + Sync) -> TileTree {
-    let large = std::env::var_os("FLOE_BENCH_LARGE").is_some();
-    let (spec, roots) = if large {
+    tree_of(Size::S125, refine)
+}
+
+fn tree_of(size: Size, refine: impl Fn(&floe::tree::VoxelInfo) -> bool + Sync) -> TileTree {
+    let (spec, roots) = if size == Size::S200 {
+        // 2×2×2 level-0 tiles of h₀ = 0.3125 cover ±1.5625; the box ±1.25 is the inner 8³
+        // level-0 voxels, 200³ finest voxels.
+        let mut roots = Vec::new();
+        for z in 0..2 {
+            for y in 0..2 {
+                for x in 0..2 {
+                    roots.push(I64Vec3::new(x, y, z));
+                }
+            }
+        }
+        (
+            TreeSpec::new(DVec3::splat(-1.5625), 0.3125, 3).unwrap(),
+            roots,
+        )
+    } else if size == Size::S250 {
         let mut roots = Vec::new();
         for z in -1..1 {
             for y in -1..1 {
@@ -61,8 +98,9 @@ fn leaves(t: &TileTree) -> u64 {
 }
 
 fn bench_redistance(c: &mut Criterion) {
-    let adaptive = tree(|v| sphere(v.centre).abs() < 1.5 * v.size);
-    let uniform = tree(|_| true);
+    let size = redistance_size();
+    let adaptive = tree_of(size, |v| sphere(v.centre).abs() < 1.5 * v.size);
+    let uniform = tree_of(size, |v| v.centre.abs().max_element() < 1.25);
     let opts = RedistanceOptions::default();
     let mut g = c.benchmark_group("levelset/redistance");
     g.sample_size(10);
