@@ -9,7 +9,7 @@ use floe::levelset::{
     particles_to_levelset, redistance, sample_mesh_sdf, MeshSdf, ParticleOptions,
     RedistanceOptions, Transform,
 };
-use floe::math::{DVec3, I64Vec3, Interp, Vec3};
+use floe::math::{DVec3, I64Vec3, Interp};
 use floe::tree::{ChannelSpec, Restriction, TileTree, TreeSpec};
 use std::hint::black_box;
 
@@ -161,71 +161,11 @@ fn bench_particles(c: &mut Criterion) {
     g.finish();
 }
 
-/// An icosphere of radius `r` (the icosahedron subdivided `levels` times): 20·4^levels
-/// triangles.
-fn icosphere(r: f32, levels: u32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
-    let g = (1.0 + 5f32.sqrt()) / 2.0;
-    let mut p: Vec<Vec3> = [
-        [-1.0, g, 0.0],
-        [1.0, g, 0.0],
-        [-1.0, -g, 0.0],
-        [1.0, -g, 0.0],
-        [0.0, -1.0, g],
-        [0.0, 1.0, g],
-        [0.0, -1.0, -g],
-        [0.0, 1.0, -g],
-        [g, 0.0, -1.0],
-        [g, 0.0, 1.0],
-        [-g, 0.0, -1.0],
-        [-g, 0.0, 1.0],
-    ]
-    .iter()
-    .map(|v| Vec3::from_array(*v).normalize())
-    .collect();
-    let mut t: Vec<[u32; 3]> = vec![
-        [0, 11, 5],
-        [0, 5, 1],
-        [0, 1, 7],
-        [0, 7, 10],
-        [0, 10, 11],
-        [1, 5, 9],
-        [5, 11, 4],
-        [11, 10, 2],
-        [10, 7, 6],
-        [7, 1, 8],
-        [3, 9, 4],
-        [3, 4, 2],
-        [3, 2, 6],
-        [3, 6, 8],
-        [3, 8, 9],
-        [4, 9, 5],
-        [2, 4, 11],
-        [6, 2, 10],
-        [8, 6, 7],
-        [9, 8, 1],
-    ];
-    for _ in 0..levels {
-        let mut mid = std::collections::HashMap::new();
-        let mut next = Vec::with_capacity(t.len() * 4);
-        for &[a, b, c] in &t {
-            let mut m = |i: u32, j: u32| {
-                *mid.entry((i.min(j), i.max(j))).or_insert_with(|| {
-                    p.push(((p[i as usize] + p[j as usize]) * 0.5).normalize());
-                    (p.len() - 1) as u32
-                })
-            };
-            let (ab, bc, ca) = (m(a, b), m(b, c), m(c, a));
-            next.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
-        }
-        t = next;
-    }
-    (p.iter().map(|v| *v * r).collect(), t)
-}
-
 /// A 20,480-triangle icosphere (r = 0.8) into every voxel of the same adaptive band tree as
 /// the redistancing bench (3 levels, finest only within 1.5 voxels of the sphere).
 fn bench_mesh_sdf(c: &mut Criterion) {
-    let (p, t) = icosphere(R as f32, 5);
+    let ico = floe::io::TriMesh::icosphere(R as f32, 5);
+    let (p, t) = (ico.positions, ico.triangles);
     let base = tree(|v| sphere(v.centre).abs() < 1.5 * v.size);
     let voxels: u64 = base.level_stats().iter().map(|s| s.voxels as u64).sum();
     eprintln!("levelset/mesh_sdf: {} triangles, {voxels} voxels", t.len());

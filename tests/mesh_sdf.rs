@@ -3,9 +3,9 @@
 //! and thread-count independence. Every check runs over every voxel of every level.
 //! `cargo test --release --test mesh_sdf -- --nocapture` prints the measured errors.
 
-use std::collections::HashMap;
 use std::sync::Arc;
 
+use floe::io::TriMesh;
 use floe::levelset::{
     collider_tree, sample_mesh_sdf, Collider, DQuat, LevelSetError, MeshSdf, Motion, Primitive,
     Transform, EXACT_VOXELS, FAR_RELATIVE,
@@ -37,74 +37,6 @@ fn box_mesh(half: Vec3, skip: Option<usize>) -> (Vec<Vec3>, Vec<[u32; 3]>) {
             t.push([q[0], q[2], q[3]]);
         }
     }
-    (p, t)
-}
-
-/// An icosphere of radius `r`: the icosahedron subdivided `levels` times, outward.
-fn icosphere(r: f32, levels: u32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
-    let g = (1.0 + 5f32.sqrt()) / 2.0;
-    let mut p: Vec<Vec3> = [
-        [-1.0, g, 0.0],
-        [1.0, g, 0.0],
-        [-1.0, -g, 0.0],
-        [1.0, -g, 0.0],
-        [0.0, -1.0, g],
-        [0.0, 1.0, g],
-        [0.0, -1.0, -g],
-        [0.0, 1.0, -g],
-        [g, 0.0, -1.0],
-        [g, 0.0, 1.0],
-        [-g, 0.0, -1.0],
-        [-g, 0.0, 1.0],
-    ]
-    .iter()
-    .map(|v| Vec3::from_array(*v).normalize())
-    .collect();
-    let mut t: Vec<[u32; 3]> = vec![
-        [0, 11, 5],
-        [0, 5, 1],
-        [0, 1, 7],
-        [0, 7, 10],
-        [0, 10, 11],
-        [1, 5, 9],
-        [5, 11, 4],
-        [11, 10, 2],
-        [10, 7, 6],
-        [7, 1, 8],
-        [3, 9, 4],
-        [3, 4, 2],
-        [3, 2, 6],
-        [3, 6, 8],
-        [3, 8, 9],
-        [4, 9, 5],
-        [2, 4, 11],
-        [6, 2, 10],
-        [8, 6, 7],
-        [9, 8, 1],
-    ];
-    for _ in 0..levels {
-        let mut mid: HashMap<(u32, u32), u32> = HashMap::new();
-        let mut next = Vec::with_capacity(t.len() * 4);
-        for &[a, b, c] in &t {
-            let mut m = |i: u32, j: u32| {
-                *mid.entry((i.min(j), i.max(j))).or_insert_with(|| {
-                    p.push(((p[i as usize] + p[j as usize]) * 0.5).normalize());
-                    (p.len() - 1) as u32
-                })
-            };
-            let (ab, bc, ca) = (m(a, b), m(b, c), m(c, a));
-            next.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
-        }
-        t = next;
-    }
-    for v in &mut p {
-        *v *= r;
-    }
-    let volume: f32 = t
-        .iter()
-        .map(|&[a, b, c]| p[a as usize].dot(p[b as usize].cross(p[c as usize])) / 6.0)
-        .sum();
-    assert!(volume > 0.0, "icosphere must be outward");
     (p, t)
 }
 
@@ -257,7 +189,8 @@ fn cube_with_a_hole_still_has_an_inside() {
 #[test]
 fn icosphere_matches_the_sphere_within_its_facet_gap() {
     let r = 0.7f32;
-    let (p, t) = icosphere(r, 4);
+    let ico = TriMesh::icosphere(r, 4);
+    let (p, t) = (ico.positions, ico.triangles);
     assert_eq!(t.len(), 5120);
     // The mesh lies between the sphere and the sphere shrunk by `gap` (the deepest facet
     // point): distance functions of sets this close differ by at most `gap`.
@@ -346,7 +279,8 @@ fn bad_meshes_are_errors() {
 
 #[test]
 fn same_values_at_one_and_two_threads() {
-    let (p, t) = icosphere(0.3, 3);
+    let ico = TriMesh::icosphere(0.3, 3);
+    let (p, t) = (ico.positions, ico.triangles);
     let mesh = Arc::new(MeshSdf::new(&p, &t).unwrap());
     let c = placed(Primitive::Mesh(mesh), placement());
     let run = |threads| {

@@ -48,6 +48,77 @@ pub struct TriMesh {
 }
 
 impl TriMesh {
+    /// A sphere of `radius` around the origin: the icosahedron subdivided `subdivisions` times
+    /// (20·4^subdivisions outward triangles, vertices on the sphere), for tests, benchmarks
+    /// and scenes that need a round mesh.
+    pub fn icosphere(radius: f32, subdivisions: u32) -> TriMesh {
+        let (r, levels) = (radius, subdivisions);
+        let g = (1.0 + 5f32.sqrt()) / 2.0;
+        let mut p: Vec<Vec3> = [
+            [-1.0, g, 0.0],
+            [1.0, g, 0.0],
+            [-1.0, -g, 0.0],
+            [1.0, -g, 0.0],
+            [0.0, -1.0, g],
+            [0.0, 1.0, g],
+            [0.0, -1.0, -g],
+            [0.0, 1.0, -g],
+            [g, 0.0, -1.0],
+            [g, 0.0, 1.0],
+            [-g, 0.0, -1.0],
+            [-g, 0.0, 1.0],
+        ]
+        .iter()
+        .map(|v| Vec3::from_array(*v).normalize())
+        .collect();
+        let mut t: Vec<[u32; 3]> = vec![
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
+        ];
+        for _ in 0..levels {
+            let mut mid: std::collections::HashMap<(u32, u32), u32> =
+                std::collections::HashMap::new();
+            let mut next = Vec::with_capacity(t.len() * 4);
+            for &[a, b, c] in &t {
+                let mut m = |i: u32, j: u32| {
+                    *mid.entry((i.min(j), i.max(j))).or_insert_with(|| {
+                        p.push(((p[i as usize] + p[j as usize]) * 0.5).normalize());
+                        (p.len() - 1) as u32
+                    })
+                };
+                let (ab, bc, ca) = (m(a, b), m(b, c), m(c, a));
+                next.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
+            }
+            t = next;
+        }
+        for v in &mut p {
+            *v *= r;
+        }
+        TriMesh {
+            positions: p,
+            normals: None,
+            triangles: t,
+        }
+    }
+
     /// Checks that the normals (if any) match the vertex count and every index is in range.
     pub fn validate(&self) -> Result<(), String> {
         let n = self.positions.len();
@@ -230,6 +301,40 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn icosphere_is_closed_outward_and_round() {
+        for k in 0..4u32 {
+            let m = TriMesh::icosphere(2.0, k);
+            m.validate().unwrap();
+            assert_eq!(m.triangles.len(), 20 * 4usize.pow(k));
+            assert_eq!(m.positions.len(), 10 * 4usize.pow(k) + 2);
+            let mut edges = std::collections::HashMap::new();
+            for t in &m.triangles {
+                for e in 0..3 {
+                    *edges.entry((t[e], t[(e + 1) % 3])).or_insert(0) += 1;
+                }
+            }
+            // Closed and consistently oriented: every directed edge once, its reverse once.
+            assert!(edges
+                .iter()
+                .all(|(&(a, b), &n)| n == 1 && edges.get(&(b, a)) == Some(&1)));
+            assert!(m.positions.iter().all(|p| (p.length() - 2.0).abs() < 1e-5));
+            let volume: f32 = m
+                .triangles
+                .iter()
+                .map(|&[a, b, c]| {
+                    let p = |i: u32| m.positions[i as usize];
+                    p(a).dot(p(b).cross(p(c))) / 6.0
+                })
+                .sum();
+            let sphere = 4.0 / 3.0 * std::f32::consts::PI * 8.0;
+            assert!(volume > 0.0 && volume < sphere, "k {k}: volume {volume}");
+            if k == 3 {
+                assert!(volume > 0.98 * sphere, "k 3: volume {volume} vs {sphere}");
+            }
+        }
+    }
 
     #[test]
     fn atomic_write_replaces_and_leaves_no_temporary() {
