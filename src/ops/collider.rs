@@ -10,7 +10,7 @@ use std::time::SystemTime;
 
 use glam::EulerRot;
 
-use super::tree::{band_tree_ports, roots_covering, tree_input};
+use super::tree::{band_tree_ports, level_set_ports, roots_covering, tree_input};
 use super::{engine_input, Op};
 use crate::graph::{
     EngineKind, EngineValue, EvalContext, Inputs, NodeError, NodeSpec, PortSpec, PortType, Value,
@@ -371,22 +371,12 @@ pub(super) fn ops(out: &mut Vec<Op>) {
         ))])
     }));
 
-    let measures = NodeSpec::new(
+    let measures = level_set_ports(NodeSpec::new(
         "levelset.measure",
         "levelset",
         "Enclosed volume and surface area of the level set in an f32 channel of a tree \
          (negative inside), summed over leaf voxels with a smoothed Heaviside and delta.",
-    )
-    .input(
-        PortSpec::new("tree", PortType::Engine(EngineKind::Tree))
-            .required()
-            .doc("the tree"),
-    )
-    .param(
-        PortSpec::new("channel", PortType::String)
-            .default_value("sdf")
-            .doc("name of the f32 level-set channel"),
-    )
+    ))
     .output(PortSpec::new("volume", PortType::Float).doc("enclosed volume (m³)"))
     .output(PortSpec::new("area", PortType::Float).doc("surface area (m²)"));
     out.push(Op::new(measures, |_, i| {

@@ -7,7 +7,7 @@
 use std::path::{Component, Path, PathBuf};
 use std::sync::Arc;
 
-use super::tree::tree_input;
+use super::tree::{level_set_ports, tree_input};
 use super::{engine_input, Op};
 use crate::graph::{
     EngineKind, EngineValue, EvalContext, Inputs, NodeError, NodeSpec, PortSpec, PortType, Value,
@@ -132,23 +132,13 @@ fn file_param(default: &str, what: &str) -> PortSpec {
 }
 
 pub(super) fn ops(out: &mut Vec<Op>) {
-    let surface = NodeSpec::new(
+    let surface = level_set_ports(NodeSpec::new(
         "mesh.surface",
         "mesh",
         "The iso surface of an f32 level-set channel of a tree as a watertight triangle mesh \
          (marching tetrahedra on the finest level, crack-free across resolution jumps), \
          oriented along +∇φ, with per-vertex normals.",
-    )
-    .input(
-        PortSpec::new("tree", PortType::Engine(EngineKind::Tree))
-            .required()
-            .doc("the tree"),
-    )
-    .param(
-        PortSpec::new("channel", PortType::String)
-            .default_value("sdf")
-            .doc("name of the f32 level-set channel"),
-    )
+    ))
     .param(
         PortSpec::new("iso", PortType::Float)
             .default_value(0.0)

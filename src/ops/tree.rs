@@ -20,6 +20,21 @@ pub(super) fn tree_input<'a>(i: &'a Inputs<'_>, idx: usize) -> Result<&'a TileTr
     engine_input::<TileTree>(i, idx, "a tile tree")
 }
 
+/// The ports of a node that reads a level set: the tree input and the channel parameter
+/// (default `sdf`), added first so the node's own ports follow.
+pub(super) fn level_set_ports(spec: NodeSpec) -> NodeSpec {
+    spec.input(
+        PortSpec::new("tree", PortType::Engine(EngineKind::Tree))
+            .required()
+            .doc("the tree"),
+    )
+    .param(
+        PortSpec::new("channel", PortType::String)
+            .default_value("sdf")
+            .doc("name of the f32 level-set channel"),
+    )
+}
+
 fn interp_param(name: &str) -> Result<Interp, NodeError> {
     match name {
         "injection" => Ok(Interp::Injection),
