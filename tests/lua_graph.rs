@@ -5,7 +5,6 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use floe::graph::{
     compile_str, ErrorKind, ExecOptions, Executor, GraphError, Plan, Registry, Value,
@@ -13,7 +12,8 @@ use floe::graph::{
 use floe::script::{register_lua_dir, to_graph, CallContext, LuaNode, ScriptError, ScriptValue};
 use glam::{DVec3, Vec3};
 
-const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+mod common;
+use common::{graphrun, text, ROOT};
 
 fn registry() -> Registry {
     let mut reg = Registry::new();
@@ -460,18 +460,6 @@ fn a_name_clash_with_a_rust_operator_is_reported_and_the_operator_stays() {
     assert!(errors[0].to_string().contains("registered twice"));
     assert_eq!(reg.get("math.add").unwrap().spec().inputs.len(), 2);
     assert!(reg.broken("math.add").is_none());
-}
-
-fn graphrun(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_graphrun"))
-        .current_dir(ROOT)
-        .args(args)
-        .output()
-        .expect("graphrun starts")
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
 }
 
 #[test]

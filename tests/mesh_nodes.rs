@@ -5,23 +5,12 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use floe::io::{read_obj, read_ply_mesh, read_ply_particles, TriMesh};
 
-const ROOT: &str = env!("CARGO_MANIFEST_DIR");
-
-fn graphrun(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_graphrun"))
-        .current_dir(ROOT)
-        .args(args)
-        .output()
-        .expect("graphrun starts")
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
-}
+mod common;
+use common::{graphrun, text, ROOT};
 
 fn temp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("floe_mesh_nodes_{name}_{}", std::process::id()));

@@ -5,17 +5,9 @@
 //! reports its material velocity.
 
 use std::path::PathBuf;
-use std::process::{Command, Output};
 
-const ROOT: &str = env!("CARGO_MANIFEST_DIR");
-
-fn graphrun(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_graphrun"))
-        .current_dir(ROOT)
-        .args(args)
-        .output()
-        .expect("graphrun starts")
-}
+mod common;
+use common::graphrun;
 
 fn temp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("floe_tree_graph_{name}_{}", std::process::id()));
