@@ -1,8 +1,9 @@
 //! The liquid step: named, timed stages over an explicit state (ARCHITECTURE.md, "The liquid
-//! step"). So far this module holds the refinement stage's criterion ([`refine`]); the other
-//! stages (advection, transfers, pressure, viscosity, reseeding, surface) join it as the
-//! `particles` and `pde` modules land.
+//! step"). So far this module holds the refinement stage's criterion ([`refine`]) and the
+//! step's error type ([`FlipError`]); the other stages join it.
 
+mod error;
 pub mod refine;
 
+pub use error::FlipError;
 pub use refine::{refine_tree, Adaptivity, ColliderBand, RefineCriterion, COARSEN_MARGIN};
