@@ -1,9 +1,19 @@
 //! The liquid step: named, timed stages over an explicit state (ARCHITECTURE.md, "The liquid
-//! step"). So far this module holds the refinement stage's criterion ([`refine`]) and the
-//! step's error type ([`FlipError`]); the other stages join it.
+//! step"): [`LiquidState`] holds the tree (with the liquid and solid level sets), the particles
+//! and the grid velocity; [`LiquidState::advance`] runs one frame of steps with the optional
+//! [`Effects`] a scene connects; [`refine`] is the refinement criterion and [`extrapolate`] the
+//! extension of face velocities into air.
 
 mod error;
+pub mod extrapolate;
 pub mod refine;
+mod state;
+mod step;
 
 pub use error::FlipError;
 pub use refine::{refine_tree, Adaptivity, ColliderBand, RefineCriterion, COARSEN_MARGIN};
+pub use state::{
+    wall_distance, Counters, FrameReport, LiquidParams, LiquidSetup, LiquidState, StageTimes,
+    TransferKind, COLLIDER, LIQUID, MAX_ROOTS, SOLID,
+};
+pub use step::{Effects, Emitter};

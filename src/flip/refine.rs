@@ -10,7 +10,7 @@
 
 use rayon::prelude::*;
 
-use crate::math::{voxel_local, Aabb};
+use crate::math::{voxel_local, Aabb, DVec3};
 use crate::tree::{Action, RestructureStats, TileId, TileTree, TreeError};
 
 /// A collider that attracts resolution: its signed-distance channel on the tree, the band
@@ -48,10 +48,15 @@ pub const COARSEN_MARGIN: f64 = 1.25;
 pub struct RefineCriterion {
     pub liquid_channel: String,
     pub adaptivity: Adaptivity,
-    /// The simulation box: voxels whose centre lies outside never refine. The tree's level-0
-    /// tiles should cover it grown by one level-0 voxel, so that grading never has to add
+    /// The simulation box: voxels that do not overlap it never refine. The tree's level-0
+    /// tiles should cover it grown by two level-0 voxels, so that grading never has to add
     /// level-0 tiles (which would grow the domain step after step).
     pub domain: Option<Aabb>,
+    /// How far (world units) the liquid surface may have moved since the liquid channel was
+    /// computed: it is taken off `|φ|` before the surface band test, so the band still covers
+    /// the surface (the liquid step refines with the previous step's level set, grown by the
+    /// step's largest particle displacement). 0 for a level set of the current surface.
+    pub liquid_slack: f64,
 }
 
 /// Whether a voxel of size `h` at `level`, whose centre distance is `d` (its parent's distance
@@ -107,6 +112,12 @@ impl RefineCriterion {
             }
         };
         has(&self.liquid_channel)?;
+        if !(self.liquid_slack.is_finite() && self.liquid_slack >= 0.0) {
+            return Err(format!(
+                "liquid slack must be finite and ≥ 0, got {}",
+                self.liquid_slack
+            ));
+        }
         match &self.adaptivity {
             Adaptivity::Uniform { level } => check_level("uniform level", *level),
             Adaptivity::Adaptive {
@@ -159,7 +170,10 @@ impl RefineCriterion {
                         for (v, a) in out.iter_mut().enumerate() {
                             if let Some(b) = &self.domain {
                                 let c = tree.spec().voxel_centre(l, origin + voxel_local(v));
-                                if !b.contains(c) {
+                                let r = DVec3::splat(0.5 * h);
+                                let overlaps =
+                                    (c + r).cmpgt(b.min).all() && (c - r).cmplt(b.max).all();
+                                if !overlaps {
                                     *a = if l > 0 { Action::Coarsen } else { Action::Keep };
                                     continue;
                                 }
@@ -188,6 +202,10 @@ impl RefineCriterion {
                                     ..
                                 } => {
                                     let (d, dp) = at(liquid)?;
+                                    let slack = |d: f64| {
+                                        d.signum() * (d.abs() - self.liquid_slack).max(0.0)
+                                    };
+                                    let (d, dp) = (slack(d), dp.map(|(dp, hp)| (slack(dp), hp)));
                                     let mut a =
                                         band_vote(d, dp, l, *finest_level, *surface_band, h);
                                     // Depth floor: deep liquid stays at least this fine.
@@ -275,6 +293,7 @@ mod tests {
         RefineCriterion {
             liquid_channel: "phi".into(),
             domain: Some(domain()),
+            liquid_slack: 0.0,
             adaptivity: Adaptivity::Adaptive {
                 surface_band: 2.0,
                 finest_level: 2,
@@ -338,6 +357,7 @@ mod tests {
             liquid_channel: "phi".into(),
             adaptivity: Adaptivity::Uniform { level: 1 },
             domain: None,
+            liquid_slack: 0.0,
         };
         settle(&mut tree, &u, 1.3);
         let stats = tree.level_stats();
@@ -384,6 +404,7 @@ mod tests {
             liquid_channel: "phi".into(),
             adaptivity: Adaptivity::Uniform { level: 9 },
             domain: None,
+            liquid_slack: 0.0,
         };
         assert!(c.validate(&tree).unwrap_err().contains("finest level 2"));
     }

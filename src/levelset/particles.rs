@@ -19,6 +19,12 @@ pub struct ParticleOptions {
     pub erosion: f32,
     /// Count of particles within two radii of a voxel at which erosion is full.
     pub full_count: u32,
+    /// Zhu & Bridson's averaged spheres instead of the plain union (0 = off): at the finest
+    /// level a voxel's value is `|x − x̄| − r̄`, with `x̄` and `r̄` the means of the particles'
+    /// positions and radii weighted by `(1 − d²/R²)³` within the kernel radius `R` (world
+    /// units; about twice the particle spacing). Inside a dense region `x̄ ≈ x`, so jittered
+    /// particles leave no holes; near the surface `x̄` moves inward. Erosion is not applied.
+    pub kernel: f32,
     pub redistance: RedistanceOptions,
 }
 
@@ -30,6 +36,7 @@ impl ParticleOptions {
             radius,
             erosion: 0.5 * radius,
             full_count: 8,
+            kernel: 0.0,
             redistance: RedistanceOptions::default(),
         }
     }
@@ -51,6 +58,9 @@ pub fn particles_to_levelset(
     }
     if !(opts.erosion.is_finite() && opts.erosion >= 0.0) {
         return Err(bad("erosion", format!("must be ≥ 0, got {}", opts.erosion)));
+    }
+    if !(opts.kernel.is_finite() && opts.kernel >= 0.0) {
+        return Err(bad("kernel", format!("must be ≥ 0, got {}", opts.kernel)));
     }
     if opts.full_count == 0 {
         return Err(bad("full_count", "must be at least 1".into()));
@@ -95,7 +105,8 @@ pub fn particles_to_levelset(
             aggregate(positions, &spec, l, rmax.max(0.87 * h))
         };
         let erosion = if l == finest { opts.erosion } else { 0.0 };
-        let blocks = union_of_spheres(tree, l, &pts, &rad, erosion, opts.full_count)?;
+        let kernel = if l == finest { opts.kernel } else { 0.0 };
+        let blocks = union_of_spheres(tree, l, &pts, &rad, erosion, opts.full_count, kernel)?;
         tree.channel_mut::<f32>(name)?
             .level_mut(l)
             .copy_from_slice(&blocks);
@@ -145,12 +156,13 @@ fn union_of_spheres(
     rad: &[f32],
     erosion: f32,
     full_count: u32,
+    kernel: f32,
 ) -> Result<Vec<Block<f32>>, LevelSetError> {
     let spec = *tree.spec();
     let h = spec.voxel_size(l) as f32;
     let band = 3.0 * h;
     let rmax = rad.iter().fold(0.0f32, |m, &x| m.max(x));
-    let reach = 2.0 * rmax + band;
+    let reach = (2.0 * rmax + band).max(kernel);
     // Bin by tile of this level, sorted (no allocation per particle).
     let mut bins: Vec<(I64Vec3, u32)> = pts
         .par_iter()
@@ -175,6 +187,18 @@ fn union_of_spheres(
             for (v, c) in centres.iter_mut().enumerate() {
                 *c = spec.voxel_centre(l, o + voxel_local(v)).as_vec3();
             }
+            // Averaged spheres: Σw, Σw·x, Σw·r per voxel.
+            let mut acc = if kernel > 0.0 {
+                vec![[0.0f32; 5]; TILE_VOXELS]
+            } else {
+                Vec::new()
+            };
+            let inv_k2 = if kernel > 0.0 {
+                1.0 / (kernel * kernel)
+            } else {
+                0.0
+            };
+            let lo_corner = centres[0] - Vec3::splat(0.5 * h);
             for dz in -k..=k {
                 for dy in -k..=k {
                     for dx in -k..=k {
@@ -187,18 +211,57 @@ fn union_of_spheres(
                             }
                             let p = pts[i as usize];
                             let r = rad[i as usize];
-                            for v in 0..TILE_VOXELS {
-                                let d = (centres[v] - p).length();
-                                out[v] = out[v].min(d - r);
-                                count[v] += (d < 2.0 * r) as u32;
+                            // Only the voxels of this tile within reach of the particle.
+                            let reach_p = (2.0 * r + band).max(kernel);
+                            let a = ((p - lo_corner - Vec3::splat(reach_p)) / h).floor();
+                            let c = ((p - lo_corner + Vec3::splat(reach_p)) / h).floor();
+                            if a.max_element() > 4.0 || c.min_element() < 0.0 {
+                                continue;
+                            }
+                            let a = a.max(Vec3::ZERO).as_ivec3();
+                            let c = c.min(Vec3::splat(4.0)).as_ivec3();
+                            for z in a.z..=c.z {
+                                for y in a.y..=c.y {
+                                    for x in a.x..=c.x {
+                                        let v = ((z * 5 + y) * 5 + x) as usize;
+                                        let dv = centres[v] - p;
+                                        let d2 = dv.length_squared();
+                                        if kernel > 0.0 {
+                                            let s = 1.0 - d2 * inv_k2;
+                                            if s > 0.0 {
+                                                let w = s * s * s;
+                                                let e = &mut acc[v];
+                                                e[0] += w;
+                                                e[1] += w * p.x;
+                                                e[2] += w * p.y;
+                                                e[3] += w * p.z;
+                                                e[4] += w * r;
+                                            }
+                                        } else {
+                                            let d = d2.sqrt();
+                                            out[v] = out[v].min(d - r);
+                                            count[v] += (d < 2.0 * r) as u32;
+                                        }
+                                    }
+                                }
                             }
                         }
                     }
                 }
             }
-            for v in 0..TILE_VOXELS {
-                let w = (count[v] as f32 / full_count as f32).min(1.0);
-                out[v] = (out[v] + erosion * w).min(band);
+            if kernel > 0.0 {
+                for v in 0..TILE_VOXELS {
+                    let e = acc[v];
+                    if e[0] > 0.0 {
+                        let mean = Vec3::new(e[1], e[2], e[3]) / e[0];
+                        out[v] = ((centres[v] - mean).length() - e[4] / e[0]).min(band);
+                    }
+                }
+            } else {
+                for v in 0..TILE_VOXELS {
+                    let w = (count[v] as f32 / full_count as f32).min(1.0);
+                    out[v] = (out[v] + erosion * w).min(band);
+                }
             }
             Ok(out)
         })

@@ -23,6 +23,7 @@ mod collider;
 mod compare;
 mod constants;
 mod export;
+mod liquid;
 mod math;
 mod preview;
 mod text;
@@ -130,6 +131,7 @@ pub fn builtins() -> Vec<Op> {
     export::ops(&mut ops);
     write::ops(&mut ops);
     preview::ops(&mut ops);
+    liquid::ops(&mut ops);
     ops
 }
 

@@ -22,6 +22,15 @@ pub enum Liquid<'a> {
     /// An `f32` level-set channel (negative in the liquid) of a tree with the particles'
     /// topology: the voxel's own value decides for the voxel, the trilinear sample for a point.
     Channel { tree: &'a TileTree, name: &'a str },
+    /// As `Channel`, but a voxel counts as liquid only where its value is below `-inset`
+    /// (world units): for a level set that may be up to `inset` out of date, so voxels the
+    /// liquid may just have left are not refilled. New particles are kept where the sample
+    /// is negative.
+    ChannelInset {
+        tree: &'a TileTree,
+        name: &'a str,
+        inset: f32,
+    },
 }
 
 /// Parameters of [`reseed`]: voxels below `min` particles are filled up to `target`, voxels
@@ -153,7 +162,7 @@ pub fn reseed(
     let b = particles.blocking_for(topo)?.clone();
     let field = FaceField::new(topo, velocity)?;
     let channel = match liquid {
-        Liquid::Channel { tree, name } => {
+        Liquid::Channel { tree, name } | Liquid::ChannelInset { tree, name, .. } => {
             let (t, _) = Blocking::layout(tree.topology());
             if *tree.spec() != *topo.spec() || t != b.tiles {
                 return Err(bad(
@@ -202,6 +211,9 @@ pub fn reseed(
                             Liquid::Everywhere => true,
                             Liquid::Sdf(f) => f(centre) < 0.0,
                             Liquid::Channel { .. } => liquid_block.is_some_and(|blk| blk[v] < 0.0),
+                            Liquid::ChannelInset { inset, .. } => {
+                                liquid_block.is_some_and(|blk| blk[v] < -inset)
+                            }
                         };
                     let target = opts.target as usize;
                     if is_liquid && n > opts.max as usize {
@@ -253,10 +265,14 @@ pub fn reseed(
                                 let wet = match (liquid, acc.as_mut()) {
                                     (Liquid::Everywhere, _) => true,
                                     (Liquid::Sdf(f), _) => f(x) < 0.0,
-                                    (Liquid::Channel { .. }, Some(a)) => {
-                                        a.sample(x, Interp::Linear) < 0.0
-                                    }
-                                    (Liquid::Channel { .. }, None) => false,
+                                    (
+                                        Liquid::Channel { .. } | Liquid::ChannelInset { .. },
+                                        Some(a),
+                                    ) => a.sample(x, Interp::Linear) < 0.0,
+                                    (
+                                        Liquid::Channel { .. } | Liquid::ChannelInset { .. },
+                                        None,
+                                    ) => false,
                                 };
                                 // Rounding to f32 must not move the point out of its voxel.
                                 let inside =

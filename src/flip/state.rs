@@ -1,0 +1,676 @@
+//! The explicit state of the liquid step and its set-up: the tile tree over a closed
+//! simulation box (with the liquid and solid level sets as channels), the particles, the grid
+//! velocity of the last step, the refinement criterion, the clock, and counters and reports
+//! of what the steps did.
+
+use super::extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions};
+use super::refine::{refine_tree, Adaptivity, RefineCriterion};
+use super::FlipError;
+use crate::levelset::{particles_to_levelset, Collider, ParticleOptions};
+use crate::math::{voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3};
+use crate::particles::{
+    p2g, reseed, AdvectOptions, FaceField, Liquid, Particles, ReseedOptions, Sdf,
+};
+use crate::pde::PressureOptions;
+use crate::tree::face::{face_local, FaceChannel};
+use crate::tree::{ChannelSpec, Restriction, TileId, TileTree, Topology, TreeSpec};
+use rayon::prelude::*;
+
+/// The f32 channel of the liquid level set (negative in the liquid).
+pub const LIQUID: &str = "liquid";
+/// The f32 channel of the solid level set: the box walls and the colliders (negative inside).
+pub const SOLID: &str = "solid";
+/// The f32 channel of the colliders alone (no walls), for collider-driven refinement.
+pub const COLLIDER: &str = "collider";
+
+/// Most level-0 tiles a simulation box may need (keeps a typo in the box from allocating the
+/// machine away).
+pub const MAX_ROOTS: usize = 4096;
+
+/// How the grid velocity updates the particles.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum TransferKind {
+    /// FLIP blended with PIC: `ratio` of FLIP (0.95–0.99 is usual; 1 is pure FLIP).
+    Flip { ratio: f32 },
+    /// Affine particle-in-cell (no noise, little dissipation).
+    Apic,
+}
+
+/// Physical and numerical parameters of the step.
+#[derive(Clone, Debug)]
+pub struct LiquidParams {
+    /// Body force (m/s²).
+    pub gravity: DVec3,
+    /// Liquid density (kg/m³).
+    pub density: f64,
+    pub transfer: TransferKind,
+    /// Particle advection (substeps at `advect.cfl` finest voxels of the maximum grid speed).
+    pub advect: AdvectOptions,
+    /// A frame is split into steps of at most `step_cfl` finest voxels at the maximum grid
+    /// speed; infinity (the default) is one step per frame, the seed's setting.
+    pub step_cfl: f64,
+    /// Upper bound on the steps of one frame.
+    pub max_steps: u32,
+    /// Particles per leaf voxel (the target of reseeding and deletion).
+    pub reseed: ReseedOptions,
+    pub pressure: PressureOptions,
+    /// Layers of faces the grid velocity is extrapolated into air.
+    pub extrapolate_layers: u32,
+    /// Particle radius for the surface level set, in voxels of each particle's own leaf.
+    pub radius: f32,
+    /// Kernel radius of the surface's averaged spheres, in finest voxels.
+    pub kernel: f32,
+    /// Redistancing passes of the surface level set (a narrow band is all the step needs).
+    pub redistance_passes: usize,
+}
+
+impl Default for LiquidParams {
+    fn default() -> Self {
+        Self {
+            gravity: DVec3::new(0.0, -9.81, 0.0),
+            density: 1000.0,
+            transfer: TransferKind::Flip { ratio: 0.97 },
+            advect: AdvectOptions::default(),
+            step_cfl: f64::INFINITY,
+            max_steps: 64,
+            reseed: ReseedOptions::default(),
+            pressure: PressureOptions::default(),
+            extrapolate_layers: 4,
+            radius: 0.5,
+            kernel: 2.0,
+            redistance_passes: 4,
+        }
+    }
+}
+
+impl LiquidParams {
+    /// Checks every value; the error names the parameter.
+    pub fn validate(&self) -> Result<(), FlipError> {
+        let bad = |name: &'static str, why: String| Err(FlipError::BadParameter { name, why });
+        if !self.gravity.is_finite() {
+            return bad("gravity", format!("must be finite, got {}", self.gravity));
+        }
+        if !(self.density.is_finite() && self.density > 0.0) {
+            return bad("density", format!("must be > 0, got {}", self.density));
+        }
+        if let TransferKind::Flip { ratio } = self.transfer {
+            if !(0.0..=1.0).contains(&ratio) {
+                return bad("flip_ratio", format!("must be in [0, 1], got {ratio}"));
+            }
+        }
+        if !(self.step_cfl > 0.0) {
+            return bad("step_cfl", format!("must be > 0, got {}", self.step_cfl));
+        }
+        if self.max_steps == 0 {
+            return bad("max_steps", "must be at least 1".into());
+        }
+        if !(self.advect.cfl.is_finite() && self.advect.cfl > 0.0) {
+            return bad("cfl", format!("must be > 0, got {}", self.advect.cfl));
+        }
+        let r = &self.reseed;
+        if r.target == 0 || r.min > r.target || r.max < r.target {
+            return bad(
+                "particles_per_voxel",
+                format!(
+                    "expected 1 ≤ target and min ≤ target ≤ max, got min {} target {} max {}",
+                    r.min, r.target, r.max
+                ),
+            );
+        }
+        if !(self.pressure.rel_tol > 0.0 && self.pressure.rel_tol < 1.0) {
+            return bad(
+                "pressure_tolerance",
+                format!("must be in (0, 1), got {}", self.pressure.rel_tol),
+            );
+        }
+        if self.extrapolate_layers == 0 {
+            return bad("extrapolate_layers", "must be at least 1".into());
+        }
+        if !(self.radius.is_finite() && self.radius > 0.0) {
+            return bad("radius", format!("must be > 0 voxels, got {}", self.radius));
+        }
+        if !(self.kernel.is_finite() && self.kernel > 0.0) {
+            return bad("kernel", format!("must be > 0 voxels, got {}", self.kernel));
+        }
+        if self.redistance_passes == 0 {
+            return bad("redistance_passes", "must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Where and how finely the liquid lives, and the liquid it starts with.
+#[derive(Clone, Debug)]
+pub struct LiquidSetup {
+    /// The closed simulation box (its walls are solid).
+    pub bounds: Aabb,
+    /// Voxel size at the finest level (m).
+    pub finest_voxel: f64,
+    /// Levels of the tree (level 0 voxels are `finest_voxel · 5^(levels − 1)`).
+    pub levels: u8,
+    /// The refinement criterion's adaptivity (its channels are named by this module).
+    pub adaptivity: Adaptivity,
+    /// The shape filled with liquid at the start (none: an empty domain).
+    pub fill: Option<Collider>,
+    pub fill_velocity: DVec3,
+}
+
+/// Seconds spent in each stage (summed over the steps of a frame).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    pub advect: f64,
+    pub reblock: f64,
+    pub refine: f64,
+    pub emit: f64,
+    pub surface: f64,
+    pub p2g: f64,
+    pub forces: f64,
+    pub colliders: f64,
+    pub pressure: f64,
+    pub viscosity: f64,
+    pub extrapolate: f64,
+    pub g2p: f64,
+    pub reseed: f64,
+}
+
+impl StageTimes {
+    /// Stage names in step order, with their seconds.
+    pub fn named(&self) -> [(&'static str, f64); 13] {
+        [
+            ("advect", self.advect),
+            ("reblock", self.reblock),
+            ("refine", self.refine),
+            ("emit", self.emit),
+            ("surface", self.surface),
+            ("p2g", self.p2g),
+            ("forces", self.forces),
+            ("colliders", self.colliders),
+            ("pressure", self.pressure),
+            ("viscosity", self.viscosity),
+            ("extrapolate", self.extrapolate),
+            ("g2p", self.g2p),
+            ("reseed", self.reseed),
+        ]
+    }
+
+    pub fn total(&self) -> f64 {
+        self.named().iter().map(|(_, s)| s).sum()
+    }
+
+    pub(super) fn add(&mut self, o: &StageTimes) {
+        self.advect += o.advect;
+        self.reblock += o.reblock;
+        self.refine += o.refine;
+        self.emit += o.emit;
+        self.surface += o.surface;
+        self.p2g += o.p2g;
+        self.forces += o.forces;
+        self.colliders += o.colliders;
+        self.pressure += o.pressure;
+        self.viscosity += o.viscosity;
+        self.extrapolate += o.extrapolate;
+        self.g2p += o.g2p;
+        self.reseed += o.reseed;
+    }
+}
+
+/// How often the expensive optional stages ran since the state was made (so tests and users
+/// can check that a scene pays only for what it asks).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Counters {
+    pub frames: u64,
+    pub steps: u64,
+    pub pressure_solves: u64,
+    pub viscosity_solves: u64,
+    pub emissions: u64,
+}
+
+/// What one frame (`LiquidState::advance`) did.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct FrameReport {
+    /// Steps the frame was split into.
+    pub steps: u32,
+    /// Whether `max_steps` cut the frame short of the step CFL.
+    pub capped: bool,
+    /// Advection substeps, summed over the steps.
+    pub advect_substeps: u32,
+    /// Largest grid speed seen at the start of a step (m/s).
+    pub max_speed: f64,
+    pub particles: usize,
+    /// Leaf voxels per level at the end of the frame.
+    pub leaf_voxels: Vec<usize>,
+    pub tiles: usize,
+    /// Pressure CG iterations, summed over the steps, and the largest of one step.
+    pub pressure_iterations: usize,
+    pub pressure_iterations_max: usize,
+    pub pressure_residual: f64,
+    pub pressure_unknowns: usize,
+    pub viscosity_iterations: usize,
+    pub added: usize,
+    pub deleted: usize,
+    /// Particles dropped (left the tree, killed, or non-finite).
+    pub dropped: usize,
+    pub times: StageTimes,
+}
+
+/// The liquid: everything the next step needs, and nothing it can recompute.
+#[derive(Clone, Debug)]
+pub struct LiquidState {
+    pub tree: TileTree,
+    pub particles: Particles,
+    /// The grid velocity of the last step (projected, extrapolated into air), on `tree`'s
+    /// topology; the next step advects the particles through it.
+    pub velocity: FaceChannel,
+    pub criterion: RefineCriterion,
+    pub bounds: Aabb,
+    pub params: LiquidParams,
+    /// Simulated time (s).
+    pub time: f64,
+    pub counters: Counters,
+    pub last: FrameReport,
+}
+
+/// The level-0 tiles of a tree whose level-0 voxels are `h0` and whose origin is one level-0
+/// voxel below `bounds.min`, covering the box with at least one level-0 voxel to spare on
+/// every side past the last voxel that overlaps it (so refinement inside the box never needs a
+/// new level-0 tile).
+fn roots(bounds: &Aabb, h0: f64) -> Result<Vec<I64Vec3>, FlipError> {
+    let n = ((bounds.max - bounds.min + 3.0 * h0) / (5.0 * h0)).ceil();
+    let total = n.x * n.y * n.z;
+    if !(total.is_finite() && total >= 1.0 && total <= MAX_ROOTS as f64) {
+        return Err(FlipError::BadParameter {
+            name: "levels",
+            why: format!(
+                "the box {}..{} needs {total:.0} level-0 tiles of {:.4} m (limit {MAX_ROOTS}): \
+                 use more levels or a coarser finest voxel",
+                bounds.min,
+                bounds.max,
+                5.0 * h0
+            ),
+        });
+    }
+    let n = n.as_i64vec3();
+    let mut out = Vec::with_capacity(total as usize);
+    for z in 0..n.z {
+        for y in 0..n.y {
+            for x in 0..n.x {
+                out.push(I64Vec3::new(x, y, z));
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The wall distance of the box: negative outside the box (in the walls), positive inside.
+pub fn wall_distance(bounds: &Aabb, p: DVec3) -> f64 {
+    -bounds.signed_distance(p)
+}
+
+/// One radius per particle: `radius` voxels of the particle's leaf level.
+pub(super) fn particle_radii(
+    particles: &Particles,
+    tree: &TileTree,
+    radius: f32,
+) -> Result<Vec<f32>, FlipError> {
+    let topo = tree.topology();
+    let mut radii = vec![0.0f32; particles.len()];
+    for l in 0..topo.num_levels() {
+        let r = radius * topo.voxel_size(l) as f32;
+        for t in 0..topo.tiles_at(l) as u32 {
+            let range = particles
+                .tile_range(topo, TileId::new(l, t))
+                .map_err(|e| FlipError::stage("surface", e))?;
+            radii[range].fill(r);
+        }
+    }
+    Ok(radii)
+}
+
+/// The surface level set of the particles into [`LIQUID`]: Zhu & Bridson's averaged spheres
+/// (kernel radius `params.kernel` finest voxels, particle radius `params.radius` voxels of each
+/// particle's leaf), redistanced in a narrow band (the step only needs the band and the
+/// sign), and clipped to the box (liquid never lies in the walls, so volumes and the pressure's
+/// liquid voxels stay inside).
+pub(super) fn surface(
+    tree: &mut TileTree,
+    particles: &Particles,
+    params: &LiquidParams,
+    bounds: &Aabb,
+) -> Result<(), FlipError> {
+    let radii = particle_radii(particles, tree, params.radius)?;
+    let finest = tree.topology().voxel_size(tree.spec().levels - 1) as f32;
+    let mut opts = ParticleOptions::with_radius(params.radius * finest);
+    opts.kernel = params.kernel * finest;
+    opts.redistance.max_passes = params.redistance_passes;
+    opts.redistance.tolerance = 1e-3;
+    particles_to_levelset(tree, LIQUID, particles.positions(), Some(&radii), &opts)
+        .map_err(|e| FlipError::stage("surface", e))?;
+    let (topo, ch) = tree.split_mut::<f32>(LIQUID)?;
+    let spec = *topo.spec();
+    for l in 0..topo.num_levels() {
+        let origins: Vec<I64Vec3> = topo
+            .level_tiles(l)
+            .map(|id| topo.tile_origin_voxel(id).unwrap_or_default())
+            .collect();
+        ch.level_mut(l)
+            .par_iter_mut()
+            .zip(origins.par_iter())
+            .for_each(|(b, &o)| {
+                for (v, x) in b.iter_mut().enumerate() {
+                    let c = spec.voxel_centre(l, o + voxel_local(v));
+                    *x = x.max(bounds.signed_distance(c) as f32);
+                }
+            });
+    }
+    Ok(())
+}
+
+impl LiquidState {
+    /// A tree over the box refined around the fill shape, the shape filled with
+    /// `params.reseed.target` particles per leaf voxel (one per sub-cell, jittered) moving at
+    /// `fill_velocity`, their level set, and their grid velocity.
+    pub fn new(setup: &LiquidSetup, params: LiquidParams) -> Result<Self, FlipError> {
+        params.validate()?;
+        let bad = |name: &'static str, why: String| Err(FlipError::BadParameter { name, why });
+        let b = setup.bounds;
+        if !(b.min.is_finite() && b.max.is_finite() && b.min.cmplt(b.max).all()) {
+            return bad(
+                "bounds",
+                format!("min {} must be below max {} on every axis", b.min, b.max),
+            );
+        }
+        if !(setup.finest_voxel.is_finite() && setup.finest_voxel > 0.0) {
+            return bad(
+                "finest_voxel",
+                format!("must be > 0, got {}", setup.finest_voxel),
+            );
+        }
+        if !(1..=7).contains(&setup.levels) {
+            return bad("levels", format!("must be in 1..=7, got {}", setup.levels));
+        }
+        if !setup.fill_velocity.is_finite() {
+            return bad(
+                "fill_velocity",
+                format!("must be finite, got {}", setup.fill_velocity),
+            );
+        }
+        let h0 = setup.finest_voxel * 5f64.powi(setup.levels as i32 - 1);
+        let spec = TreeSpec::new(b.min - DVec3::splat(h0), h0, setup.levels).map_err(|e| {
+            FlipError::BadParameter {
+                name: "finest_voxel",
+                why: e.to_string(),
+            }
+        })?;
+        let mut tree = TileTree::new(spec, &roots(&b, h0)?)?;
+        for name in [LIQUID, SOLID] {
+            tree.add_channel(ChannelSpec::new(
+                name,
+                1e30f32,
+                Restriction::Mean,
+                Interp::Linear,
+            ))?;
+        }
+        let criterion = RefineCriterion {
+            liquid_channel: LIQUID.into(),
+            adaptivity: setup.adaptivity.clone(),
+            domain: Some(b),
+            liquid_slack: 0.0,
+        };
+        let fill = setup.fill.clone();
+        if let Some(f) = &fill {
+            f.validate(0.0).map_err(|e| FlipError::stage("source", e))?;
+        }
+        let shape = |p: DVec3| -> f64 {
+            match &fill {
+                Some(f) => f.distance(p, 0.0).max(-wall_distance(&b, p)),
+                None => 1e30,
+            }
+        };
+        // Refine around the shape's exact distance, one level per pass.
+        tree.fill(|p| shape(p) as f32, LIQUID)?;
+        ensure_collider_channel(&mut tree, &criterion)?;
+        for _ in 0..setup.levels {
+            let s =
+                refine_tree(&mut tree, &criterion).map_err(|e| FlipError::stage("refine", e))?;
+            tree.fill(|p| shape(p) as f32, LIQUID)?;
+            if s.refined == 0 && s.coarsened == 0 {
+                break;
+            }
+        }
+        let topo = tree.topology();
+        let mut particles = Particles::new();
+        particles
+            .reblock(topo)
+            .map_err(|e| FlipError::stage("source", e))?;
+        let v0 = setup.fill_velocity;
+        let mut seed_velocity = FaceChannel::new("fill_velocity", topo, 0.0);
+        seed_velocity.fill(topo, |axis, _| v0[axis] as f32);
+        let walls = |p: DVec3| wall_distance(&b, p);
+        let solids: [Sdf<'_>; 1] = [&walls];
+        let fill_opts = ReseedOptions {
+            min: params.reseed.target,
+            max: u32::MAX,
+            ..params.reseed
+        };
+        if fill.is_some() {
+            reseed(
+                &mut particles,
+                topo,
+                &seed_velocity,
+                &Liquid::Sdf(&shape),
+                &solids,
+                &fill_opts,
+            )
+            .map_err(|e| FlipError::stage("source", e))?;
+        }
+        drop(seed_velocity);
+        tree.fill(|p| walls(p) as f32, SOLID)?;
+        surface(&mut tree, &particles, &params, &b)?;
+        let velocity = grid_velocity(&tree, &particles, &params)?;
+        let last = FrameReport {
+            particles: particles.len(),
+            leaf_voxels: tree.level_stats().iter().map(|s| s.leaf_voxels).collect(),
+            tiles: tree.topology().tile_count(),
+            ..FrameReport::default()
+        };
+        Ok(Self {
+            tree,
+            particles,
+            velocity,
+            criterion,
+            bounds: b,
+            params,
+            time: 0.0,
+            counters: Counters::default(),
+            last,
+        })
+    }
+
+    /// The finest voxel size of the tree (m).
+    pub fn finest_voxel(&self) -> f64 {
+        self.tree.topology().voxel_size(self.tree.spec().levels - 1)
+    }
+
+    /// The particle positions (m), in storage order.
+    pub fn positions(&self) -> &[Vec3] {
+        self.particles.positions()
+    }
+
+    /// The liquid volume (m³): every leaf voxel contributes its volume times its liquid
+    /// fraction from the signed distance at its centre, `clamp(1/2 − φ/h, 0, 1)` (exact for a
+    /// plane through a voxel along an axis), summed in f64 in tile order.
+    pub fn volume(&self) -> Result<f64, FlipError> {
+        let topo = self.tree.topology();
+        let ch = self.tree.channel::<f32>(LIQUID)?;
+        let mut total = 0.0f64;
+        for l in 0..topo.num_levels() {
+            let h = topo.voxel_size(l);
+            let parts: Vec<f64> = (0..topo.tiles_at(l) as u32)
+                .into_par_iter()
+                .map(|t| {
+                    let id = TileId::new(l, t);
+                    let (Ok(mask), Ok(b)) = (topo.child_mask(id), ch.block(id)) else {
+                        return 0.0;
+                    };
+                    (0..125)
+                        .filter(|v| mask >> v & 1 == 0)
+                        .map(|v| (0.5 - b[v] as f64 / h).clamp(0.0, 1.0))
+                        .sum::<f64>()
+                        * h
+                        * h
+                        * h
+                })
+                .collect();
+            total += parts.iter().sum::<f64>();
+        }
+        Ok(total)
+    }
+}
+
+/// The face velocities `old` (on `old_topo`) carried to `new_topo`: every face takes the value
+/// of the old face field at the same level and place (the same face where it existed, else
+/// interpolated from coarser faces, as the particles' interpolant reads it).
+pub(super) fn resample(
+    old_topo: &Topology,
+    old: &FaceChannel,
+    new_topo: &Topology,
+) -> Result<FaceChannel, FlipError> {
+    let field = FaceField::new(old_topo, old).map_err(|e| FlipError::stage("refine", e))?;
+    let mut u = FaceChannel::new(old.name(), new_topo, 0.0);
+    for l in 0..new_topo.num_levels() {
+        let origins: Vec<I64Vec3> = new_topo
+            .level_tiles(l)
+            .map(|id| new_topo.tile_origin_voxel(id).unwrap_or_default())
+            .collect();
+        u.level_mut(l)
+            .par_iter_mut()
+            .zip(origins.par_iter())
+            .for_each_init(
+                || field.sampler(),
+                |s, (b, &o)| {
+                    for (f, x) in b.iter_mut().enumerate() {
+                        let (axis, c) = face_local(f);
+                        *x = s.face_value(l, axis, o + c) as f32;
+                    }
+                },
+            );
+    }
+    u.restrict(new_topo);
+    Ok(u)
+}
+
+impl LiquidState {
+    /// Brings particles and velocity to the tree after a restructure from `old_topo`:
+    /// re-blocks the particles, resamples the grid velocity, and reseeds and thins the leaf
+    /// voxels that are liquid by more than `inset` in the (prolonged) level set, so voxels that
+    /// just became finer get their particle density before the surface is rebuilt.
+    pub(super) fn refit(
+        &mut self,
+        old_topo: &Topology,
+        inset: f64,
+        solids: &[Sdf<'_>],
+    ) -> Result<crate::particles::ReseedStats, FlipError> {
+        let topo = self.tree.topology();
+        self.particles
+            .reblock(topo)
+            .map_err(|e| FlipError::stage("reblock", e))?;
+        self.velocity = resample(old_topo, &self.velocity, topo)?;
+        self.reseed(inset, solids)
+    }
+
+    /// Reseeds and thins the liquid voxels (level set below `-inset`) from the grid velocity.
+    pub(super) fn reseed(
+        &mut self,
+        inset: f64,
+        solids: &[Sdf<'_>],
+    ) -> Result<crate::particles::ReseedStats, FlipError> {
+        let liquid = Liquid::ChannelInset {
+            tree: &self.tree,
+            name: LIQUID,
+            inset: inset as f32,
+        };
+        reseed(
+            &mut self.particles,
+            self.tree.topology(),
+            &self.velocity,
+            &liquid,
+            solids,
+            &self.params.reseed,
+        )
+        .map_err(|e| FlipError::stage("reseed", e))
+    }
+
+    /// Sets the adaptivity of the refinement criterion and refines or coarsens the tree to it
+    /// (one level per pass, until nothing changes), then refits particles, surface and grid
+    /// velocity. Returns the passes that changed the tree; an unchanged criterion changes
+    /// nothing (the steps keep the tree to it).
+    pub fn set_adaptivity(&mut self, adaptivity: Adaptivity) -> Result<usize, FlipError> {
+        if self.criterion.adaptivity == adaptivity {
+            return Ok(0);
+        }
+        self.criterion.adaptivity = adaptivity;
+        self.criterion.liquid_slack = 0.0;
+        ensure_collider_channel(&mut self.tree, &self.criterion)?;
+        let b = self.bounds;
+        let walls = move |p: DVec3| wall_distance(&b, p);
+        let solids: [Sdf<'_>; 1] = [&walls];
+        let mut changed = 0;
+        for _ in 0..self.tree.spec().levels {
+            let old = self.tree.topology().clone();
+            let r = refine_tree(&mut self.tree, &self.criterion)
+                .map_err(|e| FlipError::stage("refine", e))?;
+            if r.refined + r.coarsened + r.graded == 0 {
+                break;
+            }
+            changed += 1;
+            self.refit(&old, 0.0, &solids)?;
+        }
+        if changed > 0 {
+            self.tree.fill(|p| walls(p) as f32, SOLID)?;
+            surface(&mut self.tree, &self.particles, &self.params, &b)?;
+            self.velocity = grid_velocity(&self.tree, &self.particles, &self.params)?;
+        }
+        Ok(changed)
+    }
+}
+
+/// The collider channel exists when the criterion refines around colliders.
+pub(super) fn ensure_collider_channel(
+    tree: &mut TileTree,
+    criterion: &RefineCriterion,
+) -> Result<(), FlipError> {
+    let wants = matches!(&criterion.adaptivity, Adaptivity::Adaptive { colliders, .. }
+        if colliders.iter().any(|c| c.channel == COLLIDER));
+    if wants && !tree.channel_names().contains(&COLLIDER) {
+        tree.add_channel(ChannelSpec::new(
+            COLLIDER,
+            1e30f32,
+            Restriction::Mean,
+            Interp::Linear,
+        ))?;
+    }
+    Ok(())
+}
+
+/// P2G of the particles' velocities, extrapolated into air (the velocity the next advection
+/// reads when a state is made).
+pub(super) fn grid_velocity(
+    tree: &TileTree,
+    particles: &Particles,
+    params: &LiquidParams,
+) -> Result<FaceChannel, FlipError> {
+    let topo = tree.topology();
+    let grid = p2g(particles, topo, params.transfer == TransferKind::Apic)
+        .map_err(|e| FlipError::stage("p2g", e))?;
+    let mut u = grid.velocity;
+    let mut known = known_faces(tree, LIQUID)?;
+    extrapolate_faces(
+        topo,
+        &mut u,
+        &mut known,
+        &ExtrapolateOptions {
+            layers: params.extrapolate_layers,
+        },
+    )?;
+    Ok(u)
+}

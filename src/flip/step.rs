@@ -1,0 +1,483 @@
+//! One frame of the liquid: steps at the step CFL, each a sequence of named, timed stages.
+//!
+//! Per step of length `dt` (docs/liquid-step.md has the reasons for the order):
+//! advect (through the last step's grid velocity, substeps at the advection CFL, out of
+//! solids) → kill → re-block → refine/coarsen (with the last level set, its band grown by the
+//! step's largest displacement) → reseed/delete (where the last level set is liquid by more
+//! than that displacement) → emit → surface level set → P2G → forces → colliders → pressure →
+//! viscosity (only if the scene has it) → extrapolate → G2P → reseed/delete (with the new
+//! surface, one finest voxel inside it).
+
+use std::time::Instant;
+
+use super::extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions};
+use super::refine::refine_tree;
+use super::state::{
+    ensure_collider_channel, surface, wall_distance, FrameReport, LiquidState, StageTimes,
+    TransferKind, COLLIDER, LIQUID, SOLID,
+};
+use super::FlipError;
+use crate::levelset::Collider;
+use crate::math::{Aabb, DVec3, Vec3};
+use crate::particles::{
+    advect, g2p, max_face_speed, p2g, reseed, Liquid, ReseedOptions, Sdf, Transfer,
+};
+use crate::pde::{
+    project,
+    viscosity::{solve_viscosity, SolidBoundary, Viscosity, ViscosityParams},
+    PressureProblem,
+};
+use crate::tree::face::{face_centre, face_local, FaceChannel};
+use crate::tree::TileTree;
+use rayon::prelude::*;
+
+/// A continuous source: every step, the leaf voxels inside `shape` are filled up to the
+/// particle target and every particle inside moves at `velocity`.
+#[derive(Clone, Debug)]
+pub struct Emitter {
+    pub shape: Collider,
+    pub velocity: DVec3,
+}
+
+/// The optional effects of a step: each costs only when given.
+#[derive(Clone, Copy, Default)]
+pub struct Effects<'a> {
+    /// Solids besides the box walls (moving ones impose their velocity).
+    pub colliders: &'a [Collider],
+    /// Dynamic viscosity (Pa·s); `None` or 0: the viscosity solve never runs.
+    pub viscosity: Option<f64>,
+    pub emitters: &'a [Emitter],
+    /// Particles inside these shapes are deleted.
+    pub kill: &'a [Collider],
+    /// An extra acceleration per particle (m/s², in the state's particle order, applied once
+    /// per frame before the first step).
+    pub accel: Option<&'a [Vec3]>,
+}
+
+/// The solids of a step at time `t`: the walls and the colliders, as one signed distance.
+struct Solids<'a> {
+    bounds: Aabb,
+    colliders: &'a [Collider],
+    t: f64,
+}
+
+impl Solids<'_> {
+    fn distance(&self, p: DVec3) -> f64 {
+        self.colliders
+            .iter()
+            .fold(wall_distance(&self.bounds, p), |d, c| {
+                d.min(c.distance(p, self.t))
+            })
+    }
+    fn colliders_only(&self, p: DVec3) -> f64 {
+        self.colliders
+            .iter()
+            .fold(1e30, |d, c| d.min(c.distance(p, self.t)))
+    }
+}
+
+fn timed<T>(slot: &mut f64, f: impl FnOnce() -> T) -> T {
+    let t0 = Instant::now();
+    let r = f();
+    *slot += t0.elapsed().as_secs_f64();
+    r
+}
+
+impl LiquidState {
+    /// Advances the liquid by `frame_dt` seconds in steps of at most `params.step_cfl` finest
+    /// voxels at the maximum grid speed (one step when it is infinite), applying `effects`.
+    /// Returns what the frame did (also kept in `self.last`).
+    pub fn advance(
+        &mut self,
+        frame_dt: f64,
+        effects: &Effects<'_>,
+    ) -> Result<&FrameReport, FlipError> {
+        if !(frame_dt.is_finite() && frame_dt > 0.0) {
+            return Err(FlipError::BadParameter {
+                name: "dt",
+                why: format!("the frame length must be > 0 s, got {frame_dt}"),
+            });
+        }
+        self.params.validate()?;
+        if let Some(mu) = effects.viscosity {
+            if !(mu.is_finite() && mu >= 0.0) {
+                return Err(FlipError::BadParameter {
+                    name: "viscosity",
+                    why: format!("must be ≥ 0 Pa·s, got {mu}"),
+                });
+            }
+        }
+        for (what, list) in [("collider", effects.colliders), ("kill", effects.kill)] {
+            for c in list {
+                c.validate(self.time).map_err(|e| {
+                    FlipError::stage(if what == "kill" { "kill" } else { "colliders" }, e)
+                })?;
+            }
+        }
+        for e in effects.emitters {
+            e.shape
+                .validate(self.time)
+                .map_err(|err| FlipError::stage("emit", err))?;
+            if !e.velocity.is_finite() {
+                return Err(FlipError::BadParameter {
+                    name: "emit velocity",
+                    why: format!("must be finite, got {}", e.velocity),
+                });
+            }
+        }
+        let mut report = FrameReport::default();
+        if let Some(a) = effects.accel {
+            if a.len() != self.particles.len() {
+                return Err(FlipError::BadParameter {
+                    name: "accel",
+                    why: format!(
+                        "{} accelerations for {} particles (connect the particles of this \
+                         state, in their order)",
+                        a.len(),
+                        self.particles.len()
+                    ),
+                });
+            }
+            if let Some(i) = a.iter().position(|x| !x.is_finite()) {
+                return Err(FlipError::BadParameter {
+                    name: "accel",
+                    why: format!("particle {i} has acceleration {}", a[i]),
+                });
+            }
+            let s = frame_dt as f32;
+            self.particles
+                .velocities_mut()
+                .par_iter_mut()
+                .zip(a.par_iter())
+                .for_each(|(v, a)| *v += *a * s);
+        }
+        let h = self.finest_voxel();
+        let t_end = self.time + frame_dt;
+        let mut steps = 0u32;
+        while self.time < t_end - 1e-9 * frame_dt {
+            let remaining = t_end - self.time;
+            let speed = max_face_speed(self.tree.topology(), &self.velocity)
+                .map_err(|e| FlipError::stage("advect", e))?;
+            report.max_speed = report.max_speed.max(speed);
+            let dt = if steps + 1 >= self.params.max_steps {
+                report.capped = remaining * speed > self.params.step_cfl * h;
+                remaining
+            } else if self.params.step_cfl.is_finite() && speed > 0.0 {
+                let n = (remaining * speed / (self.params.step_cfl * h))
+                    .ceil()
+                    .max(1.0);
+                remaining / n
+            } else {
+                remaining
+            };
+            self.step(dt, effects, &mut report)?;
+            steps += 1;
+        }
+        report.steps = steps;
+        report.particles = self.particles.len();
+        report.leaf_voxels = self
+            .tree
+            .level_stats()
+            .iter()
+            .map(|s| s.leaf_voxels)
+            .collect();
+        report.tiles = self.tree.topology().tile_count();
+        self.counters.frames += 1;
+        self.last = report;
+        Ok(&self.last)
+    }
+
+    /// One step of length `dt`.
+    fn step(
+        &mut self,
+        dt: f64,
+        effects: &Effects<'_>,
+        report: &mut FrameReport,
+    ) -> Result<(), FlipError> {
+        let mut times = StageTimes::default();
+        let t1 = self.time + dt;
+        let solids = Solids {
+            bounds: self.bounds,
+            colliders: effects.colliders,
+            t: t1,
+        };
+        let solid_fn = |p: DVec3| solids.distance(p);
+        let solid_sdf: [Sdf<'_>; 1] = [&solid_fn];
+        let params = self.params.clone();
+
+        // Advect through the last step's velocity; the largest displacement grows the
+        // refinement band below.
+        let speed = max_face_speed(self.tree.topology(), &self.velocity)
+            .map_err(|e| FlipError::stage("advect", e))?;
+        let a = timed(&mut times.advect, || {
+            advect(
+                &mut self.particles,
+                self.tree.topology(),
+                &self.velocity,
+                dt,
+                &solid_sdf,
+                &params.advect,
+            )
+        })
+        .map_err(|e| FlipError::stage("advect", e))?;
+        report.advect_substeps += a.substeps;
+
+        // Kill: a non-finite position is dropped by the re-block.
+        if !effects.kill.is_empty() {
+            timed(&mut times.emit, || {
+                self.particles.positions_mut().par_iter_mut().for_each(|p| {
+                    let x = p.as_dvec3();
+                    if effects.kill.iter().any(|k| k.distance(x, t1) < 0.0) {
+                        *p = Vec3::NAN;
+                    }
+                })
+            });
+        }
+        let before = self.particles.len();
+        timed(&mut times.reblock, || {
+            self.particles.reblock(self.tree.topology())
+        })
+        .map_err(|e| FlipError::stage("reblock", e))?;
+        report.dropped += before - self.particles.len();
+
+        // Refine with the last level set, grown by the displacement of this step; then
+        // particles and velocity follow the tree, and voxels deep enough in the liquid are
+        // reseeded or thinned (before the surface is rebuilt, so newly refined voxels have
+        // their density).
+        let t0 = Instant::now();
+        let slack = speed * dt + h_of(&self.tree);
+        self.criterion.liquid_slack = slack;
+        ensure_collider_channel(&mut self.tree, &self.criterion)?;
+        if self.tree.channel_names().contains(&COLLIDER) {
+            self.tree
+                .fill(|p| solids.colliders_only(p) as f32, COLLIDER)?;
+        }
+        let old_topo = self.tree.topology().clone();
+        let r = refine_tree(&mut self.tree, &self.criterion)
+            .map_err(|e| FlipError::stage("refine", e))?;
+        self.criterion.liquid_slack = 0.0;
+        times.refine += t0.elapsed().as_secs_f64();
+        let t0 = Instant::now();
+        let rs = if r.refined + r.coarsened + r.graded > 0 {
+            self.refit(&old_topo, slack, &solid_sdf)?
+        } else {
+            self.reseed(slack, &solid_sdf)?
+        };
+        drop(old_topo);
+        report.added += rs.added;
+        report.deleted += rs.deleted;
+        times.reseed += t0.elapsed().as_secs_f64();
+
+        // Emit: fill the emitters' voxels and set the velocity inside them.
+        if !effects.emitters.is_empty() {
+            let t0 = Instant::now();
+            self.emit(effects.emitters, t1, &solid_sdf, report)?;
+            self.counters.emissions += 1;
+            times.emit += t0.elapsed().as_secs_f64();
+        }
+
+        // The surface of the particles where they are now.
+        timed(&mut times.surface, || {
+            surface(&mut self.tree, &self.particles, &params, &self.bounds)
+        })?;
+
+        let topo = self.tree.topology();
+        let apic = params.transfer == TransferKind::Apic;
+        let grid = timed(&mut times.p2g, || p2g(&self.particles, topo, apic))
+            .map_err(|e| FlipError::stage("p2g", e))?;
+        let mut u = grid.velocity;
+
+        // Body forces on every face (air faces are overwritten by the extrapolation).
+        let g = params.gravity * dt;
+        timed(&mut times.forces, || {
+            for l in 0..topo.num_levels() {
+                u.level_mut(l).par_iter_mut().for_each(|b| {
+                    for a in 0..3 {
+                        let ga = g[a] as f32;
+                        b[a * 150..(a + 1) * 150].iter_mut().for_each(|x| *x += ga);
+                    }
+                });
+            }
+        });
+
+        // Solids: the wall and collider distance, and the colliders' velocity on faces.
+        let t0 = Instant::now();
+        self.tree.fill(|p| solids.distance(p) as f32, SOLID)?;
+        let solid_velocity = if effects.colliders.is_empty() {
+            None
+        } else {
+            Some(collider_velocity(&self.tree, effects.colliders, t1))
+        };
+        times.colliders += t0.elapsed().as_secs_f64();
+        let topo = self.tree.topology();
+
+        // The velocity before the update, extrapolated like the new one (FLIP's difference
+        // must be taken between two fields defined at the same places).
+        let ext = ExtrapolateOptions {
+            layers: params.extrapolate_layers,
+        };
+        let t0 = Instant::now();
+        let known = known_faces(&self.tree, LIQUID)?;
+        let old = if matches!(params.transfer, TransferKind::Flip { .. }) {
+            let mut old = u.clone();
+            for l in 0..topo.num_levels() {
+                // Undo gravity: `old` is P2G's field.
+                old.level_mut(l).par_iter_mut().for_each(|b| {
+                    for a in 0..3 {
+                        let ga = g[a] as f32;
+                        b[a * 150..(a + 1) * 150].iter_mut().for_each(|x| *x -= ga);
+                    }
+                });
+            }
+            let mut k = known.clone();
+            extrapolate_faces(topo, &mut old, &mut k, &ext)?;
+            Some(old)
+        } else {
+            None
+        };
+        times.extrapolate += t0.elapsed().as_secs_f64();
+
+        // Pressure.
+        let t0 = Instant::now();
+        let problem = PressureProblem {
+            tree: &self.tree,
+            liquid_phi: LIQUID,
+            solid_phi: Some(SOLID),
+            solid_velocity: solid_velocity.as_ref(),
+            density: params.density,
+            dt,
+        };
+        let pr = project(&problem, &mut u, &params.pressure)
+            .map_err(|e| FlipError::stage("pressure", e))?;
+        self.counters.pressure_solves += 1;
+        report.pressure_iterations += pr.iterations;
+        report.pressure_iterations_max = report.pressure_iterations_max.max(pr.iterations);
+        report.pressure_residual = report.pressure_residual.max(pr.relative_residual);
+        report.pressure_unknowns = report.pressure_unknowns.max(pr.unknowns);
+        times.pressure += t0.elapsed().as_secs_f64();
+
+        // Viscosity, only when the scene has it.
+        if let Some(mu) = effects.viscosity.filter(|&m| m > 0.0) {
+            let t0 = Instant::now();
+            let mut vp = ViscosityParams::new(dt, params.density, Viscosity::Constant(mu), LIQUID);
+            vp.solid = Some(SolidBoundary {
+                phi: SOLID,
+                velocity: solid_velocity.as_ref(),
+            });
+            let vr = solve_viscosity(&self.tree, &mut u, &vp)
+                .map_err(|e| FlipError::stage("viscosity", e))?;
+            if vr.solved {
+                self.counters.viscosity_solves += 1;
+            }
+            report.viscosity_iterations += vr.iterations;
+            times.viscosity += t0.elapsed().as_secs_f64();
+        }
+
+        let t0 = Instant::now();
+        let mut k = known;
+        extrapolate_faces(topo, &mut u, &mut k, &ext)?;
+        times.extrapolate += t0.elapsed().as_secs_f64();
+
+        let transfer = match params.transfer {
+            TransferKind::Flip { ratio } => Transfer::Flip { ratio },
+            TransferKind::Apic => Transfer::Apic,
+        };
+        timed(&mut times.g2p, || {
+            g2p(&mut self.particles, topo, &u, old.as_ref(), transfer)
+        })
+        .map_err(|e| FlipError::stage("g2p", e))?;
+
+        // Reseed and thin with the current surface, away from it by one finest voxel: surface
+        // voxels are legitimately part full, and filling them would grow thin sheets and
+        // spray step after step.
+        self.velocity = u;
+        let t0 = Instant::now();
+        let rs = self.reseed(h_of(&self.tree), &solid_sdf)?;
+        report.added += rs.added;
+        report.deleted += rs.deleted;
+        times.reseed += t0.elapsed().as_secs_f64();
+        self.time = t1;
+        self.counters.steps += 1;
+        report.times.add(&times);
+        Ok(())
+    }
+
+    fn emit(
+        &mut self,
+        emitters: &[Emitter],
+        t: f64,
+        solids: &[Sdf<'_>],
+        report: &mut FrameReport,
+    ) -> Result<(), FlipError> {
+        let topo = self.tree.topology();
+        let fill = ReseedOptions {
+            min: self.params.reseed.target,
+            max: u32::MAX,
+            ..self.params.reseed
+        };
+        for e in emitters {
+            let v = e.velocity;
+            let mut field = FaceChannel::new("emit", topo, 0.0);
+            field.fill(topo, |axis, _| v[axis] as f32);
+            let shape = |p: DVec3| e.shape.distance(p, t);
+            let rs = reseed(
+                &mut self.particles,
+                topo,
+                &field,
+                &Liquid::Sdf(&shape),
+                solids,
+                &fill,
+            )
+            .map_err(|err| FlipError::stage("emit", err))?;
+            report.added += rs.added;
+            let vf = v.as_vec3();
+            let (pos, vel) = (
+                self.particles.positions().to_vec(),
+                self.particles.velocities_mut(),
+            );
+            vel.par_iter_mut().zip(pos.par_iter()).for_each(|(u, p)| {
+                if shape(p.as_dvec3()) < 0.0 {
+                    *u = vf;
+                }
+            });
+        }
+        Ok(())
+    }
+}
+
+fn h_of(tree: &TileTree) -> f64 {
+    tree.topology().voxel_size(tree.spec().levels - 1)
+}
+
+/// The colliders' material velocity on every face near them (the nearest collider's), zero
+/// elsewhere.
+fn collider_velocity(tree: &TileTree, colliders: &[Collider], t: f64) -> FaceChannel {
+    let topo = tree.topology();
+    let spec = *topo.spec();
+    let mut u = FaceChannel::new("collider_velocity", topo, 0.0);
+    for l in 0..topo.num_levels() {
+        let h = spec.voxel_size(l);
+        let origins: Vec<_> = topo
+            .level_tiles(l)
+            .map(|id| topo.tile_origin_voxel(id).unwrap_or_default())
+            .collect();
+        u.level_mut(l)
+            .par_iter_mut()
+            .zip(origins.par_iter())
+            .for_each(|(b, &o)| {
+                for (f, x) in b.iter_mut().enumerate() {
+                    let (axis, c) = face_local(f);
+                    let p = face_centre(&spec, l, axis, o + c);
+                    let mut best = (2.0 * h, 0.0);
+                    for col in colliders {
+                        let d = col.distance(p, t);
+                        if d < best.0 {
+                            best = (d, col.velocity(p, t)[axis]);
+                        }
+                    }
+                    *x = best.1 as f32;
+                }
+            });
+    }
+    u
+}
