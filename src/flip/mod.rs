@@ -3,7 +3,9 @@
 //! step's error type ([`FlipError`]); the other stages join it.
 
 mod error;
+pub mod extrapolate;
 pub mod refine;
 
 pub use error::FlipError;
+pub use extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions, ExtrapolateStats};
 pub use refine::{refine_tree, Adaptivity, ColliderBand, RefineCriterion, COARSEN_MARGIN};

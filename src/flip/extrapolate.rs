@@ -1,0 +1,465 @@
+//! Velocity extrapolation on the MAC faces of the tile tree: after P2G and the pressure
+//! projection only faces next to liquid hold meaningful velocities, but G2P and the advection
+//! read the grid interpolant up to a few voxels into the air. This module owns which faces are
+//! known ([`known_faces`]) and the layer-by-layer fill of the others ([`extrapolate_faces`]).
+//!
+//! Each level is extrapolated on its own face lattice (`layers` counts that level's voxels),
+//! finest level first: a face whose neighbour position has no tile at its level reads the
+//! coarser level's interpolant there (as `particles::FaceField` does), renormalised over the
+//! known coarse faces it combines; once a level is done, [`FaceChannel::restrict`] rebuilds the coarser
+//! level's level-of-detail faces from the filled fine faces, and those whose 25 fine faces are
+//! all known seed the coarser level's layers. See `docs/liquid-step.md`, "Velocity
+//! extrapolation".
+//!
+//! ```
+//! use floe::flip::extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions};
+//! use floe::math::{DVec3, I64Vec3, Interp};
+//! use floe::tree::{face::FaceChannel, ChannelSpec, Restriction, TileTree, TreeSpec};
+//!
+//! let spec = TreeSpec::new(DVec3::ZERO, 1.0, 1).unwrap();
+//! let mut tree = TileTree::build(spec, &[I64Vec3::ZERO], |_| false).unwrap();
+//! tree.add_channel(ChannelSpec::new("phi", 1.0f32, Restriction::Mean, Interp::Linear)).unwrap();
+//! tree.fill(|p| (p.y - 2.0) as f32, "phi").unwrap(); // liquid below y = 2
+//! let topo = tree.topology();
+//! let mut known = known_faces(&tree, "phi").unwrap();
+//! let mut u = FaceChannel::new("velocity", topo, 0.0);
+//! u.fill(topo, |axis, p| if axis == 0 && p.y < 2.0 { 3.0 } else { 0.0 });
+//! let stats = extrapolate_faces(topo, &mut u, &mut known, &ExtrapolateOptions::default()).unwrap();
+//! assert!(stats.filled > 0);
+//! // The x velocity of the liquid carries on into the air above it.
+//! assert_eq!(u.value(topo, 0, 0, I64Vec3::new(2, 4, 2)), Some(3.0));
+//! ```
+
+use super::FlipError;
+use crate::math::{floor_div3, prolongation_weights, I64Vec3, Interp, TILE};
+use crate::pde::{cover, Cover};
+use crate::tree::face::{face_index, face_local, owns_upper, FaceBlock, FaceChannel, FACE_BLOCK};
+use crate::tree::{neighbor_slot, Channel, Level, TileId, TileTree, Topology, NONE};
+use rayon::prelude::*;
+
+/// Settings of [`extrapolate_faces`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ExtrapolateOptions {
+    /// Layers of faces filled around the known ones, counted in each level's own voxels (≥ 1).
+    pub layers: u32,
+}
+
+impl Default for ExtrapolateOptions {
+    fn default() -> Self {
+        Self { layers: 4 }
+    }
+}
+
+/// What one extrapolation did.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ExtrapolateStats {
+    /// Faces filled by the layer passes, summed over the levels (each physical face once,
+    /// level-of-detail faces included).
+    pub filled: usize,
+    /// Most layers that filled at least one face on some level (≤ the requested layers).
+    pub layers: u32,
+}
+
+/// Checks that `faces` has one block per tile of `topo` at every level.
+fn check_faces(topo: &Topology, faces: &FaceChannel) -> Result<(), FlipError> {
+    for l in 0..topo.num_levels().max(faces.num_levels()) {
+        let (expected, found) = (topo.tiles_at(l), faces.level(l).len());
+        if expected != found || faces.num_levels() != topo.num_levels() {
+            return Err(FlipError::FaceChannelMismatch {
+                channel: faces.name().to_string(),
+                level: l,
+                expected,
+                found,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The unit vector along `axis`.
+#[inline]
+fn unit(axis: usize) -> I64Vec3 {
+    let mut d = I64Vec3::ZERO;
+    d[axis] = 1;
+    d
+}
+
+/// The canonical slot of the face at local lattice coordinate `c` of tile `t` (components may
+/// step one tile outside): the tile that owns it and its index there, `None` when no tile of
+/// this level holds that face. Slot 5 is returned only when it is owned (no +axis neighbour).
+#[inline]
+fn owner(level: &Level, t: u32, axis: usize, c: I64Vec3) -> Option<(u32, usize)> {
+    let d = floor_div3(c, TILE);
+    if d.abs().max_element() > 1 {
+        return None;
+    }
+    let lc = c - d * TILE;
+    let n = level.neighbors[t as usize][neighbor_slot(d)];
+    if n != NONE {
+        return Some((n, face_index(axis, lc.x, lc.y, lc.z)));
+    }
+    if lc[axis] != 0 {
+        return None;
+    }
+    let mut below = d;
+    below[axis] -= 1;
+    if below.abs().max_element() > 1 {
+        return None;
+    }
+    let n = level.neighbors[t as usize][neighbor_slot(below)];
+    if n == NONE {
+        return None;
+    }
+    let mut c5 = lc;
+    c5[axis] = 5;
+    Some((n, face_index(axis, c5.x, c5.y, c5.z)))
+}
+
+/// Like [`owner`] for any global lattice coordinate of the level (hash lookup when the tile is
+/// not a 26-neighbour of `hint`).
+fn owner_global(level: &Level, hint: u32, axis: usize, g: I64Vec3) -> Option<(u32, usize)> {
+    let origin = level.coords[hint as usize] * TILE;
+    let c = g - origin;
+    if floor_div3(c, TILE).abs().max_element() <= 1 {
+        return owner(level, hint, axis, c);
+    }
+    let tc = floor_div3(g, TILE);
+    let t = *level.map.get(&tc).or_else(|| {
+        let mut b = tc;
+        b[axis] -= 1;
+        level.map.get(&b)
+    })?;
+    owner(level, t, axis, g - level.coords[t as usize] * TILE)
+}
+
+/// Whether a tile of `level` holds voxel `v` (global coordinate).
+fn has_voxel(level: &Level, hint: u32, v: I64Vec3) -> bool {
+    let tc = floor_div3(v, TILE);
+    let d = tc - level.coords[hint as usize];
+    if d.abs().max_element() <= 1 {
+        level.neighbors[hint as usize][neighbor_slot(d)] != NONE
+    } else {
+        level.map.contains_key(&tc)
+    }
+}
+
+/// Flags `≥ threshold` become 1, the others (NaN included) 0, on every slot.
+fn normalise(known: &mut FaceChannel, levels: u8, threshold: f32) {
+    for l in 0..levels {
+        known.level_mut(l).par_iter_mut().for_each(|b| {
+            for v in b.iter_mut() {
+                *v = if *v >= threshold { 1.0 } else { 0.0 };
+            }
+        });
+    }
+}
+
+/// Rebuilds level-of-detail values and flags: restricted velocities, and a flag of 1 on a
+/// level-of-detail face exactly when all 25 fine faces under it are known (the mean of 0/1
+/// flags is 1 only then, exactly, in f64 → f32).
+fn restrict_both(topo: &Topology, velocity: &mut FaceChannel, known: &mut FaceChannel) {
+    velocity.restrict(topo);
+    known.restrict(topo);
+    normalise(known, topo.num_levels(), 1.0);
+}
+
+/// 1.0 on every face whose velocity is known: a face that touches a liquid leaf voxel
+/// (`liquid_phi < 0` at the voxel centre, the voxel's own value) at the face's level — the faces
+/// the pressure projection updates (a side across a jump is the coarser leaf covering it; a
+/// side in a refined voxel means the face is stored at the finer level instead) — plus, across
+/// jumps, the level-of-detail faces that [`FaceChannel::restrict`] rebuilds from 25 known fine
+/// faces; 0.0 elsewhere. Mirrors in sync.
+pub fn known_faces(tree: &TileTree, liquid_phi: &str) -> Result<FaceChannel, FlipError> {
+    let topo = tree.topology();
+    let phi = tree.channel::<f32>(liquid_phi)?;
+    // Which tiles hold a liquid leaf voxel: a tile whose neighbourhood (and its parent's) has
+    // none cannot have a face touching one.
+    let wet: Vec<Vec<bool>> = (0..topo.num_levels())
+        .map(|l| {
+            let lv = &topo.levels[l as usize];
+            phi.level(l)
+                .par_iter()
+                .enumerate()
+                .map(|(t, b)| {
+                    let mask = lv.child_mask[t];
+                    b.iter()
+                        .enumerate()
+                        .any(|(v, &p)| p < 0.0 && mask >> v & 1 == 0)
+                })
+                .collect()
+        })
+        .collect();
+    let near_wet = |l: u8, t: u32| {
+        let any = |l: u8, t: u32| {
+            topo.levels[l as usize].neighbors[t as usize]
+                .iter()
+                .any(|&n| n != NONE && wet[l as usize][n as usize])
+        };
+        any(l, t) || (l > 0 && any(l - 1, topo.levels[l as usize].parent[t as usize]))
+    };
+    let mut known = FaceChannel::new("known", topo, 0.0);
+    for l in 0..topo.num_levels() {
+        known
+            .level_mut(l)
+            .par_iter_mut()
+            .enumerate()
+            .for_each(|(t, b)| {
+                let id = TileId::new(l, t as u32);
+                if near_wet(l, t as u32) {
+                    known_tile(topo, phi, id, b);
+                }
+            });
+    }
+    known.restrict(topo);
+    normalise(&mut known, topo.num_levels(), 1.0);
+    Ok(known)
+}
+
+/// Marks the faces of one tile that touch a liquid leaf voxel at the tile's level.
+fn known_tile(topo: &Topology, phi: &Channel<f32>, id: TileId, b: &mut FaceBlock) {
+    let origin = topo.tile_origin_voxel(id).unwrap_or(I64Vec3::ZERO);
+    // Some(liquid) for a leaf side, None for a refined one.
+    let side = |g: I64Vec3| match cover(topo, id, g) {
+        Cover::Same { refined: true, .. } => None,
+        Cover::Same { tile, voxel, .. } | Cover::Coarser { tile, voxel } => {
+            Some(phi.level(tile.level)[tile.index as usize][voxel as usize] < 0.0)
+        }
+        Cover::Outside => Some(false),
+    };
+    for axis in 0..3 {
+        let owns = owns_upper(topo, id, axis).unwrap_or(false);
+        for (i, v) in b.iter_mut().enumerate() {
+            let (a, c) = face_local(i);
+            if a != axis || (c[axis] == 5 && !owns) {
+                continue;
+            }
+            let up = origin + c;
+            let lo = up - unit(axis);
+            if let (Some(l), Some(u)) = (side(lo), side(up)) {
+                if l || u {
+                    *v = 1.0;
+                }
+            }
+        }
+    }
+}
+
+/// Fills unknown faces (known == 0) layer by layer from known neighbours: each layer, every
+/// unknown face with at least one known face among its 6 same-axis neighbours takes their mean
+/// and becomes known (Jacobi: a layer reads the previous layer only, so the result does not
+/// depend on the order or the thread count). Faces farther than `layers` from any known face
+/// are set to 0. Works on every level, finest first: neighbours are looked up across tiles; at a
+/// resolution jump a face with no same-level neighbour tile reads the coarser level's value at
+/// its position (as FaceField does) if that one is known (renormalised over the known coarse
+/// faces of the interpolation stencil); after each level the coarser
+/// level-of-detail faces are restricted from it (known when their 25 fine faces are), and the
+/// end is `restrict` (which syncs the mirrors), so every face has its level-of-detail value.
+/// `known` is updated in place (1.0 where filled); a flag counts as known when it is ≥ 0.5.
+pub fn extrapolate_faces(
+    topo: &Topology,
+    velocity: &mut FaceChannel,
+    known: &mut FaceChannel,
+    opts: &ExtrapolateOptions,
+) -> Result<ExtrapolateStats, FlipError> {
+    if opts.layers == 0 {
+        return Err(FlipError::BadParameter {
+            name: "layers",
+            why: "must be at least 1 (faces to fill around the known ones), got 0".into(),
+        });
+    }
+    check_faces(topo, velocity)?;
+    check_faces(topo, known)?;
+    normalise(known, topo.num_levels(), 0.5);
+    let mut stats = ExtrapolateStats::default();
+    for l in (0..topo.num_levels()).rev() {
+        restrict_both(topo, velocity, known);
+        let (filled, layers) = extrapolate_level(topo, l, velocity, known, opts.layers);
+        stats.filled += filled;
+        stats.layers = stats.layers.max(layers);
+    }
+    restrict_both(topo, velocity, known);
+    Ok(stats)
+}
+
+/// The coarser level's face field at the level-`l` lattice point `g`: FaceField's trilinear
+/// interpolation of the nested coarse faces, over the known ones (weights renormalised; the
+/// weights are non-negative, so the value stays within the known values), `None` when none of
+/// them is known.
+fn coarse_value(
+    coarse: &Level,
+    cv: &[FaceBlock],
+    ck: &[FaceBlock],
+    hint: u32,
+    axis: usize,
+    g: I64Vec3,
+) -> Option<f64> {
+    let tc = floor_div3(g, TILE);
+    let local = g - tc * TILE;
+    // Outside the coarser level's voxels (past the domain), FaceField reads no coarse value.
+    let below = (local[axis] == 0).then(|| tc - unit(axis));
+    if !has_voxel(coarse, hint, tc) && !below.is_some_and(|b| has_voxel(coarse, hint, b)) {
+        return None;
+    }
+    let mut w = [[0.0f64; 3]; 3];
+    for (d, wd) in w.iter_mut().enumerate() {
+        let s = local[d] as usize;
+        if d == axis {
+            let t = s as f64 / 5.0;
+            *wd = [0.0, 1.0 - t, t];
+        } else {
+            let m = prolongation_weights(Interp::Linear, s);
+            *wd = [m[0] as f64, m[1] as f64, m[2] as f64];
+        }
+    }
+    let (mut acc, mut wsum) = (0.0, 0.0);
+    for (k, &wz) in w[2].iter().enumerate() {
+        for (j, &wy) in w[1].iter().enumerate() {
+            for (i, &wx) in w[0].iter().enumerate() {
+                let wt = wx * wy * wz;
+                if wt == 0.0 {
+                    continue;
+                }
+                let q = tc + I64Vec3::new(i as i64 - 1, j as i64 - 1, k as i64 - 1);
+                if let Some((t, s)) = owner_global(coarse, hint, axis, q) {
+                    if ck[t as usize][s] >= 1.0 {
+                        acc += wt * cv[t as usize][s] as f64;
+                        wsum += wt;
+                    }
+                }
+            }
+        }
+    }
+    (wsum > 0.0).then(|| acc / wsum)
+}
+
+/// Jacobi layers on one level; returns the faces filled and the layers that filled any.
+fn extrapolate_level(
+    topo: &Topology,
+    l: u8,
+    velocity: &mut FaceChannel,
+    known: &mut FaceChannel,
+    layers: u32,
+) -> (usize, u32) {
+    let level = &topo.levels[l as usize];
+    let n = level.len();
+    if n == 0 {
+        return (0, 0);
+    }
+    // Double buffers of this level: a layer reads `cur` only and writes `next`.
+    let mut cur_v: Vec<FaceBlock> = velocity.level(l).to_vec();
+    let mut cur_k: Vec<FaceBlock> = known.level(l).to_vec();
+    let mut next_v = cur_v.clone();
+    let mut next_k = cur_k.clone();
+    let coarse = (l > 0).then(|| {
+        (
+            &topo.levels[l as usize - 1],
+            velocity.level(l - 1),
+            known.level(l - 1),
+        )
+    });
+    // Per tile: which upper planes it owns, and whether a face-neighbour tile is missing
+    // (only then can a neighbour lookup fall back to the coarser level).
+    let owns: Vec<[bool; 3]> = (0..n)
+        .map(|t| std::array::from_fn(|a| level.neighbors[t][neighbor_slot(unit(a))] == NONE))
+        .collect();
+    let at_jump: Vec<bool> = (0..n)
+        .map(|t| {
+            coarse.is_some()
+                && (0..3).any(|a| {
+                    level.neighbors[t][neighbor_slot(unit(a))] == NONE
+                        || level.neighbors[t][neighbor_slot(-unit(a))] == NONE
+                })
+        })
+        .collect();
+    let (mut filled, mut done) = (0usize, 0u32);
+    for layer in 1..=layers {
+        let any_known: Vec<bool> = cur_k
+            .par_iter()
+            .map(|b| b.iter().any(|&k| k >= 1.0))
+            .collect();
+        let count: usize = next_v
+            .par_iter_mut()
+            .zip(next_k.par_iter_mut())
+            .enumerate()
+            .map(|(t, (nv, nk))| {
+                *nv = cur_v[t];
+                *nk = cur_k[t];
+                let active = at_jump[t]
+                    || level.neighbors[t]
+                        .iter()
+                        .any(|&m| m != NONE && any_known[m as usize]);
+                if !active {
+                    return 0;
+                }
+                let t = t as u32;
+                let origin = level.coords[t as usize] * TILE;
+                let parent = level.parent[t as usize];
+                let mut filled = 0;
+                for i in 0..FACE_BLOCK {
+                    if cur_k[t as usize][i] >= 1.0 {
+                        continue;
+                    }
+                    let (axis, c) = face_local(i);
+                    if c[axis] == 5 && !owns[t as usize][axis] {
+                        continue;
+                    }
+                    let (mut sum, mut m) = (0.0f64, 0u32);
+                    for b in 0..3 {
+                        for s in [-1i64, 1] {
+                            let mut q = c;
+                            q[b] += s;
+                            let inside = (0..3).all(|d| {
+                                q[d] >= 0
+                                    && (q[d] < 5
+                                        || (d == axis && q[d] == 5 && owns[t as usize][axis]))
+                            });
+                            let value = if inside {
+                                let j = face_index(axis, q.x, q.y, q.z);
+                                (cur_k[t as usize][j] >= 1.0).then(|| cur_v[t as usize][j] as f64)
+                            } else {
+                                match owner(level, t, axis, q) {
+                                    Some((o, j)) => (cur_k[o as usize][j] >= 1.0)
+                                        .then(|| cur_v[o as usize][j] as f64),
+                                    None => coarse.and_then(|(cl, cv, ck)| {
+                                        coarse_value(cl, cv, ck, parent, axis, origin + q)
+                                    }),
+                                }
+                            };
+                            if let Some(v) = value {
+                                sum += v;
+                                m += 1;
+                            }
+                        }
+                    }
+                    if m > 0 {
+                        nv[i] = (sum / m as f64) as f32;
+                        nk[i] = 1.0;
+                        filled += 1;
+                    }
+                }
+                filled
+            })
+            .sum();
+        std::mem::swap(&mut cur_v, &mut next_v);
+        std::mem::swap(&mut cur_k, &mut next_k);
+        if count == 0 {
+            break;
+        }
+        filled += count;
+        done = layer;
+    }
+    // Beyond the layers: zero (mirrors and level-of-detail faces are rebuilt by restrict).
+    cur_v
+        .par_iter_mut()
+        .zip(cur_k.par_iter())
+        .for_each(|(v, k)| {
+            for (v, &k) in v.iter_mut().zip(k.iter()) {
+                if k < 1.0 {
+                    *v = 0.0;
+                }
+            }
+        });
+    velocity.level_mut(l).copy_from_slice(&cur_v);
+    known.level_mut(l).copy_from_slice(&cur_k);
+    (filled, done)
+}
