@@ -11,6 +11,7 @@ mod state;
 mod step;
 
 pub use error::FlipError;
+pub use extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions, ExtrapolateStats};
 pub use refine::{refine_tree, Adaptivity, ColliderBand, RefineCriterion, COARSEN_MARGIN};
 pub use state::{
     wall_distance, Counters, FrameReport, LiquidParams, LiquidSetup, LiquidState, StageTimes,
