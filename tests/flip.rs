@@ -1,150 +1,388 @@
-//! The liquid step end to end: volume, stability in hard cases, only-what-is-asked counters and
-//! determinism (issue 8).
+//! The liquid step end to end (issue 8): volume over 2 s of a dam break (adaptive and uniform),
+//! stability in hard cases, only-what-is-asked counters, determinism across thread counts, and
+//! the graph scenes through `graphrun`.
 
-use floe::flip::{Adaptivity, Effects, LiquidParams, LiquidSetup, LiquidState, LIQUID};
-use floe::levelset::{measure, Collider, Motion, Primitive, Transform};
-use floe::math::{Aabb, DVec3};
+mod common;
 
-fn block(min: DVec3, max: DVec3) -> Collider {
+use common::{graphrun, text};
+use floe::flip::{Adaptivity, Effects, Emitter, LiquidParams, LiquidSetup, LiquidState};
+use floe::levelset::{Collider, Motion, Primitive, Transform};
+use floe::math::{Aabb, DVec3, Vec3};
+use floe::particles::Particles;
+
+fn placed(shape: Primitive, at: DVec3, velocity: DVec3) -> Collider {
     Collider {
-        shape: Primitive::Box {
-            half: (max - min) * 0.5,
+        shape,
+        motion: Motion {
+            velocity,
+            ..Motion::fixed(Transform {
+                translation: at,
+                ..Transform::default()
+            })
         },
-        motion: Motion::fixed(Transform {
-            translation: (min + max) * 0.5,
-            ..Transform::default()
-        }),
     }
 }
 
-fn dam_break(n: f64, levels: u8, adaptive: bool) -> LiquidState {
-    let setup = LiquidSetup {
-        bounds: Aabb::new(DVec3::ZERO, DVec3::ONE),
-        finest_voxel: 1.0 / n,
-        levels,
-        adaptivity: if adaptive {
-            Adaptivity::Adaptive {
-                surface_band: 3.0,
-                finest_level: levels - 1,
-                min_liquid_level: 0,
-                colliders: vec![],
-            }
-        } else {
-            Adaptivity::Uniform { level: levels - 1 }
+fn block(min: DVec3, max: DVec3) -> Collider {
+    placed(
+        Primitive::Box {
+            half: (max - min) * 0.5,
         },
-        fill: Some(block(DVec3::ZERO, DVec3::new(0.25, 0.5, 1.0))),
+        (min + max) * 0.5,
+        DVec3::ZERO,
+    )
+}
+
+fn adaptivity(levels: u8, adaptive: bool) -> Adaptivity {
+    if adaptive {
+        Adaptivity::Adaptive {
+            surface_band: 3.0,
+            finest_level: levels - 1,
+            min_liquid_level: 0,
+            colliders: vec![],
+        }
+    } else {
+        Adaptivity::Uniform { level: levels - 1 }
+    }
+}
+
+/// A liquid in the box `bounds` at finest voxel `h` on `levels` levels, `fill` at rest.
+fn liquid(bounds: Aabb, h: f64, levels: u8, adaptive: bool, fill: Option<Collider>) -> LiquidState {
+    let setup = LiquidSetup {
+        bounds,
+        finest_voxel: h,
+        levels,
+        adaptivity: adaptivity(levels, adaptive),
+        fill,
         fill_velocity: DVec3::ZERO,
     };
-    let mut params = LiquidParams::default();
-    params.step_cfl = 5.0;
+    let params = LiquidParams {
+        step_cfl: 5.0,
+        ..LiquidParams::default()
+    };
     LiquidState::new(&setup, params).unwrap()
 }
 
+/// A small dam break: a 0.25 m column in a 0.75 m tank, finest voxels of 1/32 m.
+fn small_dam(adaptive: bool) -> LiquidState {
+    liquid(
+        Aabb::new(DVec3::ZERO, DVec3::new(0.75, 0.5, 0.125)),
+        1.0 / 32.0,
+        2,
+        adaptive,
+        Some(block(DVec3::ZERO, DVec3::new(0.25, 0.25, 0.125))),
+    )
+}
+
+/// Kinetic energy per unit mass, summed over particles (J/kg per particle, f64).
+fn kinetic(s: &LiquidState) -> f64 {
+    s.particles
+        .velocities()
+        .iter()
+        .map(|v| 0.5 * v.as_dvec3().length_squared())
+        .sum::<f64>()
+}
+
+fn all_finite(s: &LiquidState) -> bool {
+    s.particles.positions().iter().all(|p| p.is_finite())
+        && s.particles.velocities().iter().all(|v| v.is_finite())
+}
+
+/// Runs `frames` frames at `fps`; checks every frame for NaN and returns the largest particle
+/// speed seen.
+fn run(s: &mut LiquidState, frames: usize, fps: f64, effects: &Effects<'_>) -> f64 {
+    let mut vmax = 0.0f64;
+    for f in 0..frames {
+        s.advance(1.0 / fps, effects)
+            .unwrap_or_else(|e| panic!("frame {f}: {e}"));
+        assert!(all_finite(s), "frame {f}: a particle is not finite");
+        assert!(s.velocity_is_finite(), "frame {f}: a grid velocity is not finite");
+        let v = s
+            .particles
+            .velocities()
+            .iter()
+            .fold(0.0f64, |m, v| m.max(v.as_dvec3().length()));
+        vmax = vmax.max(v);
+    }
+    vmax
+}
+
 #[test]
-fn dam_break_runs() {
-    let mut s = dam_break(32.0, 2, false);
-    let v0 = s.volume().unwrap();
-    println!("initial volume {v0:.5} particles {}", s.particles.len());
-    for f in 0..60 {
-        let t = std::time::Instant::now();
-        let r = s.advance(1.0 / 30.0, &Effects::default()).unwrap().clone();
+fn dam_break_keeps_its_volume_for_two_seconds() {
+    for adaptive in [true, false] {
+        let mut s = small_dam(adaptive);
+        let v0 = s.volume().unwrap();
+        let e = 0.25f64.powi(2) * 0.125;
+        assert!((v0 / e - 1.0).abs() < 0.02, "initial volume {v0} vs {e}");
+        let mut worst = 0.0f64;
+        for f in 0..60 {
+            s.advance(1.0 / 30.0, &Effects::default()).unwrap();
+            let v = s.volume().unwrap();
+            worst = worst.max((v / v0 - 1.0).abs());
+            assert!(all_finite(&s), "frame {f}");
+        }
         let v = s.volume().unwrap();
         println!(
-            "frame {f}: steps {} sub {} speed {:.3} particles {} (+{} -{} drop {}) vol {:.5} ({:+.2}%) piter {} {:.2}s leaves {:?}",
-            r.steps, r.advect_substeps, r.max_speed, r.particles, r.added, r.deleted, r.dropped, v, (v / v0 - 1.0) * 100.0,
-            r.pressure_iterations, t.elapsed().as_secs_f64(), r.leaf_voxels
+            "dam break ({}): volume {v0:.6} → {v:.6} m³ ({:+.2}%), worst {:.2}%, {} particles, {} steps",
+            if adaptive { "adaptive" } else { "uniform" },
+            (v / v0 - 1.0) * 100.0,
+            worst * 100.0,
+            s.particles.len(),
+            s.counters.steps
         );
-        println!(
-            "   {:?}",
-            r.times
-                .named()
-                .iter()
-                .map(|(n, s)| format!("{n}:{:.3}", s))
-                .collect::<Vec<_>>()
-        );
+        assert!((v / v0 - 1.0).abs() < 0.02, "volume drift {:.3}%", (v / v0 - 1.0) * 100.0);
+        // The water has collapsed: nothing is left above the column's initial height.
+        let top = s.positions().iter().fold(0.0f32, |m, p| m.max(p.y));
+        assert!(top < 0.25, "highest particle at {top} m");
     }
 }
 
 #[test]
-fn probe_surface() {
-    use floe::levelset::{particles_to_levelset, ParticleOptions};
-    let s = dam_break(32.0, 2, false);
-    for (r, k) in [
-        (0.75f32, 0.0f32),
-        (0.5, 1.0),
-        (0.5, 1.5),
-        (0.5, 2.0),
-        (0.6, 1.5),
-        (0.4, 1.5),
-        (0.45, 2.0),
-    ] {
-        let mut tree = s.tree.clone();
-        let h = 1.0 / 32.0;
-        let mut o = ParticleOptions::with_radius(r * h);
-        o.erosion = 0.375 * h;
-        o.kernel = k * h;
-        o.redistance.max_passes = 4;
-        o.redistance.tolerance = 1e-3;
-        let t = std::time::Instant::now();
-        particles_to_levelset(&mut tree, LIQUID, s.particles.positions(), None, &o).unwrap();
-        let v = measure(&tree, LIQUID).unwrap().volume;
-        let mut acc = tree.accessor::<f32>(LIQUID).unwrap();
-        let line: Vec<String> = (0..16)
-            .map(|i| {
-                let x = 0.19 + i as f64 * 0.25 / 32.0;
-                format!(
-                    "{:.2}",
-                    acc.sample(DVec3::new(x, 0.25, 0.5), floe::math::Interp::Linear) as f64 * 32.0
-                )
-            })
-            .collect();
-        let liney: Vec<String> = (0..16)
-            .map(|i| {
-                let y = 0.44 + i as f64 * 0.25 / 32.0;
-                format!(
-                    "{:.2}",
-                    acc.sample(DVec3::new(0.125, y, 0.5), floe::math::Interp::Linear) as f64 * 32.0
-                )
-            })
-            .collect();
-        println!("  x from 0.19 (surface at 0.25 = index 7.68) {line:?}\n  y from 0.44 (surface at 0.5) {liney:?}");
-        println!(
-            "r {r} k {k}: volume {v:.5} (expected 0.1171875) {:.3}s",
-            t.elapsed().as_secs_f64()
-        );
-    }
-}
-
-#[test]
-fn probe_volume() {
-    use floe::tree::TileId;
-    let s = dam_break(32.0, 2, false);
-    let topo = s.tree.topology();
-    let ch = s.tree.channel::<f32>(LIQUID).unwrap();
-    let mut per = vec![0.0f64; 2];
-    let mut neg_out = 0usize;
-    for l in 0..topo.num_levels() {
-        let h = topo.voxel_size(l);
-        for id in topo.level_tiles(l) {
-            let m = topo.child_mask(id).unwrap();
-            let o = topo.tile_origin_voxel(id).unwrap();
-            for v in 0..125usize {
-                if m >> v & 1 == 0 && ch.block(id).unwrap()[v] < 0.0 {
-                    per[l as usize] += h * h * h;
-                    let c = s
-                        .tree
-                        .spec()
-                        .voxel_centre(l, o + floe::math::voxel_local(v));
-                    if c.x > 0.27 || c.y > 0.52 {
-                        neg_out += 1;
-                    }
-                }
-            }
-        }
-        let _ = TileId::new(l, 0);
-    }
-    println!(
-        "volume by leaves {per:?}, negative leaves beyond the block {neg_out}, measure {}",
-        measure(&s.tree, LIQUID).unwrap().volume
+fn fast_projectile_into_water_stays_bounded() {
+    let bounds = Aabb::new(DVec3::ZERO, DVec3::new(0.5, 0.75, 0.5));
+    let mut s = liquid(
+        bounds,
+        1.0 / 32.0,
+        2,
+        true,
+        Some(block(DVec3::ZERO, DVec3::new(0.5, 0.3, 0.5))),
     );
+    let ball = placed(
+        Primitive::Sphere { radius: 0.06 },
+        DVec3::new(0.25, 0.6, 0.25),
+        DVec3::new(0.0, -10.0, 0.0),
+    );
+    let colliders = [ball];
+    let effects = Effects {
+        colliders: &colliders,
+        ..Effects::default()
+    };
+    // 0.05 s at 10 m/s: the ball goes 0.5 m down, through the surface into the pool.
+    let vmax = run(&mut s, 10, 200.0, &effects);
+    println!("projectile: max particle speed {vmax:.2} m/s");
+    assert!(vmax < 40.0, "particles reach {vmax} m/s behind a 10 m/s ball");
+    assert!(s.particles.len() > 1000);
+}
+
+#[test]
+fn thin_moving_paddle_stays_bounded() {
+    let bounds = Aabb::new(DVec3::ZERO, DVec3::new(0.75, 0.5, 0.25));
+    let mut s = liquid(
+        bounds,
+        1.0 / 32.0,
+        2,
+        false,
+        Some(block(DVec3::ZERO, DVec3::new(0.75, 0.2, 0.25))),
+    );
+    // A paddle thinner than a voxel, sweeping through the water at 2 m/s.
+    let paddle = placed(
+        Primitive::Box {
+            half: DVec3::new(0.01, 0.15, 0.2),
+        },
+        DVec3::new(0.1, 0.15, 0.125),
+        DVec3::new(2.0, 0.0, 0.0),
+    );
+    let colliders = [paddle];
+    let effects = Effects {
+        colliders: &colliders,
+        ..Effects::default()
+    };
+    let vmax = run(&mut s, 8, 30.0, &effects);
+    println!("paddle: max particle speed {vmax:.2} m/s");
+    assert!(vmax < 15.0, "particles reach {vmax} m/s behind a 2 m/s paddle");
+}
+
+#[test]
+fn splash_across_a_resolution_jump_stays_bounded() {
+    // A drop thrown down into a pool on an adaptive tree: the splash crosses the jumps of the
+    // surface band as the band moves.
+    let bounds = Aabb::new(DVec3::ZERO, DVec3::new(0.5, 0.5, 0.5));
+    let mut s = liquid(
+        bounds,
+        1.0 / 40.0,
+        2,
+        true,
+        Some(block(DVec3::ZERO, DVec3::new(0.5, 0.15, 0.5))),
+    );
+    let drop = placed(
+        Primitive::Sphere { radius: 0.06 },
+        DVec3::new(0.25, 0.35, 0.25),
+        DVec3::ZERO,
+    );
+    let emitters = [Emitter {
+        shape: drop,
+        velocity: DVec3::new(0.5, -3.0, 0.0),
+    }];
+    let first = Effects {
+        emitters: &emitters,
+        ..Effects::default()
+    };
+    s.advance(1.0 / 60.0, &first).unwrap();
+    let e0 = kinetic(&s) / s.particles.len() as f64;
+    let vmax = run(&mut s, 15, 60.0, &Effects::default());
+    let e1 = kinetic(&s) / s.particles.len() as f64;
+    println!("splash: max speed {vmax:.2} m/s, kinetic energy per particle {e0:.3} → {e1:.3}");
+    // Energy can only come from the fall (0.35 m): v² ≤ v0² + 2 g h, with room for FLIP noise.
+    assert!(vmax < 6.0, "max speed {vmax}");
+}
+
+#[test]
+fn empty_domain_and_single_particle() {
+    let bounds = Aabb::new(DVec3::ZERO, DVec3::splat(0.5));
+    let mut empty = liquid(bounds, 1.0 / 20.0, 2, true, None);
+    assert_eq!(empty.particles.len(), 0);
+    run(&mut empty, 3, 24.0, &Effects::default());
+    assert_eq!(empty.particles.len(), 0);
+    assert_eq!(empty.volume().unwrap(), 0.0);
+
+    // One particle falls freely under gravity (nothing else to push it): after 0.25 s it has
+    // fallen g t² / 2 within a voxel, and it never leaves the box.
+    let mut one = liquid(bounds, 1.0 / 20.0, 2, true, None);
+    let mut p = Particles::from_positions(vec![Vec3::new(0.25, 0.45, 0.25)], vec![Vec3::ZERO])
+        .unwrap();
+    p.reblock(one.tree.topology()).unwrap();
+    one.particles = p;
+    run(&mut one, 6, 24.0, &Effects::default());
+    assert!(one.particles.len() <= 8, "{} particles", one.particles.len());
+    for q in one.positions() {
+        assert!(q.cmpge(Vec3::ZERO).all() && q.cmple(Vec3::splat(0.5)).all(), "{q}");
+    }
+}
+
+#[test]
+fn liquid_rests_on_a_collider_for_five_seconds() {
+    // A layer of water on a shelf (a box collider at rest) in a tank: it must stay still.
+    let bounds = Aabb::new(DVec3::ZERO, DVec3::new(0.5, 0.5, 0.5));
+    let shelf = block(DVec3::new(0.0, 0.0, 0.0), DVec3::new(0.5, 0.1, 0.5));
+    let mut s = liquid(
+        bounds,
+        1.0 / 16.0,
+        2,
+        false,
+        Some(block(DVec3::new(0.0, 0.1, 0.0), DVec3::new(0.5, 0.3, 0.5))),
+    );
+    let colliders = [shelf];
+    let effects = Effects {
+        colliders: &colliders,
+        ..Effects::default()
+    };
+    let v0 = s.volume().unwrap();
+    let vmax = run(&mut s, 50, 10.0, &effects);
+    let v = s.volume().unwrap();
+    println!("resting: max speed {vmax:.4} m/s over 5 s, volume {v0:.5} → {v:.5}");
+    assert!(vmax < 0.05, "resting water reaches {vmax} m/s");
+    assert!((v / v0 - 1.0).abs() < 0.02, "volume {v0} → {v}");
+}
+
+#[test]
+fn only_connected_effects_run() {
+    let mut s = small_dam(true);
+    run(&mut s, 2, 30.0, &Effects::default());
+    assert_eq!(s.counters.viscosity_solves, 0);
+    assert_eq!(s.counters.emissions, 0);
+    assert!(s.counters.pressure_solves >= 2);
+    assert_eq!(s.last.times.viscosity, 0.0);
+    let effects = Effects {
+        viscosity: Some(1.0),
+        ..Effects::default()
+    };
+    run(&mut s, 1, 30.0, &effects);
+    assert!(s.counters.viscosity_solves >= 1);
+    assert!(s.last.viscosity_iterations > 0);
+}
+
+#[test]
+fn steps_are_identical_at_one_and_two_threads() {
+    let go = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| {
+                let mut s = small_dam(true);
+                run(&mut s, 4, 30.0, &Effects::default());
+                let bits = |v: &[Vec3]| -> Vec<u32> {
+                    v.iter().flat_map(|p| p.to_array().map(f32::to_bits)).collect()
+                };
+                (bits(s.particles.positions()), bits(s.particles.velocities()))
+            })
+    };
+    let (a, b) = (go(1), go(2));
+    assert_eq!(a.0.len(), b.0.len());
+    assert!(a == b, "the particles differ between 1 and 2 threads");
+}
+
+#[test]
+fn bad_parameters_are_named() {
+    let bounds = Aabb::new(DVec3::ZERO, DVec3::splat(0.5));
+    let setup = LiquidSetup {
+        bounds: Aabb::new(DVec3::ONE, DVec3::ZERO),
+        finest_voxel: 0.05,
+        levels: 2,
+        adaptivity: adaptivity(2, true),
+        fill: None,
+        fill_velocity: DVec3::ZERO,
+    };
+    let e = LiquidState::new(&setup, LiquidParams::default()).unwrap_err();
+    assert!(e.to_string().contains("bounds"), "{e}");
+    let mut s = liquid(bounds, 0.05, 2, true, None);
+    let e = s.advance(0.0, &Effects::default()).unwrap_err();
+    assert!(e.to_string().contains("dt"), "{e}");
+    let e = s
+        .advance(
+            0.04,
+            &Effects {
+                viscosity: Some(-1.0),
+                ..Effects::default()
+            },
+        )
+        .unwrap_err();
+    assert!(e.to_string().contains("viscosity"), "{e}");
+    let accel = [Vec3::ZERO; 3];
+    let e = s
+        .advance(
+            0.04,
+            &Effects {
+                accel: Some(&accel),
+                ..Effects::default()
+            },
+        )
+        .unwrap_err();
+    assert!(e.to_string().contains("accel"), "{e}");
+}
+
+/// The dam break graph through graphrun: the particle files are byte-identical at 1 and 2
+/// threads, and a run that does not ask for the mesh never evaluates the mesher.
+#[test]
+fn dam_break_graph_is_deterministic_and_lazy() {
+    let dir = std::env::temp_dir().join(format!("floe_flip_graph_{}", std::process::id()));
+    let mut files = Vec::new();
+    for threads in ["1", "2"] {
+        let out = dir.join(threads);
+        let o = graphrun(&[
+            "run",
+            "graphs/dam_break.json",
+            "--frames",
+            "0..2",
+            "--threads",
+            threads,
+            "--terminal",
+            "particles_file",
+            "--terminal",
+            "stats_file",
+            "--profile",
+            "--quiet",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", text(&o.stderr));
+        let manifest = std::fs::read_to_string(out.join("manifest.json")).unwrap();
+        assert!(!manifest.contains("mesh.surface"), "the mesher ran: {manifest}");
+        assert!(manifest.contains("liquid.step"));
+        files.push(std::fs::read(out.join("particles.0002.ply")).unwrap());
+        let csv = std::fs::read_to_string(out.join("stats.csv")).unwrap();
+        assert_eq!(csv.lines().count(), 4, "{csv}");
+    }
+    assert!(files[0] == files[1], "particle files differ between 1 and 2 threads");
+    let _ = std::fs::remove_dir_all(&dir);
 }

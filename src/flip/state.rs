@@ -337,13 +337,37 @@ pub(super) fn surface(
     params: &LiquidParams,
     bounds: &Aabb,
 ) -> Result<(), FlipError> {
-    let radii = particle_radii(particles, tree, params.radius)?;
+    let mut radii = particle_radii(particles, tree, params.radius)?;
     let finest = tree.topology().voxel_size(tree.spec().levels - 1) as f32;
     let mut opts = ParticleOptions::with_radius(params.radius * finest);
     opts.kernel = params.kernel * finest;
     opts.redistance.max_passes = params.redistance_passes;
     opts.redistance.tolerance = 1e-3;
-    particles_to_levelset(tree, LIQUID, particles.positions(), Some(&radii), &opts)
+    // Mirror images of the particles within a kernel radius of a wall: the averaged spheres
+    // then see liquid continue into the wall, as a wetted wall should, instead of pulling the
+    // surface away from it.
+    let mut positions = particles.positions().to_vec();
+    let reach = opts.kernel.max(2.0 * opts.radius);
+    let (lo, hi) = (bounds.min.as_vec3(), bounds.max.as_vec3());
+    let n = positions.len();
+    for i in 0..n {
+        let p = positions[i];
+        for a in 0..3 {
+            if p[a] - lo[a] < reach {
+                let mut q = p;
+                q[a] = 2.0 * lo[a] - p[a];
+                positions.push(q);
+                radii.push(radii[i]);
+            }
+            if hi[a] - p[a] < reach {
+                let mut q = p;
+                q[a] = 2.0 * hi[a] - p[a];
+                positions.push(q);
+                radii.push(radii[i]);
+            }
+        }
+    }
+    particles_to_levelset(tree, LIQUID, &positions, Some(&radii), &opts)
         .map_err(|e| FlipError::stage("surface", e))?;
     let (topo, ch) = tree.split_mut::<f32>(LIQUID)?;
     let spec = *topo.spec();
@@ -489,6 +513,11 @@ impl LiquidState {
     /// The finest voxel size of the tree (m).
     pub fn finest_voxel(&self) -> f64 {
         self.tree.topology().voxel_size(self.tree.spec().levels - 1)
+    }
+
+    /// Whether every face of the grid velocity is finite.
+    pub fn velocity_is_finite(&self) -> bool {
+        crate::particles::max_face_speed(self.tree.topology(), &self.velocity).is_ok()
     }
 
     /// The particle positions (m), in storage order.
