@@ -101,10 +101,19 @@ fn bench_redistance(c: &mut Criterion) {
     let size = redistance_size();
     let adaptive = tree_of(size, |v| sphere(v.centre).abs() < 1.5 * v.size);
     let uniform = tree_of(size, |v| v.centre.abs().max_element() < 1.25);
-    let opts = RedistanceOptions::default();
+    let corrected = RedistanceOptions::default();
+    // The scheme before the fine-to-coarse correction of the coarser levels, for comparison.
+    let uncorrected = RedistanceOptions {
+        correct_coarse: false,
+        ..corrected
+    };
     let mut g = c.benchmark_group("levelset/redistance");
     g.sample_size(10);
-    for (id, t) in [("adaptive", &adaptive), ("uniform", &uniform)] {
+    for (id, t, opts) in [
+        ("adaptive", &adaptive, corrected),
+        ("adaptive_uncorrected", &adaptive, uncorrected),
+        ("uniform", &uniform, corrected),
+    ] {
         let n = leaves(t);
         eprintln!("levelset/redistance/{id}: {n} leaf voxels");
         g.throughput(Throughput::Elements(n));

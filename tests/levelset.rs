@@ -94,19 +94,50 @@ fn errors_per_level(
     out
 }
 
-/// |∇φ| by central differences at finest leaves with `lo·h ≤ |d| ≤ hi·h` accepted by `keep`;
-/// returns (count, max deviation from 1, RMS deviation, fraction within 5 %).
+/// Statistics of |∇φ| − 1 over a set of voxels.
+#[derive(Debug, Default)]
+struct GradStats {
+    count: usize,
+    max: f64,
+    sq: f64,
+    within: usize,
+    worst_at: DVec3,
+}
+
+impl GradStats {
+    fn add(&mut self, e: f64, at: DVec3) {
+        self.count += 1;
+        if e > self.max {
+            self.max = e;
+            self.worst_at = at;
+        }
+        self.sq += e * e;
+        self.within += (e <= 0.05) as usize;
+    }
+    fn rms(&self) -> f64 {
+        (self.sq / self.count.max(1) as f64).sqrt()
+    }
+    fn fraction_within(&self) -> f64 {
+        self.within as f64 / self.count.max(1) as f64
+    }
+}
+
+/// |∇φ| at finest leaves with `lo·h ≤ |d| ≤ hi·h` accepted by `keep`, from the band's own
+/// values: central differences, one-sided on an axis whose other neighbour is a coarser leaf
+/// (the band's edge). Returns the band's statistics and, separately, those of the central
+/// differences that read a coarser leaf across the band's edge (which measure the coarser
+/// level's accuracy and the prolongation, not the band's).
 fn gradient_check(
     tree: &TileTree,
     sdf: fn(DVec3) -> f64,
     lo: f64,
     hi: f64,
     keep: impl Fn(DVec3) -> bool,
-) -> (usize, f64, f64, f64) {
+) -> (GradStats, GradStats) {
     let topo = tree.topology();
     let l = topo.num_levels() - 1;
     let h = topo.voxel_size(l);
-    let (mut n, mut max, mut sq, mut ok) = (0usize, 0.0f64, 0.0f64, 0usize);
+    let (mut band, mut edge) = (GradStats::default(), GradStats::default());
     for id in topo.level_tiles(l) {
         let halo = tree.halo::<f32>("phi", id, Interp::Linear).unwrap();
         let o = topo.tile_origin_voxel(id).unwrap();
@@ -118,24 +149,58 @@ fn gradient_check(
                 continue;
             }
             let (x, y, z) = (q.x as i32, q.y as i32, q.z as i32);
-            let g = DVec3::new(
-                (halo.get(x + 1, y, z) - halo.get(x - 1, y, z)) as f64,
-                (halo.get(x, y + 1, z) - halo.get(x, y - 1, z)) as f64,
-                (halo.get(x, y, z + 1) - halo.get(x, y, z - 1)) as f64,
-            ) / (2.0 * h);
-            let e = (g.length() - 1.0).abs();
-            n += 1;
-            max = max.max(e);
-            sq += e * e;
-            ok += (e <= 0.05) as usize;
+            let at = |k: [i32; 3]| halo.get(x + k[0], y + k[1], z + k[2]) as f64;
+            // A halo value is a finest leaf's inside the tile, or if the neighbouring finest
+            // tile exists.
+            let fine = |k: [i32; 3]| {
+                let p = c + DVec3::new(k[0] as f64, k[1] as f64, k[2] as f64) * h;
+                let inside = (0..5).contains(&(x + k[0]))
+                    && (0..5).contains(&(y + k[1]))
+                    && (0..5).contains(&(z + k[2]));
+                inside || topo.locate(p).is_some_and(|(t, _)| t.level == l)
+            };
+            let mut gb = [0.0; 3];
+            let mut gc = [0.0; 3];
+            let mut crosses = false;
+            for (a, (b, cc)) in gb.iter_mut().zip(gc.iter_mut()).enumerate() {
+                let mut e = [0; 3];
+                e[a] = 1;
+                let m = [-e[0], -e[1], -e[2]];
+                let (fp, fm) = (fine(e), fine(m));
+                *cc = (at(e) - at(m)) / (2.0 * h);
+                crosses |= !(fp && fm);
+                *b = match (fp, fm) {
+                    (true, true) => *cc,
+                    (true, false) => (at(e) - at([0; 3])) / h,
+                    (false, true) => (at([0; 3]) - at(m)) / h,
+                    (false, false) => unreachable!("a finest voxel has a finest neighbour"),
+                };
+            }
+            band.add((DVec3::from(gb).length() - 1.0).abs(), c);
+            if crosses {
+                edge.add((DVec3::from(gc).length() - 1.0).abs(), c);
+            }
         }
     }
-    (
-        n,
-        max,
-        (sq / n.max(1) as f64).sqrt(),
-        ok as f64 / n.max(1) as f64,
-    )
+    (band, edge)
+}
+
+fn print_gradient(what: &str, band: &GradStats, edge: &GradStats) {
+    println!(
+        "{what} |grad phi| in the band: {} voxels, max |g|-1 = {:.4} at {:.3}, rms {:.4}, within 5%: {:.5}",
+        band.count,
+        band.max,
+        band.worst_at,
+        band.rms(),
+        band.fraction_within()
+    );
+    println!(
+        "{what} |grad phi| central across the band's edge: {} voxels, max |g|-1 = {:.4}, rms {:.4}, within 5%: {:.5}",
+        edge.count,
+        edge.max,
+        edge.rms(),
+        edge.fraction_within()
+    );
 }
 
 /// Largest movement (in finest voxels) of the zero crossings along x between finest leaf
@@ -204,16 +269,19 @@ fn redistance_distorted_sphere() {
     for e in &errs[..2] {
         assert!(e.max_err < 1.0, "level {} max error {}", e.level, e.max_err);
     }
-    let (n, max, rms, within) = gradient_check(&tree, sphere, 1.5, 4.0, |_| true);
-    println!(
-        "sphere |grad phi|: {n} voxels, max |g|-1 = {max:.4}, rms {rms:.4}, within 5%: {within:.5}"
-    );
-    assert!(n > 50_000);
-    // First-order upwind sweeping: a few voxels where the front arrives diagonally reach
-    // about 10 %; 99 % of the band is within 5 %.
-    assert!(within > 0.99, "only {within} within 5 %");
-    assert!(rms < 0.02, "rms {rms}");
-    assert!(max < 0.15, "|∇φ| off by {max}");
+    // The fine-to-coarse correction: without it the coarse means are 0.23 and 0.12 voxel.
+    assert!(errs[0].mean_err < 0.1, "level 0 mean {}", errs[0].mean_err);
+    assert!(errs[1].mean_err < 0.09, "level 1 mean {}", errs[1].mean_err);
+    let (band, edge) = gradient_check(&tree, sphere, 1.5, 4.0, |_| true);
+    print_gradient("sphere", &band, &edge);
+    assert!(band.count > 50_000);
+    // Every band voxel, not a percentile.
+    assert!(band.max <= 0.05, "|∇φ| off by {} in the band", band.max);
+    assert!(band.rms() < 0.02, "rms {}", band.rms());
+    // Across the band's edge a central difference reads a coarser leaf, accurate to its own
+    // (5× larger) voxel; the fine-to-coarse correction brings it from 7.9 % to 6.4 %.
+    assert!(edge.count > 1000);
+    assert!(edge.max < 0.07, "|∇φ| across the edge off by {}", edge.max);
     let (n, moved) = zero_set_motion(&tree, |p| distort(p, sphere(p)), |_| true);
     println!("sphere zero set: {n} crossings, max motion {moved:.4} voxel");
     assert!(n > 1000);
@@ -262,16 +330,14 @@ fn redistance_distorted_box() {
     for e in &errs[..2] {
         assert!(e.max_err < 1.0, "level {} max error {}", e.level, e.max_err);
     }
-    let (n, max, rms, within) = gradient_check(&tree, box_sdf, 1.5, 4.0, away);
-    println!(
-        "box |grad phi|: {n} voxels, max |g|-1 = {max:.4}, rms {rms:.4}, within 5%: {within:.5}"
-    );
-    assert!(n > 30_000);
-    // First-order upwind sweeping: a few voxels where the front arrives diagonally reach
-    // about 10 %; 99 % of the band is within 5 %.
-    assert!(within > 0.99, "only {within} within 5 %");
-    assert!(rms < 0.02, "rms {rms}");
-    assert!(max < 0.15, "|∇φ| off by {max}");
+    // Level 0 is corrected from the finer levels (0.46 voxel without the correction).
+    assert!(errs[0].max_err < 0.05, "level 0 max {}", errs[0].max_err);
+    let (band, edge) = gradient_check(&tree, box_sdf, 1.5, 4.0, away);
+    print_gradient("box", &band, &edge);
+    assert!(band.count > 30_000);
+    assert!(band.max <= 0.05, "|∇φ| off by {} in the band", band.max);
+    assert!(band.rms() < 0.02, "rms {}", band.rms());
+    assert!(edge.max < 0.07, "|∇φ| across the edge off by {}", edge.max);
     let (n, moved) = zero_set_motion(
         &tree,
         |p| distort(p, box_sdf(p)),

@@ -15,9 +15,9 @@
 //! 4. The result replaces φ on every level, and the level-of-detail values are restricted again.
 
 use super::LevelSetError;
-use crate::math::{prolongation_weights, voxel_index, voxel_local, Interp, TILE_VOXELS};
+use crate::math::{prolongation_weights, voxel_index, voxel_local, I64Vec3, Interp, TILE_VOXELS};
 use crate::tree::{build_halo, Block, Channel, ChannelSpec, Halo, Restriction, TileId, TileTree};
-use crate::tree::{Topology, TreeError};
+use crate::tree::{Topology, TreeError, Value};
 use rayon::prelude::*;
 
 /// Far value for voxels that no front has reached yet.
@@ -31,6 +31,11 @@ pub struct RedistanceOptions {
     pub tolerance: f32,
     /// Upper bound on sweep passes per level.
     pub max_passes: usize,
+    /// After the coarse-to-fine pass, correct the coarser levels fine-to-coarse from the finer
+    /// result (refined voxels frozen at its restriction, leaves next to them set from it, the
+    /// other leaves swept again). The finest level is the same either way; without it the
+    /// coarse leaves around a band keep their own, coarser interface estimate.
+    pub correct_coarse: bool,
 }
 
 impl Default for RedistanceOptions {
@@ -38,6 +43,7 @@ impl Default for RedistanceOptions {
         Self {
             tolerance: 1e-4,
             max_passes: 500,
+            correct_coarse: true,
         }
     }
 }
@@ -53,6 +59,9 @@ pub struct LevelReport {
     pub passes: usize,
     /// Largest change of the last pass, in voxels of this level.
     pub last_change: f32,
+    /// Passes of the fine-to-coarse correction (the level's refined voxels frozen at the
+    /// restriction of the finer result); 0 on the finest level.
+    pub correction_passes: usize,
 }
 
 /// Replaces the `f32` level set `name` by the signed distance to its zero set, on every level
@@ -106,6 +115,8 @@ fn run(
 ) -> Result<Vec<LevelReport>, LevelSetError> {
     let levels = tree.topology().num_levels();
     let mut reports = Vec::new();
+    let mut interface: Vec<Vec<u128>> = Vec::new();
+    // Coarse to fine: each level starts from the finished coarser one.
     for l in 0..levels {
         let tiles = tree.topology().tiles_at(l);
         if tiles == 0 {
@@ -131,65 +142,229 @@ fn run(
                 *blk = v;
             }
         }
-        let mut passes = 0;
-        let mut last_change = 0.0;
-        // Only tiles whose haloed neighbourhood changed in the last pass are swept again (the
-        // coarser levels are final while this level is swept).
-        let mut active = vec![true; tiles];
-        let neighbours: Vec<[u32; 27]> = tree
-            .topology()
-            .level_tiles(l)
-            .map(|id| tree.topology().neighbors(id).copied())
-            .collect::<Result<_, _>>()?;
-        while passes < opts.max_passes {
-            let changes: Vec<f32> = {
-                let (topo, a, b) = tree.split_pair::<f32, f32>(a_name, b_name)?;
-                let (frozen_masks, active) = (&frozen_masks, &active);
-                let prev = a.level(l);
-                b.level_mut(l)
-                    .par_iter_mut()
-                    .enumerate()
-                    .map_init(
-                        || Box::new(Halo::new(bg)),
-                        |halo, (i, out)| {
-                            if !active[i] {
-                                *out = prev[i];
-                                return Ok(0.0);
-                            }
-                            let id = TileId::new(l, i as u32);
-                            build_halo(topo, a, id, Interp::Linear, halo)
-                                .map(|_| sweep_tile(halo, frozen_masks[i], h, out))
-                        },
-                    )
-                    .collect::<Result<_, TreeError>>()?
-            };
-            {
-                let (_, b, a) = tree.split_pair::<f32, f32>(b_name, a_name)?;
-                a.level_mut(l).copy_from_slice(b.level(l));
-            }
-            passes += 1;
-            let change = changes.iter().fold(0.0f32, |m, &c| m.max(c));
-            last_change = change / h;
-            if change <= opts.tolerance * h {
-                break;
-            }
-            let tol = opts.tolerance * h;
-            for (j, (act, nb)) in active.iter_mut().zip(&neighbours).enumerate() {
-                *act = changes[j] > tol
-                    || nb
-                        .iter()
-                        .any(|&n| n != crate::tree::NONE && changes[n as usize] > tol);
-            }
-        }
+        let (passes, last_change) = sweep_level(tree, a_name, b_name, l, &frozen_masks, bg, opts)?;
+        interface.push(frozen_masks);
         reports.push(LevelReport {
             level: l,
             tiles,
             frozen,
             passes,
             last_change,
+            correction_passes: 0,
         });
     }
+    // Fine to coarse: a coarse level's own interface estimate is a coarse voxel's worth of
+    // accuracy, but next to a finer band its refined voxels can hold the restriction of the
+    // finer (better) distance. Freezing those and sweeping the coarse leaves again makes the
+    // coarse leaves around a band consistent with it, so differences across the band's edge
+    // (which read a coarse leaf) stay accurate.
+    let corrected = if opts.correct_coarse {
+        reports.len()
+    } else {
+        0
+    };
+    for l in (0..corrected.saturating_sub(1)).rev() {
+        let ul = l as u8;
+        let restricted: Vec<(Block<f32>, u128)> = {
+            let topo = tree.topology();
+            let a = tree.channel::<f32>(a_name)?;
+            let (coarse, fine) = (a.level(ul), a.level(ul + 1));
+            (0..topo.tiles_at(ul))
+                .into_par_iter()
+                .map(|i| {
+                    let id = TileId::new(ul, i as u32);
+                    let mut blk = coarse[id.index as usize];
+                    let mask = topo.child_mask(id)?;
+                    let mut m = mask;
+                    while m != 0 {
+                        let v = m.trailing_zeros();
+                        m &= m - 1;
+                        if let Some(c) = topo.child(id, v as u8)? {
+                            blk[v as usize] =
+                                f32::restrict(Restriction::Mean, &fine[c.index as usize]);
+                        }
+                    }
+                    Ok((blk, mask))
+                })
+                .collect::<Result<_, TreeError>>()?
+        };
+        // Leaves next to a refined voxel: second-order Taylor values from the finer band.
+        let h = tree.spec().voxel_size(ul);
+        let restricted: Vec<(Block<f32>, u128)> = {
+            let topo = tree.topology();
+            let fine = tree.channel::<f32>(a_name)?.level(ul + 1);
+            restricted
+                .into_par_iter()
+                .enumerate()
+                .map(|(i, (mut blk, mask))| {
+                    let id = TileId::new(ul, i as u32);
+                    let skip = mask | interface[l][i];
+                    let edge = band_edge_values(topo, fine, id, h, skip, &mut blk)?;
+                    Ok((blk, mask | edge))
+                })
+                .collect::<Result<_, TreeError>>()?
+        };
+        let masks: Vec<u128> = restricted
+            .iter()
+            .zip(&interface[l])
+            .map(|((_, c), f)| c | f)
+            .collect();
+        {
+            let a = tree.channel_mut::<f32>(a_name)?;
+            for (blk, (v, _)) in a.level_mut(ul).iter_mut().zip(restricted) {
+                *blk = v;
+            }
+        }
+        let (passes, last_change) = sweep_level(tree, a_name, b_name, ul, &masks, bg, opts)?;
+        reports[l].correction_passes = passes;
+        reports[l].last_change = reports[l].last_change.max(last_change);
+    }
     Ok(reports)
+}
+
+/// Leaf voxels of tile `id` (not in `skip`) with a refined voxel among their 26 neighbours get
+/// the linear expansion `φ_y + ∇φ_y·δ` of the finer result about the refined neighbour `y`
+/// whose normal points most nearly at them (smallest tangential offset of `δ`, where a
+/// distance's Hessian vanishes along the normal), with `φ_y` and `∇φ_y` from the centre voxel
+/// of `y`'s child tile (it sits at `y`'s centre). First-order upwinding at the coarse level is
+/// off by about `h²κ/2` there, a fifth of a finer voxel, which differences across the finer
+/// band's edge would read. (A quadratic term from the finer values' second differences was
+/// tried: their noise, amplified over a coarse voxel, made it worse.) Returns the voxels set;
+/// a candidate of the other sign is not used.
+fn band_edge_values(
+    topo: &Topology,
+    fine: &[Block<f32>],
+    id: TileId,
+    h: f64,
+    skip: u128,
+    blk: &mut Block<f32>,
+) -> Result<u128, TreeError> {
+    let neighbours = topo.neighbors(id)?;
+    let hf = h / 5.0;
+    let mut set = 0u128;
+    for (v, own) in blk.iter_mut().enumerate() {
+        if skip >> v & 1 == 1 {
+            continue;
+        }
+        let q = voxel_local(v);
+        let mut best: Option<(f64, f64)> = None;
+        for k in 0..27 {
+            if k == 13 {
+                continue;
+            }
+            let o = crate::tree::slot_offset(k);
+            let p = q + o;
+            let t = I64Vec3::new(p.x.div_euclid(5), p.y.div_euclid(5), p.z.div_euclid(5));
+            let nb = neighbours[crate::tree::neighbor_slot(t)];
+            if nb == crate::tree::NONE {
+                continue;
+            }
+            let pl = p - t * 5;
+            let Some(child) = topo.child(
+                TileId::new(id.level, nb),
+                voxel_index(pl.x, pl.y, pl.z) as u8,
+            )?
+            else {
+                continue;
+            };
+            let f = &fine[child.index as usize];
+            let at = |x: i64, y: i64, z: i64| f[voxel_index(x + 2, y + 2, z + 2)] as f64;
+            let c = at(0, 0, 0);
+            let g = [
+                (at(1, 0, 0) - at(-1, 0, 0)) / (2.0 * hf),
+                (at(0, 1, 0) - at(0, -1, 0)) / (2.0 * hf),
+                (at(0, 0, 1) - at(0, 0, -1)) / (2.0 * hf),
+            ];
+            let gl = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+            if !(gl > 0.5 && gl < 2.0 && c.abs() < FAR as f64) {
+                continue;
+            }
+            // From y to the voxel.
+            let d = [-o.x as f64 * h, -o.y as f64 * h, -o.z as f64 * h];
+            let along = (g[0] * d[0] + g[1] * d[1] + g[2] * d[2]) / gl;
+            let dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+            let tangential = (dd - along * along).max(0.0);
+            if best.is_some_and(|(bt, _)| bt <= tangential) {
+                continue;
+            }
+            let value = c + g[0] * d[0] + g[1] * d[1] + g[2] * d[2];
+            best = Some((tangential, value));
+        }
+        if let Some((_, value)) = best {
+            if value.is_finite() && (value < 0.0) == (*own < 0.0) && value != 0.0 {
+                *own = value as f32;
+                set |= 1 << v;
+            }
+        }
+    }
+    Ok(set)
+}
+
+/// Sweeps level `l` of channel `a` (with `b` as the second buffer) until no voxel changes by
+/// more than the tolerance, leaving the voxels of `frozen` alone; returns the passes and the
+/// largest change of the last pass in voxels.
+fn sweep_level(
+    tree: &mut TileTree,
+    a_name: &str,
+    b_name: &str,
+    l: u8,
+    frozen_masks: &[u128],
+    bg: f32,
+    opts: &RedistanceOptions,
+) -> Result<(usize, f32), LevelSetError> {
+    let tiles = tree.topology().tiles_at(l);
+    let h = tree.spec().voxel_size(l) as f32;
+    let mut passes = 0;
+    let mut last_change = 0.0;
+    // Only tiles whose haloed neighbourhood changed in the last pass are swept again (the
+    // other levels are fixed while this level is swept).
+    let mut active = vec![true; tiles];
+    let neighbours: Vec<[u32; 27]> = tree
+        .topology()
+        .level_tiles(l)
+        .map(|id| tree.topology().neighbors(id).copied())
+        .collect::<Result<_, _>>()?;
+    while passes < opts.max_passes {
+        let changes: Vec<f32> = {
+            let (topo, a, b) = tree.split_pair::<f32, f32>(a_name, b_name)?;
+            let active = &active;
+            let prev = a.level(l);
+            b.level_mut(l)
+                .par_iter_mut()
+                .enumerate()
+                .map_init(
+                    || Box::new(Halo::new(bg)),
+                    |halo, (i, out)| {
+                        if !active[i] {
+                            *out = prev[i];
+                            return Ok(0.0);
+                        }
+                        let id = TileId::new(l, i as u32);
+                        build_halo(topo, a, id, Interp::Linear, halo)
+                            .map(|_| sweep_tile(halo, frozen_masks[i], h, out))
+                    },
+                )
+                .collect::<Result<_, TreeError>>()?
+        };
+        {
+            let (_, b, a) = tree.split_pair::<f32, f32>(b_name, a_name)?;
+            a.level_mut(l).copy_from_slice(b.level(l));
+        }
+        passes += 1;
+        let change = changes.iter().fold(0.0f32, |m, &c| m.max(c));
+        last_change = change / h;
+        let tol = opts.tolerance * h;
+        if change <= tol {
+            break;
+        }
+        for (j, (act, nb)) in active.iter_mut().zip(&neighbours).enumerate() {
+            *act = changes[j] > tol
+                || nb
+                    .iter()
+                    .any(|&n| n != crate::tree::NONE && changes[n as usize] > tol);
+        }
+    }
+    Ok((passes, last_change))
 }
 
 #[inline(always)]
