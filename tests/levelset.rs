@@ -269,7 +269,7 @@ fn redistance_distorted_sphere() {
     for e in &errs[..2] {
         assert!(e.max_err < 1.0, "level {} max error {}", e.level, e.max_err);
     }
-    // The fine-to-coarse correction: without it the coarse means are 0.23 and 0.12 voxel.
+    // The fine-to-coarse correction: without it the coarse means are 0.24 and 0.11 voxel.
     assert!(errs[0].mean_err < 0.1, "level 0 mean {}", errs[0].mean_err);
     assert!(errs[1].mean_err < 0.09, "level 1 mean {}", errs[1].mean_err);
     let (band, edge) = gradient_check(&tree, sphere, 1.5, 4.0, |_| true);
