@@ -185,17 +185,24 @@ fn bench_mesh_sdf(c: &mut Criterion) {
         b.iter(|| black_box(MeshSdf::new(&p, &t).unwrap()))
     });
     let mesh = MeshSdf::new(&p, &t).unwrap();
+    assert!(mesh.is_closed());
+    // The same sphere with one triangle missing: not closed, so every voxel evaluates the
+    // winding number (the sampler before the carried signs).
+    let open = MeshSdf::new(&p, &t[1..]).unwrap();
+    assert!(!open.is_closed());
     g.throughput(Throughput::Elements(voxels));
-    g.bench_function("mesh_sdf", |b| {
-        b.iter_batched(
-            || base.clone(),
-            |mut tree| {
-                sample_mesh_sdf(&mut tree, "phi", &mesh, &Transform::default()).unwrap();
-                black_box(tree)
-            },
-            BatchSize::LargeInput,
-        )
-    });
+    for (id, m) in [("mesh_sdf", &mesh), ("mesh_sdf_open", &open)] {
+        g.bench_function(id, |b| {
+            b.iter_batched(
+                || base.clone(),
+                |mut tree| {
+                    sample_mesh_sdf(&mut tree, "phi", m, &Transform::default()).unwrap();
+                    black_box(tree)
+                },
+                BatchSize::LargeInput,
+            )
+        });
+    }
     g.finish();
 }
 

@@ -77,6 +77,28 @@ pub struct MeshSdf {
     tris: Vec<[Vec3; 3]>,
     nodes: Vec<Node>,
     moments: Vec<Moments>,
+    /// See [`MeshSdf::is_closed`].
+    closed: bool,
+}
+
+/// Every undirected edge used equally often in both directions (sorted edge keys, no hashing,
+/// so the cost is one sort of 3 keys per triangle).
+fn is_closed(triangles: &[[u32; 3]]) -> bool {
+    let mut edges: Vec<(u32, u32, i32)> = Vec::with_capacity(3 * triangles.len());
+    for t in triangles {
+        for k in 0..3 {
+            let (a, b) = (t[k], t[(k + 1) % 3]);
+            match a.cmp(&b) {
+                std::cmp::Ordering::Less => edges.push((a, b, 1)),
+                std::cmp::Ordering::Greater => edges.push((b, a, -1)),
+                std::cmp::Ordering::Equal => {}
+            }
+        }
+    }
+    edges.sort_unstable();
+    edges
+        .chunk_by(|x, y| (x.0, x.1) == (y.0, y.1))
+        .all(|run| run.iter().map(|e| e.2).sum::<i32>() == 0)
 }
 
 impl fmt::Debug for MeshSdf {
@@ -152,7 +174,16 @@ impl MeshSdf {
             tris,
             nodes,
             moments,
+            closed: is_closed(triangles),
         })
+    }
+
+    /// Whether every edge is used as often in one direction as in the other (a closed mesh,
+    /// consistently oriented, by its indices). Then the winding number is an integer off the
+    /// surface and changes only across a triangle, so [`sample_mesh_sdf`] carries a voxel's
+    /// sign to the next voxel when that lies inside the triangle-free ball of the distance.
+    pub fn is_closed(&self) -> bool {
+        self.closed
     }
 
     /// Number of triangles.
@@ -229,6 +260,30 @@ impl MeshSdf {
         let d = d2.sqrt();
         let inside = self.winding_number(p) > 0.5;
         (if inside { -d } else { d }, t)
+    }
+
+    /// [`Self::signed_distance_banded`] where a point `known` with signed distance `known_d`
+    /// (from this function or the banded one) may give the sign: for a closed mesh, if `p`
+    /// lies strictly inside the ball of radius `|known_d|` around `known` — which no triangle
+    /// enters — the winding number is the same at both, so the sign is copied instead of
+    /// evaluating the winding number. Same result as the banded function otherwise.
+    fn signed_distance_near(
+        &self,
+        p: DVec3,
+        hint: u32,
+        exact_within: f64,
+        relative: f64,
+        known: Option<(DVec3, f64)>,
+    ) -> (f64, u32) {
+        if let (true, Some((q, dq))) = (self.closed, known) {
+            // The margin covers the rounding of the distances (f64 on f32 vertices).
+            if (p - q).length() < dq.abs() * (1.0 - 1e-6) {
+                let (d2, t) = self.nearest(p, hint, exact_within, relative);
+                let d = d2.sqrt();
+                return (if dq < 0.0 { -d } else { d }, t);
+            }
+        }
+        self.signed_distance_banded(p, hint, exact_within, relative)
     }
 
     /// Whether some triangle lies within distance `r` of `p` (stops at the first one).
@@ -579,7 +634,9 @@ fn seg_dist2(a: DVec3, b: DVec3, p: DVec3) -> f64 {
 /// the values do not depend on the thread count. The distance is exact within
 /// [`EXACT_VOXELS`] voxels (of the voxel's own level) of the surface; farther out it is a lower
 /// bound within [`FAR_RELATIVE`] of the distance (conservative: never too large). The sign is
-/// the winding number's everywhere.
+/// the winding number's; for a closed mesh ([`MeshSdf::is_closed`]) a voxel inside the
+/// triangle-free ball of the previous voxel of its tile copies that voxel's sign, which is the
+/// same thing without evaluating the winding number.
 pub fn sample_mesh_sdf(
     tree: &mut TileTree,
     name: &str,
@@ -612,15 +669,18 @@ pub fn sample_mesh_sdf(
         tree.par_level_mut::<f32>(name, level, |id, block| {
             let origin = origins[id.index as usize];
             let mut hint = 0;
+            let mut known = None;
             for (v, x) in block.iter_mut().enumerate() {
-                let p = spec.voxel_centre(level, origin + voxel_local(v));
-                let (d, t) = mesh.signed_distance_banded(
-                    placement.to_local(p),
+                let p = placement.to_local(spec.voxel_centre(level, origin + voxel_local(v)));
+                let (d, t) = mesh.signed_distance_near(
+                    p,
                     hint,
                     exact_local * spec.voxel_size(level),
                     FAR_RELATIVE,
+                    known,
                 );
                 hint = t;
+                known = Some((p, d));
                 *x = (s * d) as f32;
             }
         })?;
@@ -748,5 +808,68 @@ mod tests {
         let mut nan = p.clone();
         nan[3].y = f32::NAN;
         assert!(MeshSdf::new(&nan, &t).is_err());
+    }
+
+    #[test]
+    fn closedness_by_indices() {
+        let (p, t) = cube();
+        assert!(MeshSdf::new(&p, &t).unwrap().is_closed());
+        // A face removed: border edges.
+        assert!(!MeshSdf::new(&p, &t[2..]).unwrap().is_closed());
+        // One triangle flipped: its edges run the same way as their neighbours'.
+        let mut flipped = t.clone();
+        flipped[5].swap(1, 2);
+        assert!(!MeshSdf::new(&p, &flipped).unwrap().is_closed());
+        // Two copies of a closed mesh are closed (non-manifold edges, balanced).
+        let twice: Vec<[u32; 3]> = t.iter().chain(t.iter()).copied().collect();
+        assert!(MeshSdf::new(&p, &twice).unwrap().is_closed());
+    }
+
+    /// The sign carried from voxel to voxel of a closed mesh is the winding number's: the
+    /// sampled tree equals a per-voxel evaluation with the winding number everywhere, bit for
+    /// bit, on every level (a tree whose finest voxels straddle the surface).
+    #[test]
+    fn carried_signs_equal_the_winding_number() {
+        use crate::math::I64Vec3;
+        use crate::tree::TreeSpec;
+        let (p, t) = cube();
+        let sdf = MeshSdf::new(&p, &t).unwrap();
+        assert!(sdf.is_closed());
+        // Voxel centres off the cube's faces (a distance of exactly 0 has no sign to carry).
+        let spec = TreeSpec::new(DVec3::splat(-0.23), 0.5, 2).unwrap();
+        let roots = [I64Vec3::ZERO, I64Vec3::new(1, 0, 0), I64Vec3::new(0, 1, 1)];
+        let mut tree = TileTree::build(spec, &roots, |v| {
+            sdf.unsigned_distance(v.centre) < 1.5 * v.size
+        })
+        .unwrap();
+        let placement = Transform::default();
+        sample_mesh_sdf(&mut tree, "d", &sdf, &placement).unwrap();
+        let topo = tree.topology();
+        let ch = tree.channel::<f32>("d").unwrap();
+        let (mut carried, mut inside) = (0usize, 0usize);
+        for l in 0..topo.num_levels() {
+            let exact = EXACT_VOXELS * spec.voxel_size(l);
+            for id in topo.level_tiles(l) {
+                let o = topo.tile_origin_voxel(id).unwrap();
+                let blk = ch.block(id).unwrap();
+                let mut prev: Option<(DVec3, f64)> = None;
+                // The same hints as the sampler, so only the sign's source differs.
+                let mut hint = 0;
+                for (v, &got) in blk.iter().enumerate() {
+                    let q = spec.voxel_centre(l, o + voxel_local(v));
+                    let (d, t) = sdf.signed_distance_banded(q, hint, exact, FAR_RELATIVE);
+                    hint = t;
+                    assert_eq!(got.to_bits(), (d as f32).to_bits(), "level {l} at {q}");
+                    if prev.is_some_and(|(pq, pd)| (q - pq).length() < pd.abs()) {
+                        carried += 1;
+                    }
+                    inside += (d < 0.0) as usize;
+                    prev = Some((q, d));
+                }
+            }
+        }
+        // The shortcut was taken for most voxels, inside and outside.
+        assert!(carried > 2000, "{carried}");
+        assert!(inside > 900, "{inside}");
     }
 }
