@@ -93,6 +93,7 @@ fn kernel(c: &mut Criterion) {
             seed: 7,
             node_id: "vortex",
             out_dir: Path::new("."),
+            doc_dir: None,
         };
         b.iter(|| {
             let inputs = floe::graph::Inputs {

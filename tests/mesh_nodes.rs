@@ -252,3 +252,87 @@ fn unreadable_and_empty_meshes_are_clear_errors() {
     assert!(!dir.join("escape.0000.ply").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// An axis-aligned cube of half size 0.3 as OBJ text (outward triangles).
+fn cube_obj() -> String {
+    let mut s = String::new();
+    for z in [-0.3, 0.3] {
+        for y in [-0.3, 0.3] {
+            for x in [-0.3, 0.3] {
+                s += &format!("v {x} {y} {z}\n");
+            }
+        }
+    }
+    // Vertex k = x + 2y + 4z (1-based in OBJ); two triangles per face, counter-clockwise
+    // seen from outside.
+    for [a, b, c, d] in [
+        [1, 3, 4, 2], // z-
+        [5, 6, 8, 7], // z+
+        [1, 2, 6, 5], // y-
+        [3, 7, 8, 4], // y+
+        [1, 5, 7, 3], // x-
+        [2, 4, 8, 6], // x+
+    ] {
+        s += &format!("f {a} {b} {c}\nf {a} {c} {d}\n");
+    }
+    s
+}
+
+#[test]
+fn mesh_paths_are_relative_to_the_graph_file() {
+    let dir = temp("relative");
+    let graphs = dir.join("graphs");
+    let elsewhere = dir.join("elsewhere");
+    std::fs::create_dir_all(graphs.join("assets")).unwrap();
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    std::fs::write(graphs.join("assets/cube.obj"), cube_obj()).unwrap();
+    let g = graph(
+        &graphs,
+        "scene.json",
+        [0, 0],
+        r#"{"id": "obstacle", "type": "collider.mesh", "params": {"file": "assets/cube.obj"}},
+           {"id": "grid", "type": "collider.to_tree", "params": {"levels": 2}},
+           {"id": "surface", "type": "mesh.surface"},
+           {"id": "save", "type": "export.mesh"}"#,
+        r#"{"from": "obstacle.collider", "to": "grid.collider"}, {"from": "grid.tree", "to": "surface.tree"},
+           {"from": "surface.mesh", "to": "save.mesh"}"#,
+    );
+    let run_from = |cwd: &Path, graph: &str, out: &Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_graphrun"))
+            .current_dir(cwd)
+            .args(["run", graph, "--out", out.to_str().unwrap(), "--quiet"])
+            .output()
+            .expect("graphrun starts")
+    };
+    // From another working directory, by absolute and by relative graph path.
+    for (k, path) in [g.to_str().unwrap(), "../graphs/scene.json"]
+        .iter()
+        .enumerate()
+    {
+        let out = dir.join(format!("out{k}"));
+        let r = run_from(&elsewhere, path, &out);
+        assert!(r.status.success(), "{path}: {}", text(&r.stderr));
+        let written: Vec<PathBuf> = std::fs::read_dir(&out)
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .collect();
+        assert_eq!(written.len(), 1, "{written:?}");
+        let m = read_ply_mesh(&written[0])
+            .or_else(|_| read_obj(&written[0]))
+            .unwrap();
+        assert_watertight(&m);
+        // The meshed cube encloses about 0.6³.
+        let v = volume(&m);
+        assert!((v / 0.216 - 1.0).abs() < 0.05, "{path}: volume {v}");
+    }
+    // A mesh next to the working directory but not next to the graph is not found.
+    std::fs::remove_file(graphs.join("assets/cube.obj")).unwrap();
+    std::fs::create_dir_all(elsewhere.join("assets")).unwrap();
+    std::fs::write(elsewhere.join("assets/cube.obj"), cube_obj()).unwrap();
+    let r = run_from(&elsewhere, g.to_str().unwrap(), &dir.join("out_missing"));
+    assert_eq!(r.status.code(), Some(1), "{}", text(&r.stderr));
+    let e = text(&r.stderr);
+    assert!(e.contains("cannot read") && e.contains("cube.obj"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

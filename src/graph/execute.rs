@@ -591,6 +591,7 @@ fn run_job(
         seed,
         node_id: &node.id,
         out_dir,
+        doc_dir: node.file.as_deref().and_then(std::path::Path::parent),
     };
     let fail = |msg: String| {
         let e = GraphError::new(

@@ -199,6 +199,20 @@ pub struct EvalContext<'a> {
     pub node_id: &'a str,
     /// Folder for writers.
     pub out_dir: &'a Path,
+    /// Folder of the document the node was declared in (a compound's file for its inner
+    /// nodes); relative input file paths resolve against it. `None` for a graph compiled from
+    /// text without a file (paths then stay relative to the working directory).
+    pub doc_dir: Option<&'a Path>,
+}
+
+impl EvalContext<'_> {
+    /// `file` resolved against [`Self::doc_dir`] when it is relative.
+    pub fn resolve(&self, file: &Path) -> std::path::PathBuf {
+        match self.doc_dir {
+            Some(dir) if file.is_relative() => dir.join(file),
+            _ => file.to_path_buf(),
+        }
+    }
 }
 
 /// A node's failure, reported with the node id and type by the executor.

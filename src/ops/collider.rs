@@ -273,21 +273,21 @@ pub(super) fn ops(out: &mut Vec<Op>) {
     let mesh = NodeSpec::new(
         "collider.mesh",
         "collider",
-        "A triangle-mesh collider read from an OBJ or PLY file (relative paths from the working \
-         directory): exact distance to the nearest triangle, negative where the generalised \
+        "A triangle-mesh collider read from an OBJ or PLY file (a relative path is relative to \
+         the folder of the graph file that declares the node): exact distance to the nearest triangle, negative where the generalised \
          winding number exceeds ½, so meshes with holes still have an inside. The file is read \
          once and reused while it is unchanged.",
     )
     .param(
         PortSpec::new("file", PortType::String)
             .required()
-            .doc("path of a .obj or .ply triangle mesh (in the collider's local frame)"),
+            .doc("path of a .obj or .ply triangle mesh (in the collider's local frame), relative to the graph file's folder"),
     );
     let cache = MeshCache::default();
-    out.push(Op::new(with_motion(mesh), move |_, i| {
-        let file = i.param_string(0)?;
+    out.push(Op::new(with_motion(mesh), move |ctx, i| {
+        let file = ctx.resolve(Path::new(&*i.param_string(0)?));
         let collider = Collider {
-            shape: Primitive::Mesh(cache.get(Path::new(&*file))?),
+            shape: Primitive::Mesh(cache.get(&file)?),
             motion: motion(&i, 0)?,
         };
         collider.validate(0.0).map_err(err)?;
