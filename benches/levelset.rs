@@ -101,10 +101,19 @@ fn bench_redistance(c: &mut Criterion) {
     let size = redistance_size();
     let adaptive = tree_of(size, |v| sphere(v.centre).abs() < 1.5 * v.size);
     let uniform = tree_of(size, |v| v.centre.abs().max_element() < 1.25);
-    let opts = RedistanceOptions::default();
+    let corrected = RedistanceOptions::default();
+    // The scheme before the fine-to-coarse correction of the coarser levels, for comparison.
+    let uncorrected = RedistanceOptions {
+        correct_coarse: false,
+        ..corrected
+    };
     let mut g = c.benchmark_group("levelset/redistance");
     g.sample_size(10);
-    for (id, t) in [("adaptive", &adaptive), ("uniform", &uniform)] {
+    for (id, t, opts) in [
+        ("adaptive", &adaptive, corrected),
+        ("adaptive_uncorrected", &adaptive, uncorrected),
+        ("uniform", &uniform, corrected),
+    ] {
         let n = leaves(t);
         eprintln!("levelset/redistance/{id}: {n} leaf voxels");
         g.throughput(Throughput::Elements(n));
@@ -176,17 +185,24 @@ fn bench_mesh_sdf(c: &mut Criterion) {
         b.iter(|| black_box(MeshSdf::new(&p, &t).unwrap()))
     });
     let mesh = MeshSdf::new(&p, &t).unwrap();
+    assert!(mesh.is_closed());
+    // The same sphere with one triangle missing: not closed, so every voxel evaluates the
+    // winding number (the sampler before the carried signs).
+    let open = MeshSdf::new(&p, &t[1..]).unwrap();
+    assert!(!open.is_closed());
     g.throughput(Throughput::Elements(voxels));
-    g.bench_function("mesh_sdf", |b| {
-        b.iter_batched(
-            || base.clone(),
-            |mut tree| {
-                sample_mesh_sdf(&mut tree, "phi", &mesh, &Transform::default()).unwrap();
-                black_box(tree)
-            },
-            BatchSize::LargeInput,
-        )
-    });
+    for (id, m) in [("mesh_sdf", &mesh), ("mesh_sdf_open", &open)] {
+        g.bench_function(id, |b| {
+            b.iter_batched(
+                || base.clone(),
+                |mut tree| {
+                    sample_mesh_sdf(&mut tree, "phi", m, &Transform::default()).unwrap();
+                    black_box(tree)
+                },
+                BatchSize::LargeInput,
+            )
+        });
+    }
     g.finish();
 }
 
