@@ -33,7 +33,7 @@
 use super::FlipError;
 use crate::math::{floor_div3, prolongation_weights, I64Vec3, Interp, TILE};
 use crate::pde::{cover, Cover};
-use crate::tree::face::{face_index, face_local, owns_upper, FaceBlock, FaceChannel, FACE_BLOCK};
+use crate::tree::face::{face_index, face_local, owns_upper, FaceBlock, FaceChannel, AXIS_FACES};
 use crate::tree::{neighbor_slot, Channel, Level, TileId, TileTree, Topology, NONE};
 use rayon::prelude::*;
 
@@ -394,47 +394,68 @@ fn extrapolate_level(
                 let t = t as u32;
                 let origin = level.coords[t as usize] * TILE;
                 let parent = level.parent[t as usize];
+                let (vt, kt) = (&cur_v[t as usize], &cur_k[t as usize]);
                 let mut filled = 0;
-                for i in 0..FACE_BLOCK {
-                    if cur_k[t as usize][i] >= 1.0 {
-                        continue;
+                for axis in 0..3 {
+                    // Slots per dimension and strides of this axis block (x fastest).
+                    let dims = [
+                        if axis == 0 { 6 } else { 5 },
+                        if axis == 1 { 6 } else { 5 },
+                        if axis == 2 { 6 } else { 5 },
+                    ];
+                    let stride = [1i64, dims[0], dims[0] * dims[1]];
+                    // Largest coordinate of an owned face per dimension.
+                    let mut top = [4i64; 3];
+                    if owns[t as usize][axis] {
+                        top[axis] = 5;
                     }
-                    let (axis, c) = face_local(i);
-                    if c[axis] == 5 && !owns[t as usize][axis] {
-                        continue;
-                    }
-                    let (mut sum, mut m) = (0.0f64, 0u32);
-                    for b in 0..3 {
-                        for s in [-1i64, 1] {
-                            let mut q = c;
-                            q[b] += s;
-                            let inside = (0..3).all(|d| {
-                                q[d] >= 0
-                                    && (q[d] < 5
-                                        || (d == axis && q[d] == 5 && owns[t as usize][axis]))
-                            });
-                            let value = if inside {
-                                let j = face_index(axis, q.x, q.y, q.z);
-                                (cur_k[t as usize][j] >= 1.0).then(|| cur_v[t as usize][j] as f64)
-                            } else {
-                                match owner(level, t, axis, q) {
-                                    Some((o, j)) => (cur_k[o as usize][j] >= 1.0)
-                                        .then(|| cur_v[o as usize][j] as f64),
-                                    None => coarse.and_then(|(cl, cv, ck)| {
-                                        coarse_value(cl, cv, ck, parent, axis, origin + q)
-                                    }),
+                    let base = axis * AXIS_FACES;
+                    for z in 0..=top[2] {
+                        for y in 0..=top[1] {
+                            for x in 0..=top[0] {
+                                let i = base + (x + y * stride[1] + z * stride[2]) as usize;
+                                if kt[i] >= 1.0 {
+                                    continue;
                                 }
-                            };
-                            if let Some(v) = value {
-                                sum += v;
-                                m += 1;
+                                let c = I64Vec3::new(x, y, z);
+                                let (mut sum, mut m) = (0.0f64, 0u32);
+                                for d in 0..3 {
+                                    for s in [-1i64, 1] {
+                                        let q = c[d] + s;
+                                        let value = if (0..=top[d]).contains(&q) {
+                                            let j = (i as i64 + s * stride[d]) as usize;
+                                            (kt[j] >= 1.0).then(|| vt[j] as f64)
+                                        } else {
+                                            let mut q3 = c;
+                                            q3[d] = q;
+                                            match owner(level, t, axis, q3) {
+                                                Some((o, j)) => (cur_k[o as usize][j] >= 1.0)
+                                                    .then(|| cur_v[o as usize][j] as f64),
+                                                None => coarse.and_then(|(cl, cv, ck)| {
+                                                    coarse_value(
+                                                        cl,
+                                                        cv,
+                                                        ck,
+                                                        parent,
+                                                        axis,
+                                                        origin + q3,
+                                                    )
+                                                }),
+                                            }
+                                        };
+                                        if let Some(v) = value {
+                                            sum += v;
+                                            m += 1;
+                                        }
+                                    }
+                                }
+                                if m > 0 {
+                                    nv[i] = (sum / m as f64) as f32;
+                                    nk[i] = 1.0;
+                                    filled += 1;
+                                }
                             }
                         }
-                    }
-                    if m > 0 {
-                        nv[i] = (sum / m as f64) as f32;
-                        nk[i] = 1.0;
-                        filled += 1;
                     }
                 }
                 filled
