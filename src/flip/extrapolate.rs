@@ -33,7 +33,9 @@
 use super::FlipError;
 use crate::math::{floor_div3, prolongation_weights, I64Vec3, Interp, TILE};
 use crate::pde::{cover, Cover};
-use crate::tree::face::{face_index, face_local, owns_upper, FaceBlock, FaceChannel, AXIS_FACES};
+use crate::tree::face::{
+    face_index, face_local, owns_upper, FaceBlock, FaceChannel, AXIS_FACES, FACE_BLOCK,
+};
 use crate::tree::{neighbor_slot, Channel, Level, TileId, TileTree, Topology, NONE};
 use rayon::prelude::*;
 
@@ -332,6 +334,17 @@ fn coarse_value(
     (wsum > 0.0).then(|| acc / wsum)
 }
 
+/// Slots of a tile's coarse-fallback cache: per axis block, neighbour direction and side, the
+/// 6 × 6 (at most) face coordinates across that direction.
+const GHOSTS: usize = 3 * 3 * 2 * 36;
+
+/// Cache slot of the neighbour of face `c` (axis block `axis`) one step along `d` by `s`.
+#[inline]
+fn ghost_index(axis: usize, d: usize, s: i64, c: I64Vec3) -> usize {
+    let (e1, e2) = ((d + 1) % 3, (d + 2) % 3);
+    ((axis * 3 + d) * 2 + (s > 0) as usize) * 36 + (c[e1] * 6 + c[e2]) as usize
+}
+
 /// Jacobi layers on one level; returns the faces filled and the layers that filled any.
 fn extrapolate_level(
     topo: &Topology,
@@ -371,6 +384,34 @@ fn extrapolate_level(
                 })
         })
         .collect();
+    // The coarse values past the jump do not change during this level's layers: computed once
+    // per tile, NaN where no known coarse face contributes.
+    let ghosts: Vec<[f32; GHOSTS]> = (0..n)
+        .into_par_iter()
+        .map(|t| {
+            let mut out = [f32::NAN; GHOSTS];
+            let Some((cl, cv, ck)) = coarse.filter(|_| at_jump[t]) else {
+                return out;
+            };
+            let origin = level.coords[t] * TILE;
+            for (axis, c) in (0..FACE_BLOCK).map(face_local) {
+                for d in 0..3 {
+                    for s in [-1i64, 1] {
+                        let mut q = c;
+                        q[d] += s;
+                        if owner(level, t as u32, axis, q).is_none() {
+                            if let Some(v) =
+                                coarse_value(cl, cv, ck, level.parent[t], axis, origin + q)
+                            {
+                                out[ghost_index(axis, d, s, c)] = v as f32;
+                            }
+                        }
+                    }
+                }
+            }
+            out
+        })
+        .collect();
     let (mut filled, mut done) = (0usize, 0u32);
     for layer in 1..=layers {
         let any_known: Vec<bool> = cur_k
@@ -392,8 +433,6 @@ fn extrapolate_level(
                     return 0;
                 }
                 let t = t as u32;
-                let origin = level.coords[t as usize] * TILE;
-                let parent = level.parent[t as usize];
                 let (vt, kt) = (&cur_v[t as usize], &cur_k[t as usize]);
                 let mut filled = 0;
                 for axis in 0..3 {
@@ -431,16 +470,11 @@ fn extrapolate_level(
                                             match owner(level, t, axis, q3) {
                                                 Some((o, j)) => (cur_k[o as usize][j] >= 1.0)
                                                     .then(|| cur_v[o as usize][j] as f64),
-                                                None => coarse.and_then(|(cl, cv, ck)| {
-                                                    coarse_value(
-                                                        cl,
-                                                        cv,
-                                                        ck,
-                                                        parent,
-                                                        axis,
-                                                        origin + q3,
-                                                    )
-                                                }),
+                                                None => {
+                                                    let g = ghosts[t as usize]
+                                                        [ghost_index(axis, d, s, c)];
+                                                    (!g.is_nan()).then_some(g as f64)
+                                                }
                                             }
                                         };
                                         if let Some(v) = value {
