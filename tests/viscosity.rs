@@ -4,9 +4,10 @@
 
 use floe::math::{DVec3, I64Vec3, Interp};
 use floe::pde::viscosity::{
-    solve_viscosity, SolidBoundary, Viscosity, ViscosityError, ViscosityParams,
-    ViscosityPreconditioner, ViscositySystem,
+    solve_viscosity, SolidBoundary, Viscosity, ViscosityParams, ViscosityPreconditioner,
+    ViscositySystem,
 };
+use floe::pde::PdeError;
 use floe::tree::face::{face_index, FaceChannel};
 use floe::tree::{ChannelSpec, Restriction, TileTree, TreeSpec};
 
@@ -541,13 +542,13 @@ fn bad_input_is_a_typed_error() {
     p.dt = 0.0;
     assert!(matches!(
         err(&tree, &mut u, &p),
-        ViscosityError::BadParameter { name: "dt", .. }
+        PdeError::BadParameter { name: "dt", .. }
     ));
     p = ok;
     p.density = f64::NAN;
     assert!(matches!(
         err(&tree, &mut u, &p),
-        ViscosityError::BadParameter {
+        PdeError::BadParameter {
             name: "density",
             ..
         }
@@ -556,21 +557,21 @@ fn bad_input_is_a_typed_error() {
     p.viscosity = Viscosity::Constant(-1.0);
     assert!(matches!(
         err(&tree, &mut u, &p),
-        ViscosityError::BadParameter {
+        PdeError::BadParameter {
             name: "viscosity",
             ..
         }
     ));
     p = ok;
     p.liquid_phi = "nope";
-    assert!(matches!(err(&tree, &mut u, &p), ViscosityError::Tree(_)));
+    assert!(matches!(err(&tree, &mut u, &p), PdeError::Tree(_)));
     // A negative viscosity in a channel names the channel, tile and voxel.
     add(&mut tree, "bad_mu", |p| if p.x > 0.3 { -2.0 } else { 1.0 });
     p = ok;
     p.viscosity = Viscosity::Channel("bad_mu");
     let e = err(&tree, &mut u, &p);
     assert!(
-        matches!(&e, ViscosityError::BadValue { channel, .. } if channel == "bad_mu"),
+        matches!(&e, PdeError::OutOfRange { channel, .. } if channel == "bad_mu"),
         "{e}"
     );
     assert!(e.to_string().contains("bad_mu"));
@@ -579,17 +580,32 @@ fn bad_input_is_a_typed_error() {
     let mut w = FaceChannel::new("w", other.topology(), 0.0);
     assert!(matches!(
         err(&tree, &mut w, &ok),
-        ViscosityError::TopologyMismatch { .. }
+        PdeError::TopologyMismatch { .. }
     ));
     // NaN at a liquid face.
     let mut bad = u.clone();
     bad.level_mut(0)[0].iter_mut().for_each(|v| *v = f32::NAN);
     let e = err(&tree, &mut bad, &ok);
-    assert!(matches!(e, ViscosityError::NonFiniteFace { .. }), "{e}");
+    assert!(
+        matches!(&e, PdeError::NonFinite { channel, value, .. } if channel == "u" && value.is_nan()),
+        "{e}"
+    );
     // An iteration cap too small surfaces the solver's error.
     p = ok;
     p.max_iter = 1;
     p.rel_tol = 1e-12;
     p.preconditioner = ViscosityPreconditioner::Jacobi;
-    assert!(matches!(err(&tree, &mut u, &p), ViscosityError::Sparse(_)));
+    let e = err(&tree, &mut u, &p);
+    assert!(
+        matches!(
+            e,
+            PdeError::Solver {
+                system: "viscosity",
+                error: floe::sparse::SparseError::NotConverged { iterations: 1, .. },
+                ..
+            }
+        ),
+        "{e}"
+    );
+    assert!(e.to_string().starts_with("viscosity solve with"), "{e}");
 }

@@ -1,7 +1,9 @@
-//! Typed errors of the PDE solvers: what input was wrong, or how the linear solve failed.
+//! The one error type of the PDE solvers (pressure and viscosity): what input was wrong, or
+//! how the assembly or the linear solve failed.
 
 use crate::sparse::SparseError;
-use crate::tree::{TileId, TreeError};
+use crate::tree::face::FaceChannel;
+use crate::tree::{TileId, Topology, TreeError};
 use std::fmt;
 
 /// Everything that can go wrong in assembling or solving a PDE on the tile tree.
@@ -23,6 +25,15 @@ pub enum PdeError {
         index: usize,
         value: f32,
     },
+    /// A channel holds a finite value outside its range (a negative viscosity).
+    OutOfRange {
+        channel: String,
+        tile: TileId,
+        /// Local voxel index.
+        index: usize,
+        value: f32,
+        expected: &'static str,
+    },
     /// A face channel does not match the tree's topology (made for another tree?).
     TopologyMismatch {
         channel: String,
@@ -32,8 +43,13 @@ pub enum PdeError {
     },
     /// Assembly of the sparse operators failed.
     Assembly(SparseError),
-    /// The linear solve failed; the sparse error carries its report (iterations, residual).
-    Solver { unknowns: usize, error: SparseError },
+    /// The linear solve failed (`system`: "pressure" or "viscosity"); the sparse error carries
+    /// its report (iterations, residual).
+    Solver {
+        system: &'static str,
+        unknowns: usize,
+        error: SparseError,
+    },
 }
 
 impl From<TreeError> for PdeError {
@@ -61,6 +77,18 @@ impl fmt::Display for PdeError {
                 "channel '{channel}' holds {value} at level {} tile {} index {index}",
                 tile.level, tile.index
             ),
+            Self::OutOfRange {
+                channel,
+                tile,
+                index,
+                value,
+                expected,
+            } => write!(
+                f,
+                "channel '{channel}' holds {value} at level {} tile {} voxel {index}, expected \
+                 {expected}",
+                tile.level, tile.index
+            ),
             Self::TopologyMismatch {
                 channel,
                 level,
@@ -72,11 +100,31 @@ impl fmt::Display for PdeError {
                  (a face channel of another topology?)"
             ),
             Self::Assembly(e) => write!(f, "assembly failed: {e}"),
-            Self::Solver { unknowns, error } => {
-                write!(f, "pressure solve with {unknowns} unknowns failed: {error}")
+            Self::Solver {
+                system,
+                unknowns,
+                error,
+            } => {
+                write!(f, "{system} solve with {unknowns} unknowns failed: {error}")
             }
         }
     }
 }
 
 impl std::error::Error for PdeError {}
+
+/// Checks that a face channel has the tree's levels and tile counts.
+pub(crate) fn check_faces(topo: &Topology, c: &FaceChannel) -> Result<(), PdeError> {
+    for l in 0..topo.num_levels().max(c.num_levels()) {
+        let (expected, got) = (topo.tiles_at(l), c.level(l).len());
+        if expected != got || c.num_levels() != topo.num_levels() {
+            return Err(PdeError::TopologyMismatch {
+                channel: c.name().to_string(),
+                level: l,
+                expected,
+                got,
+            });
+        }
+    }
+    Ok(())
+}

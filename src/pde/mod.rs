@@ -7,7 +7,8 @@
 //! symmetric by construction), the 7-point stencil where resolution is uniform, consistent in
 //! ∇p across 5:1 jumps (coarse pressures interpolated to every fine sub-face), with ghost-fluid
 //! free surfaces and cut-cell solids. See `docs/numerical-methods.md`; viscosity (variational,
-//! Batty & Bridson 2008, on the same face channels) in `docs/viscosity.md`.
+//! Batty & Bridson 2008, on the same face channels) in `docs/viscosity.md`. Both report bad
+//! input and failed solves with the one error type [`PdeError`].
 //!
 //! ```
 //! use floe::math::{DVec3, I64Vec3, Interp};
@@ -39,4 +40,8 @@ pub use self::error::PdeError;
 pub use self::pressure::{
     project, FaceKind, FaceRow, PressureOptions, PressurePreconditioner, PressureProblem,
     PressureReport, PressureSystem,
+};
+pub use self::viscosity::{
+    solve_viscosity, SolidBoundary, Viscosity, ViscosityParams, ViscosityPreconditioner,
+    ViscosityReport, ViscositySystem,
 };

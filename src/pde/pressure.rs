@@ -13,7 +13,7 @@
 //! liquid component.
 
 use super::cells::{cover, voxel_coord, voxel_near, Cover};
-use super::PdeError;
+use super::error::{check_faces, PdeError};
 use crate::math::{floor_div, DVec3, I64Vec3, Interp, TILE_VOXELS};
 use crate::sparse::{
     pcg, AmgOptions, AmgPreconditioner, BlockPartition, Jacobi, PcgOptions, SegmentedMatrix,
@@ -562,21 +562,6 @@ fn check_finite(topo: &Topology, ch: &Channel<f32>, name: &str) -> Result<(), Pd
     Ok(())
 }
 
-fn check_faces(topo: &Topology, u: &FaceChannel) -> Result<(), PdeError> {
-    for l in 0..topo.num_levels().max(u.num_levels()) {
-        let (expected, got) = (topo.tiles_at(l), u.level(l).len());
-        if expected != got || u.num_levels() != topo.num_levels() {
-            return Err(PdeError::TopologyMismatch {
-                channel: u.name().to_string(),
-                level: l,
-                expected,
-                got,
-            });
-        }
-    }
-    Ok(())
-}
-
 impl PressureSystem {
     /// Classifies the voxels, builds the face rows and assembles `B`, `Bᵀ` and
     /// `A = Bᵀ diag(A_f F_f c_f) B`, in parallel over tiles.
@@ -775,7 +760,11 @@ impl PressureSystem {
     ) -> Result<(Vec<f64>, SolveReport), PdeError> {
         let n = self.partition.len();
         let mut x = vec![0.0; n];
-        let solver = |error| PdeError::Solver { unknowns: n, error };
+        let solver = |error| PdeError::Solver {
+            system: "pressure",
+            unknowns: n,
+            error,
+        };
         if n == 0 {
             return Ok((
                 x,

@@ -29,6 +29,7 @@
 //! assert!(report.solved && report.kinetic_energy_after < report.kinetic_energy_before);
 //! ```
 
+use super::error::{check_faces, PdeError};
 use crate::math::{floor_div3, voxel_local, I64Vec3, Interp, TILE};
 use crate::sparse::{
     pcg, AmgOptions, AmgPreconditioner, BlockPartition, Jacobi, PcgOptions, SegmentedMatrix,
@@ -36,7 +37,6 @@ use crate::sparse::{
 };
 use crate::tree::face::{face_index, face_local, owns_upper, FaceBlock, FaceChannel, FACE_BLOCK};
 use crate::tree::{Accessor, Channel, TileId, TileTree, Topology, TreeError};
-use std::fmt;
 use std::time::Instant;
 
 /// Where the dynamic viscosity μ (Pa·s) comes from.
@@ -122,104 +122,6 @@ pub struct ViscosityReport {
     pub kinetic_energy_after: f64,
 }
 
-/// Bad input or a failed solve.
-#[derive(Clone, Debug, PartialEq)]
-pub enum ViscosityError {
-    /// A scalar parameter out of range (`name` of the field, what was expected).
-    BadParameter {
-        name: &'static str,
-        value: f64,
-        expected: &'static str,
-    },
-    /// A voxel channel holds a negative, NaN or infinite value where it is read.
-    BadValue {
-        channel: String,
-        tile: TileId,
-        voxel: u8,
-        value: f32,
-        expected: &'static str,
-    },
-    /// A face value of an unknown (or a solid face) is NaN or infinite.
-    NonFiniteFace {
-        channel: String,
-        tile: TileId,
-        slot: usize,
-    },
-    /// A face channel does not match the tree's topology.
-    TopologyMismatch {
-        channel: String,
-        level: u8,
-        expected: usize,
-        got: usize,
-    },
-    /// A channel is missing or has the wrong type.
-    Tree(TreeError),
-    /// Assembly or the solver failed.
-    Sparse(SparseError),
-}
-
-impl From<TreeError> for ViscosityError {
-    fn from(e: TreeError) -> Self {
-        Self::Tree(e)
-    }
-}
-
-impl From<SparseError> for ViscosityError {
-    fn from(e: SparseError) -> Self {
-        Self::Sparse(e)
-    }
-}
-
-impl fmt::Display for ViscosityError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Self::BadParameter {
-                name,
-                value,
-                expected,
-            } => write!(
-                f,
-                "viscosity: parameter {name} = {value}, expected {expected}"
-            ),
-            Self::BadValue {
-                channel,
-                tile,
-                voxel,
-                value,
-                expected,
-            } => write!(
-                f,
-                "viscosity: channel '{channel}' holds {value} at level {} tile {} voxel {voxel}, \
-                 expected {expected}",
-                tile.level, tile.index
-            ),
-            Self::NonFiniteFace {
-                channel,
-                tile,
-                slot,
-            } => write!(
-                f,
-                "viscosity: face channel '{channel}' is not finite at level {} tile {} slot {slot}",
-                tile.level, tile.index
-            ),
-            Self::TopologyMismatch {
-                channel,
-                level,
-                expected,
-                got,
-            } => write!(
-                f,
-                "viscosity: face channel '{channel}' has {got} tiles at level {level}, the tree \
-                 {expected}"
-            ),
-            Self::Tree(e) => write!(f, "viscosity: {e}"),
-            Self::Sparse(e) => write!(f, "viscosity: {e}"),
-        }
-    }
-}
-
-impl std::error::Error for ViscosityError {}
-
 /// One implicit viscosity step in place: `velocity` holds u* on entry and the new velocity on
 /// return (liquid faces solved, solid faces set to the solid velocity, faces next to finer
 /// voxels restricted, mirrors refreshed; air faces untouched). Returns at once, without
@@ -228,7 +130,7 @@ pub fn solve_viscosity(
     tree: &TileTree,
     velocity: &mut FaceChannel,
     params: &ViscosityParams,
-) -> Result<ViscosityReport, ViscosityError> {
+) -> Result<ViscosityReport, PdeError> {
     let start = Instant::now();
     let Some(system) = ViscositySystem::assemble(tree, velocity, params)? else {
         return Ok(ViscosityReport::default());
@@ -796,7 +698,7 @@ impl ViscositySystem {
         tree: &TileTree,
         velocity: &FaceChannel,
         params: &ViscosityParams,
-    ) -> Result<Option<Self>, ViscosityError> {
+    ) -> Result<Option<Self>, PdeError> {
         check_params(params)?;
         let topo = tree.topology();
         check_faces(topo, velocity)?;
@@ -856,7 +758,7 @@ impl ViscositySystem {
             kinds.push(level);
         }
         level_offset.push(sizes.len() / BLOCKS_PER_TILE);
-        let columns = BlockPartition::from_sizes(&sizes)?;
+        let columns = BlockPartition::from_sizes(&sizes).map_err(PdeError::Assembly)?;
 
         // Pass 2: the sample rows of every tile.
         let builder = Builder {
@@ -884,7 +786,7 @@ impl ViscositySystem {
                 s += n;
             }
         }
-        let rows = BlockPartition::from_sizes(&row_sizes)?;
+        let rows = BlockPartition::from_sizes(&row_sizes).map_err(PdeError::Assembly)?;
         let samples = SegmentedMatrix::<f64>::assemble(&rows, &columns, |br, asm| {
             let (t, s) = row_blocks[br];
             let r = &tile_rows[t];
@@ -895,7 +797,8 @@ impl ViscositySystem {
                 }
             }
             Ok(())
-        })?;
+        })
+        .map_err(PdeError::Assembly)?;
         let consts: Vec<f64> = tile_rows
             .iter()
             .flat_map(|r| r.consts.iter().copied())
@@ -906,9 +809,12 @@ impl ViscositySystem {
             .collect();
         drop(tile_rows);
         let bt = samples.transpose();
-        let matrix = bt.spgemm(&samples)?.convert::<f32>();
+        let matrix = bt
+            .spgemm(&samples)
+            .map_err(PdeError::Assembly)?
+            .convert::<f32>();
         let mut rhs = vec![0.0; columns.len()];
-        bt.spmv(&consts, &mut rhs)?;
+        bt.spmv(&consts, &mut rhs).map_err(PdeError::Assembly)?;
         rhs.iter_mut().for_each(|r| *r = -*r);
 
         // u* at the unknowns (for the initial guess) and the solid values to write back.
@@ -924,19 +830,21 @@ impl ViscositySystem {
                     if kind == SOLID {
                         let v = solid_vel.map_or(0.0, |c| c.level(l)[id.index as usize][slot]);
                         if !v.is_finite() {
-                            return Err(ViscosityError::NonFiniteFace {
+                            return Err(PdeError::NonFinite {
                                 channel: solid_vel.map_or("", |c| c.name()).to_string(),
                                 tile: id,
-                                slot,
+                                index: slot,
+                                value: v,
                             });
                         }
                         solids.push((slot as u16, v));
                     } else if kind < SOLID {
                         if !u[slot].is_finite() {
-                            return Err(ViscosityError::NonFiniteFace {
+                            return Err(PdeError::NonFinite {
                                 channel: velocity.name().to_string(),
                                 tile: id,
-                                slot,
+                                index: slot,
+                                value: u[slot],
                             });
                         }
                         unknowns.push((builder.unknown(l, id.index, slot, kind), u[slot]));
@@ -1011,7 +919,7 @@ impl ViscositySystem {
         &self,
         x: &mut [f64],
         params: &ViscosityParams,
-    ) -> Result<crate::sparse::SolveReport, ViscosityError> {
+    ) -> Result<crate::sparse::SolveReport, PdeError> {
         let opts = PcgOptions {
             rel_tol: params.rel_tol,
             max_iter: params.max_iter,
@@ -1023,22 +931,29 @@ impl ViscositySystem {
                 converged: true,
             });
         }
-        Ok(match params.preconditioner {
+        let solver = |error| PdeError::Solver {
+            system: "viscosity",
+            unknowns: self.len(),
+            error,
+        };
+        match params.preconditioner {
             ViscosityPreconditioner::Amg => {
-                let mut p = AmgPreconditioner::new(&self.matrix, &AmgOptions::default())?;
-                pcg(&self.matrix, &self.rhs, x, &mut p, &opts)?
+                let mut p =
+                    AmgPreconditioner::new(&self.matrix, &AmgOptions::default()).map_err(solver)?;
+                pcg(&self.matrix, &self.rhs, x, &mut p, &opts)
             }
             ViscosityPreconditioner::Jacobi => {
-                let mut p = Jacobi::new(&self.matrix)?;
-                pcg(&self.matrix, &self.rhs, x, &mut p, &opts)?
+                let mut p = Jacobi::new(&self.matrix).map_err(solver)?;
+                pcg(&self.matrix, &self.rhs, x, &mut p, &opts)
             }
-        })
+        }
+        .map_err(solver)
     }
 
     /// `½ uᵀ M u` over the liquid faces (the mass rows of `B`).
-    pub fn kinetic_energy(&self, x: &[f64]) -> Result<f64, ViscosityError> {
+    pub fn kinetic_energy(&self, x: &[f64]) -> Result<f64, PdeError> {
         let mut y = vec![0.0f64; self.samples.num_rows()];
-        self.samples.spmv(x, &mut y)?;
+        self.samples.spmv(x, &mut y).map_err(PdeError::Assembly)?;
         Ok(0.5
             * y.iter()
                 .zip(&self.mass_row)
@@ -1054,14 +969,13 @@ impl ViscositySystem {
         tree: &TileTree,
         x: &[f64],
         velocity: &mut FaceChannel,
-    ) -> Result<(), ViscosityError> {
+    ) -> Result<(), PdeError> {
         if x.len() != self.len() {
-            return Err(SparseError::DimensionMismatch {
+            return Err(PdeError::Assembly(SparseError::DimensionMismatch {
                 what: "viscosity solution",
                 expected: self.len(),
                 got: x.len(),
-            }
-            .into());
+            }));
         }
         let topo = tree.topology();
         check_faces(topo, velocity)?;
@@ -1092,9 +1006,9 @@ impl ViscositySystem {
     }
 }
 
-fn check_params(p: &ViscosityParams) -> Result<(), ViscosityError> {
+fn check_params(p: &ViscosityParams) -> Result<(), PdeError> {
     let bad = |name, value: f64, expected| {
-        Err(ViscosityError::BadParameter {
+        Err(PdeError::BadParameter {
             name,
             value,
             expected,
@@ -1120,28 +1034,9 @@ fn check_params(p: &ViscosityParams) -> Result<(), ViscosityError> {
     Ok(())
 }
 
-fn check_faces(topo: &Topology, c: &FaceChannel) -> Result<(), ViscosityError> {
-    for l in 0..topo.num_levels().max(c.num_levels()) {
-        let (expected, got) = (topo.tiles_at(l), c.level(l).len());
-        if expected != got || c.num_levels() != topo.num_levels() {
-            return Err(ViscosityError::TopologyMismatch {
-                channel: c.name().to_string(),
-                level: l,
-                expected,
-                got,
-            });
-        }
-    }
-    Ok(())
-}
-
 /// Checks that a voxel channel is finite (and ≥ 0 if `non_negative`) at every leaf voxel;
 /// returns its maximum over the leaves.
-fn check_voxels(
-    tree: &TileTree,
-    c: &Channel<f32>,
-    non_negative: bool,
-) -> Result<f64, ViscosityError> {
+fn check_voxels(tree: &TileTree, c: &Channel<f32>, non_negative: bool) -> Result<f64, PdeError> {
     let topo = tree.topology();
     let mut max = 0.0f64;
     for l in 0..topo.num_levels() {
@@ -1153,17 +1048,21 @@ fn check_voxels(
                 if mask >> v & 1 == 1 {
                     continue;
                 }
-                if !x.is_finite() || (non_negative && x < 0.0) {
-                    return Err(ViscosityError::BadValue {
+                if !x.is_finite() {
+                    return Err(PdeError::NonFinite {
                         channel: c.spec.name.clone(),
                         tile: id,
-                        voxel: v as u8,
+                        index: v,
                         value: x,
-                        expected: if non_negative {
-                            "a finite value >= 0"
-                        } else {
-                            "a finite value"
-                        },
+                    });
+                }
+                if non_negative && x < 0.0 {
+                    return Err(PdeError::OutOfRange {
+                        channel: c.spec.name.clone(),
+                        tile: id,
+                        index: v,
+                        value: x,
+                        expected: "a value >= 0",
                     });
                 }
                 m = m.max(x as f64);
