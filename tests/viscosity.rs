@@ -134,6 +134,9 @@ fn poiseuille(refine: bool) -> (f64, usize) {
         assert!(r.solved && r.relative_residual <= 1e-9, "{r:?}");
     }
     let u_max = RHO * g * (y1 - y0).powi(2) / (8.0 * mu);
+    if refine {
+        print_rows(&tree, &u, exact, u_max);
+    }
     let (err, n) = max_error(
         &tree,
         &u,
@@ -141,6 +144,69 @@ fn poiseuille(refine: bool) -> (f64, usize) {
         exact,
     );
     (err / u_max, n)
+}
+
+/// Prints the error range (of u_max) per level, row (y) and z range (below, in and above the
+/// refined z slab) over the checked x faces.
+fn print_rows(tree: &TileTree, u: &FaceChannel, exact: impl Fn(DVec3) -> f64, u_max: f64) {
+    use std::collections::BTreeMap;
+    let topo = tree.topology();
+    let mut m: BTreeMap<(u8, i64, i64), (f64, f64, usize)> = BTreeMap::new();
+    for l in 0..topo.num_levels() {
+        for id in topo.level_tiles(l) {
+            let mask = topo.child_mask(id).unwrap();
+            let o = topo.tile_origin_voxel(id).unwrap();
+            for v in 0..125usize {
+                if mask >> v & 1 == 1 {
+                    continue;
+                }
+                let c = floe::math::voxel_local(v);
+                let g = o + c;
+                let p = floe::tree::face::face_centre(topo.spec(), l, 0, g);
+                let lower = g - I64Vec3::X;
+                let tc = floe::math::floor_div3(lower, 5);
+                let Some(t) = topo.find_tile(l, tc) else {
+                    continue;
+                };
+                let lc = lower - tc * 5;
+                let lv = floe::math::voxel_index(lc.x, lc.y, lc.z);
+                if topo.child_mask(t).unwrap() >> lv & 1 == 1 {
+                    continue;
+                }
+                if !((p.x - 0.3).abs() < 0.1
+                    && p.y > 0.03
+                    && p.y < 0.13
+                    && (p.z - 0.05).abs() < 0.03)
+                {
+                    continue;
+                }
+                let got = u.block(id).unwrap()[face_index(0, c.x, c.y, c.z)] as f64;
+                let e = (got - exact(p)) / u_max;
+                let zc = if p.z < 0.04 {
+                    0
+                } else if p.z < 0.06 {
+                    1
+                } else {
+                    2
+                };
+                let key = (l, (p.y * 1e4).round() as i64, zc);
+                let ent = m
+                    .entry(key)
+                    .or_insert((f64::INFINITY, f64::NEG_INFINITY, 0));
+                ent.0 = ent.0.min(e);
+                ent.1 = ent.1.max(e);
+                ent.2 += 1;
+            }
+        }
+    }
+    for ((l, y, zc), (lo, hi, n)) in m {
+        println!(
+            "L{l} y={:.4} z{zc}: err [{:+.3}%, {:+.3}%] n={n}",
+            y as f64 * 1e-4,
+            lo * 100.0,
+            hi * 100.0
+        );
+    }
 }
 
 #[test]
@@ -162,8 +228,10 @@ fn plane_poiseuille_across_resolution_jumps_matches_parabola() {
         rel * 100.0
     );
     assert!(n > 200, "only {n} faces checked");
-    // Measured 2.6% (the first fine row above the jump lags; docs/viscosity.md).
-    assert!(rel < 0.03, "relative error {rel}");
+    // Measured 1.15% (the first fine row above the jump; docs/viscosity.md). It was 2.6%
+    // while transition edges at the upper wall compared the wall's coarse face with a mean
+    // of liquid and solid fine faces.
+    assert!(rel < 0.02, "relative error {rel}");
 }
 
 /// A film on an incline: no-slip floor at y = 0.03, free surface at y = 0.14 (air above),

@@ -36,7 +36,7 @@ use crate::sparse::{
     SparseError, MAX_BLOCK,
 };
 use crate::tree::face::{face_index, face_local, owns_upper, FaceBlock, FaceChannel, FACE_BLOCK};
-use crate::tree::{Accessor, Channel, TileId, TileTree, Topology, TreeError};
+use crate::tree::{neighbor_slot, Accessor, Channel, TileId, TileTree, Topology, TreeError, NONE};
 use std::time::Instant;
 
 /// Where the dynamic viscosity μ (Pa·s) comes from.
@@ -250,6 +250,9 @@ fn nb_index(c: I64Vec3) -> usize {
 struct Local {
     level: u8,
     origin: I64Vec3,
+    /// The tile's coordinate and its same-level neighbour table.
+    tile_coord: I64Vec3,
+    neighbors: [u32; 27],
     h: f64,
     status: Vec<Vox>,
     phi: Vec<f64>,
@@ -289,6 +292,10 @@ impl<'a> Inputs<'a> {
         }
     }
 
+    /// The tile's 9³ neighbourhood. Voxels of the tile and its 26 same-level neighbours (all
+    /// of −2..=6 lies in them) are read directly through the neighbour table; only positions
+    /// in no same-level tile (the other side of a jump, or outside the domain) go through the
+    /// hashed lookups and the accessor's prolongation.
     fn local(&self, id: TileId) -> Local {
         let origin = self.topo.tile_origin_voxel(id).unwrap_or_default();
         let n = (NB * NB * NB) as usize;
@@ -296,30 +303,81 @@ impl<'a> Inputs<'a> {
         let mut phi = vec![0.0; n];
         let mut mu = vec![self.mu_const; n];
         let mut solid = vec![f64::INFINITY; n];
+        let level = id.level;
+        let none = [NONE; 27];
+        let nb = self.topo.neighbors(id).unwrap_or(&none);
+        let masks: [u128; 27] = std::array::from_fn(|k| {
+            if nb[k] == NONE {
+                0
+            } else {
+                self.topo
+                    .child_mask(TileId::new(level, nb[k]))
+                    .unwrap_or_default()
+            }
+        });
+        let (phi_l, mu_l, solid_l) = (
+            self.phi.level(level),
+            self.mu.map(|c| c.level(level)),
+            self.solid_phi.map(|c| c.level(level)),
+        );
         let mut acc_phi = Accessor::new(self.topo, self.phi);
         let mut acc_mu = self.mu.map(|c| Accessor::new(self.topo, c));
         let mut acc_solid = self.solid_phi.map(|c| Accessor::new(self.topo, c));
+        // Tile offset (0..3) and local coordinate of box coordinate −2..=6.
+        let split = |c: i64| -> (i64, i64) {
+            if c < 0 {
+                (0, c + TILE)
+            } else if c >= TILE {
+                (2, c - TILE)
+            } else {
+                (1, c)
+            }
+        };
         for z in NB_LO..NB_LO + NB {
+            let (tz, lz) = split(z);
             for y in NB_LO..NB_LO + NB {
+                let (ty, ly) = split(y);
                 for x in NB_LO..NB_LO + NB {
+                    let (tx, lx) = split(x);
                     let c = I64Vec3::new(x, y, z);
                     let i = nb_index(c);
+                    let k = ((tz * 3 + ty) * 3 + tx) as usize;
+                    let t = nb[k];
+                    if t != NONE {
+                        let v = crate::math::voxel_index(lx, ly, lz);
+                        let t = t as usize;
+                        status[i] = if masks[k] >> v & 1 == 1 {
+                            Vox::Refined
+                        } else {
+                            Vox::Leaf
+                        };
+                        phi[i] = phi_l[t][v] as f64;
+                        if let Some(m) = mu_l {
+                            mu[i] = m[t][v] as f64;
+                        }
+                        if let Some(sl) = solid_l {
+                            solid[i] = sl[t][v] as f64;
+                        }
+                        continue;
+                    }
                     let g = origin + c;
-                    status[i] = self.vox(id.level, g);
-                    phi[i] = acc_phi.value_at(id.level, g, Interp::Linear) as f64;
+                    status[i] = self.vox(level, g);
+                    phi[i] = acc_phi.value_at(level, g, Interp::Linear) as f64;
                     if let Some(a) = acc_mu.as_mut() {
-                        mu[i] = a.value_at(id.level, g, Interp::Linear) as f64;
+                        mu[i] = a.value_at(level, g, Interp::Linear) as f64;
                     }
                     if let Some(a) = acc_solid.as_mut() {
-                        solid[i] = a.value_at(id.level, g, Interp::Linear) as f64;
+                        solid[i] = a.value_at(level, g, Interp::Linear) as f64;
                     }
                 }
             }
         }
         Local {
-            level: id.level,
+            level,
             origin,
-            h: self.topo.voxel_size(id.level),
+            tile_coord: self.topo.tile_coord(id).unwrap_or_default(),
+            neighbors: *nb,
+            h: self.topo.voxel_size(level),
             status,
             phi,
             mu,
@@ -373,7 +431,8 @@ impl<'a> Inputs<'a> {
 /// A linear combination of unknowns plus constants, built face by face for one sample.
 #[derive(Default)]
 struct Terms {
-    cols: Vec<u32>,
+    /// (column block, local column) of each coefficient.
+    cols: Vec<(u32, u8)>,
     coeffs: Vec<f64>,
     /// Dirichlet (solid) part.
     constant: f64,
@@ -394,7 +453,7 @@ impl Terms {
 #[derive(Default)]
 struct TileRows {
     ptr: Vec<u32>,
-    cols: Vec<u32>,
+    cols: Vec<(u32, u8)>,
     vals: Vec<f64>,
     consts: Vec<f64>,
     mass: Vec<bool>,
@@ -430,17 +489,28 @@ struct Builder<'a> {
 
 impl Builder<'_> {
     /// Owner (tile index, slot) of the lower `axis` face of level-`level` voxel `g`.
-    fn owner(&self, level: u8, axis: usize, g: I64Vec3) -> Option<(u32, usize)> {
+    /// At the level of `loc`'s tile the tile and its 26 neighbours are looked up in its
+    /// neighbour table; other levels (the fine faces at a jump) by hash.
+    fn owner(&self, loc: &Local, level: u8, axis: usize, g: I64Vec3) -> Option<(u32, usize)> {
+        let tile = |tc: I64Vec3| -> Option<u32> {
+            let d = tc - loc.tile_coord;
+            if level == loc.level && d.abs().max_element() <= 1 {
+                let t = loc.neighbors[neighbor_slot(d)];
+                (t != NONE).then_some(t)
+            } else {
+                self.inp.tile(level, tc)
+            }
+        };
         let tc = floor_div3(g, TILE);
         let mut local = g - tc * TILE;
-        if let Some(t) = self.inp.tile(level, tc) {
+        if let Some(t) = tile(tc) {
             return Some((t, face_index(axis, local.x, local.y, local.z)));
         }
         if local[axis] != 0 {
             return None;
         }
         let below = tc - unit(axis);
-        let t = self.inp.tile(level, below)?;
+        let t = tile(below)?;
         local[axis] = 5;
         Some((t, face_index(axis, local.x, local.y, local.z)))
     }
@@ -463,20 +533,28 @@ impl Builder<'_> {
         })
     }
 
-    fn active(&self, level: u8, axis: usize, g: I64Vec3) -> bool {
-        let Some((t, slot)) = self.owner(level, axis, g) else {
+    fn active(&self, loc: &Local, level: u8, axis: usize, g: I64Vec3) -> bool {
+        let Some((t, slot)) = self.owner(loc, level, axis, g) else {
             return false;
         };
         match self.kinds[level as usize][t as usize][slot] {
             INACTIVE => false,
-            DERIVED => Self::fine_faces(axis, g).all(|f| self.active(level + 1, axis, f)),
+            DERIVED => Self::fine_faces(axis, g).all(|f| self.active(loc, level + 1, axis, f)),
             _ => true,
         }
     }
 
     /// Adds `scale` × (the value of the face) to `out`; false when the face is not active.
-    fn add_face(&self, level: u8, axis: usize, g: I64Vec3, scale: f64, out: &mut Terms) -> bool {
-        let Some((t, slot)) = self.owner(level, axis, g) else {
+    fn add_face(
+        &self,
+        loc: &Local,
+        level: u8,
+        axis: usize,
+        g: I64Vec3,
+        scale: f64,
+        out: &mut Terms,
+    ) -> bool {
+        let Some((t, slot)) = self.owner(loc, level, axis, g) else {
             return false;
         };
         match self.kinds[level as usize][t as usize][slot] {
@@ -484,11 +562,11 @@ impl Builder<'_> {
             DERIVED => {
                 // The mean of all 25 fine faces (exact for linear fields), or nothing when one
                 // of them is not liquid: a partial mean would see strain in a rigid motion.
-                if !Self::fine_faces(axis, g).all(|f| self.active(level + 1, axis, f)) {
+                if !Self::fine_faces(axis, g).all(|f| self.active(loc, level + 1, axis, f)) {
                     return false;
                 }
                 for f in Self::fine_faces(axis, g) {
-                    self.add_face(level + 1, axis, f, scale / 25.0, out);
+                    self.add_face(loc, level + 1, axis, f, scale / 25.0, out);
                 }
                 true
             }
@@ -502,7 +580,11 @@ impl Builder<'_> {
                 true
             }
             local => {
-                out.cols.push(self.unknown(level, t, slot, local) as u32);
+                let gt = self.level_offset[level as usize] + t as usize;
+                out.cols.push((
+                    (gt * BLOCKS_PER_TILE + block_of_slot(slot)) as u32,
+                    local as u8,
+                ));
                 out.coeffs.push(scale);
                 out.star += scale * self.inp.ustar.level(level)[t as usize][slot] as f64;
                 true
@@ -530,19 +612,31 @@ impl Builder<'_> {
         n
     }
 
+    /// Whether the face is a Dirichlet (solid) face.
+    fn is_solid(&self, loc: &Local, level: u8, axis: usize, g: I64Vec3) -> bool {
+        self.owner(loc, level, axis, g)
+            .is_some_and(|(t, slot)| self.kinds[level as usize][t as usize][slot] == SOLID)
+    }
+
     /// Adds `scale` × the mean of 5 × 5 level-(l+1) faces in fine row `fine` along `across`,
     /// centred on the lower `axis` face of level-l voxel `g` (which lies between two refined
     /// voxels): the fine faces next to a resolution jump, used instead of the 25-face mean of
     /// the coarse face by the edge that straddles the jump. Exact for linear fields; adjacent
     /// coarse edges cover disjoint patches, so every fine face of the row is coupled once.
+    /// `solid`: the coarse face at the other end of the difference is a solid (Dirichlet)
+    /// face; the patch is used only when all its faces agree (a wall through the coarse
+    /// face's centre has liquid fine faces on one side of it and solid ones on the other, so
+    /// their mean is no value at the wall and the difference would shear a flow along it).
     #[allow(clippy::too_many_arguments)]
     fn add_near_row(
         &self,
+        loc: &Local,
         level: u8,
         axis: usize,
         g: I64Vec3,
         across: usize,
         fine: i64,
+        solid: bool,
         scale: f64,
         out: &mut Terms,
     ) -> bool {
@@ -554,11 +648,13 @@ impl Builder<'_> {
             f[axis] += m / 5 - 2;
             f
         });
-        if !faces.clone().all(|f| self.active(level + 1, axis, f)) {
+        if !faces.clone().all(|f| {
+            self.active(loc, level + 1, axis, f) && self.is_solid(loc, level + 1, axis, f) == solid
+        }) {
             return false;
         }
         for f in faces {
-            self.add_face(level + 1, axis, f, scale / 25.0, out);
+            self.add_face(loc, level + 1, axis, f, scale / 25.0, out);
         }
         true
     }
@@ -569,6 +665,7 @@ impl Builder<'_> {
     #[allow(clippy::too_many_arguments)]
     fn add_derivative(
         &self,
+        loc: &Local,
         level: u8,
         h: f64,
         a: usize,
@@ -580,17 +677,19 @@ impl Builder<'_> {
     ) -> bool {
         let lo = k - unit(b);
         if hi_rr == lo_rr {
-            return self.add_face(level, a, k, 1.0 / h, out)
-                && self.add_face(level, a, lo, -1.0 / h, out);
+            return self.add_face(loc, level, a, k, 1.0 / h, out)
+                && self.add_face(loc, level, a, lo, -1.0 / h, out);
         }
         // Coarse face centre to fine face centre: h/2 + h/10.
         let d = 0.6 * h;
         if hi_rr {
-            self.add_near_row(level, a, k, b, k[b] * TILE, 1.0 / d, out)
-                && self.add_face(level, a, lo, -1.0 / d, out)
+            let solid = self.is_solid(loc, level, a, lo);
+            self.add_near_row(loc, level, a, k, b, k[b] * TILE, solid, 1.0 / d, out)
+                && self.add_face(loc, level, a, lo, -1.0 / d, out)
         } else {
-            self.add_face(level, a, k, 1.0 / d, out)
-                && self.add_near_row(level, a, lo, b, k[b] * TILE - 1, -1.0 / d, out)
+            let solid = self.is_solid(loc, level, a, k);
+            self.add_face(loc, level, a, k, 1.0 / d, out)
+                && self.add_near_row(loc, level, a, lo, b, k[b] * TILE - 1, solid, -1.0 / d, out)
         }
     }
 
@@ -611,14 +710,14 @@ impl Builder<'_> {
                     // Mass: half the voxel's liquid volume on each of its two faces.
                     for side in [g, g + unit(a)] {
                         t.clear();
-                        if self.add_face(l, a, side, 1.0, &mut t) {
+                        if self.add_face(loc, l, a, side, 1.0, &mut t) {
                             rows.push(&t, 0.5 * rho * vol * f, t.constant - t.star, true);
                         }
                     }
                     // Diagonal strain rate ε_aa at the voxel centre.
                     t.clear();
-                    if self.add_face(l, a, g + unit(a), 1.0 / h, &mut t)
-                        && self.add_face(l, a, g, -1.0 / h, &mut t)
+                    if self.add_face(loc, l, a, g + unit(a), 1.0 / h, &mut t)
+                        && self.add_face(loc, l, a, g, -1.0 / h, &mut t)
                     {
                         let w = 2.0 * dt * loc.mu[i] * vol * f;
                         rows.push(&t, w, t.constant, false);
@@ -660,8 +759,8 @@ impl Builder<'_> {
                 let k = g + unit(a) + unit(b);
                 t.clear();
                 let (r0, r1, r2, r3) = (refined[0], refined[1], refined[2], refined[3]);
-                if self.add_derivative(l, h, a, b, k, r2 && r3, r0 && r1, &mut t)
-                    && self.add_derivative(l, h, b, a, k, r1 && r3, r0 && r2, &mut t)
+                if self.add_derivative(loc, l, h, a, b, k, r2 && r3, r0 && r1, &mut t)
+                    && self.add_derivative(loc, l, h, b, a, k, r1 && r3, r0 && r2, &mut t)
                 {
                     rows.push(&t, w, t.constant, false);
                 }
@@ -683,7 +782,7 @@ impl Builder<'_> {
             }
             if m < MIN_MASS_FRACTION {
                 t.clear();
-                self.add_face(l, axis, loc.origin + c, 1.0, &mut t);
+                self.add_face(loc, l, axis, loc.origin + c, 1.0, &mut t);
                 let w = rho * vol * (MIN_MASS_FRACTION - m);
                 rows.push(&t, w, t.constant - t.star, true);
             }
@@ -793,7 +892,8 @@ impl ViscositySystem {
             for lr in 0..rows.size(br) {
                 let row = s + lr;
                 for e in r.ptr[row] as usize..r.ptr[row + 1] as usize {
-                    asm.add(lr, r.cols[e] as usize, r.vals[e])?;
+                    let (cb, lc) = r.cols[e];
+                    asm.add_local(lr, cb as usize, lc as usize, r.vals[e])?;
                 }
             }
             Ok(())
