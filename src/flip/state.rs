@@ -98,7 +98,7 @@ impl LiquidParams {
                 return bad("flip_ratio", format!("must be in [0, 1], got {ratio}"));
             }
         }
-        if !(self.step_cfl > 0.0) {
+        if self.step_cfl.is_nan() || self.step_cfl <= 0.0 {
             return bad("step_cfl", format!("must be > 0, got {}", self.step_cfl));
         }
         if self.max_steps == 0 {

@@ -160,8 +160,10 @@ fn source_op() -> Op {
             )));
         }
         let levels = i.param_int(3)? as u8;
-        let mut params = LiquidParams::default();
-        params.reseed = crate::particles::ReseedOptions::with_target(i.param_int(4)? as u32);
+        let params = LiquidParams {
+            reseed: crate::particles::ReseedOptions::with_target(i.param_int(4)? as u32),
+            ..LiquidParams::default()
+        };
         let setup = LiquidSetup {
             bounds: Aabb::new(lo, hi),
             finest_voxel: i.param_float(2)?,
