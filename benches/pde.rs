@@ -73,6 +73,7 @@ fn bench_pressure(c: &mut Criterion) {
             solid_velocity: None,
             density: 1000.0,
             dt: 0.01,
+            expansion: 0.0,
         };
         let opts = PressureOptions::default();
         let u0 = velocity(&t);

@@ -46,9 +46,13 @@ fn every_example_graph_runs_with_no_lua_warning() {
         let p = e.path();
         let stem = p.file_stem().unwrap().to_string_lossy().into_owned();
         let dir = temp(&format!("all_{stem}"));
+        // The first two frames: enough to run every node of every scene (the liquid scenes
+        // take minutes in full).
         let out = graphrun(&[
             "run",
             p.to_str().unwrap(),
+            "--frames",
+            "0..1",
             "--out",
             dir.to_str().unwrap(),
             "--quiet",

@@ -67,6 +67,7 @@ fn problem<'a>(t: &'a TileTree, solid: bool, us: Option<&'a FaceChannel>) -> Pre
         solid_velocity: us,
         density: 1000.0,
         dt: 0.01,
+        expansion: 0.0,
     }
 }
 

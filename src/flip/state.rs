@@ -62,6 +62,11 @@ pub struct LiquidParams {
     pub kernel: f32,
     /// Redistancing passes of the surface level set (a narrow band is all the step needs).
     pub redistance_passes: usize,
+    /// Volume control: when the liquid's volume drifts from its target, the pressure solve
+    /// asks every liquid voxel for the uniform divergence `−(V − V₀) / (V₀ τ)` that undoes it
+    /// over `τ` seconds (Kim et al. 2007, proportional term). `None`: incompressible, no
+    /// control.
+    pub volume_control: Option<f64>,
 }
 
 impl Default for LiquidParams {
@@ -79,6 +84,7 @@ impl Default for LiquidParams {
             radius: 0.5,
             kernel: 2.0,
             redistance_passes: 4,
+            volume_control: None,
         }
     }
 }
@@ -131,6 +137,11 @@ impl LiquidParams {
         }
         if !(self.kernel.is_finite() && self.kernel > 0.0) {
             return bad("kernel", format!("must be > 0 voxels, got {}", self.kernel));
+        }
+        if let Some(tau) = self.volume_control {
+            if !(tau.is_finite() && tau > 0.0) {
+                return bad("volume_control", format!("τ must be > 0 s, got {tau}"));
+            }
         }
         if self.redistance_passes == 0 {
             return bad("redistance_passes", "must be at least 1".into());
@@ -245,6 +256,8 @@ pub struct FrameReport {
     pub pressure_iterations_max: usize,
     pub pressure_residual: f64,
     pub pressure_unknowns: usize,
+    /// Relative volume error `(V − V₀) / V₀` the volume control saw at the last step.
+    pub volume_error: f64,
     pub viscosity_iterations: usize,
     pub added: usize,
     pub deleted: usize,
@@ -266,6 +279,9 @@ pub struct LiquidState {
     pub params: LiquidParams,
     /// Simulated time (s).
     pub time: f64,
+    /// The volume the volume control holds (m³): the initial volume, moved to the measured
+    /// one after every step that emits or kills liquid.
+    pub target_volume: f64,
     pub counters: Counters,
     pub last: FrameReport,
 }
@@ -329,8 +345,8 @@ pub(super) fn particle_radii(
 /// The surface level set of the particles into [`LIQUID`]: Zhu & Bridson's averaged spheres
 /// (kernel radius `params.kernel` finest voxels, particle radius `params.radius` voxels of each
 /// particle's leaf), redistanced in a narrow band (the step only needs the band and the
-/// sign), and clipped to the box (liquid never lies in the walls, so volumes and the pressure's
-/// liquid voxels stay inside).
+/// sign), and clipped to the box (liquid never lies in the walls, so volumes and the
+/// pressure's liquid voxels stay inside).
 pub(super) fn surface(
     tree: &mut TileTree,
     particles: &Particles,
@@ -369,6 +385,20 @@ pub(super) fn surface(
     }
     particles_to_levelset(tree, LIQUID, &positions, Some(&radii), &opts)
         .map_err(|e| FlipError::stage("surface", e))?;
+    // Clipped to the box (the liquid ends at the walls). This makes the walls a surface for the
+    // refinement band too; clipping only the voxels centred in the walls avoids that but let
+    // resting water drift (0.5 m/s against 0.1 m/s in tests/flip.rs), so it waits for a wall
+    // treatment of its own.
+    map_box(tree, bounds, |x, d| x.max(d))?;
+    Ok(())
+}
+
+/// Applies `f(value, signed distance to the box)` to every voxel of [`LIQUID`].
+fn map_box(
+    tree: &mut TileTree,
+    bounds: &Aabb,
+    f: impl Fn(f32, f32) -> f32 + Sync,
+) -> Result<(), FlipError> {
     let (topo, ch) = tree.split_mut::<f32>(LIQUID)?;
     let spec = *topo.spec();
     for l in 0..topo.num_levels() {
@@ -382,7 +412,7 @@ pub(super) fn surface(
             .for_each(|(b, &o)| {
                 for (v, x) in b.iter_mut().enumerate() {
                     let c = spec.voxel_centre(l, o + voxel_local(v));
-                    *x = x.max(bounds.signed_distance(c) as f32);
+                    *x = f(*x, bounds.signed_distance(c) as f32);
                 }
             });
     }
@@ -497,7 +527,7 @@ impl LiquidState {
             tiles: tree.topology().tile_count(),
             ..FrameReport::default()
         };
-        Ok(Self {
+        let mut state = Self {
             tree,
             particles,
             velocity,
@@ -505,9 +535,23 @@ impl LiquidState {
             bounds: b,
             params,
             time: 0.0,
+            target_volume: 0.0,
             counters: Counters::default(),
             last,
-        })
+        };
+        // The shape's exact distance treats faces on the walls as surfaces; the particles'
+        // surface does not (the walls are wet), so adapt once more to it.
+        state.adapt()?;
+        state.last.leaf_voxels = state
+            .tree
+            .level_stats()
+            .iter()
+            .map(|s| s.leaf_voxels)
+            .collect();
+        state.last.tiles = state.tree.topology().tile_count();
+        state.last.particles = state.particles.len();
+        state.target_volume = state.volume()?;
+        Ok(state)
     }
 
     /// The finest voxel size of the tree (m).
@@ -638,6 +682,12 @@ impl LiquidState {
             return Ok(0);
         }
         self.criterion.adaptivity = adaptivity;
+        self.adapt()
+    }
+
+    /// Refines or coarsens the tree to the criterion with the current surface, one level per
+    /// pass until nothing changes, refitting particles, surface and velocity.
+    fn adapt(&mut self) -> Result<usize, FlipError> {
         self.criterion.liquid_slack = 0.0;
         ensure_collider_channel(&mut self.tree, &self.criterion)?;
         let b = self.bounds;

@@ -337,8 +337,18 @@ impl LiquidState {
         };
         times.extrapolate += t0.elapsed().as_secs_f64();
 
-        // Pressure.
+        // Pressure, with the volume control's uniform divergence.
         let t0 = Instant::now();
+        let volume = self.volume()?;
+        let changes_volume = !effects.emitters.is_empty() || !effects.kill.is_empty();
+        let expansion = match params.volume_control {
+            Some(tau) if !changes_volume && self.target_volume > 0.0 => {
+                -(volume - self.target_volume) / (self.target_volume * tau.max(dt))
+            }
+            _ => 0.0,
+        };
+        report.volume_error =
+            (volume - self.target_volume) / self.target_volume.max(f64::MIN_POSITIVE);
         let problem = PressureProblem {
             tree: &self.tree,
             liquid_phi: LIQUID,
@@ -346,6 +356,7 @@ impl LiquidState {
             solid_velocity: solid_velocity.as_ref(),
             density: params.density,
             dt,
+            expansion,
         };
         let pr = project(&problem, &mut u, &params.pressure)
             .map_err(|e| FlipError::stage("pressure", e))?;
@@ -396,6 +407,9 @@ impl LiquidState {
         report.added += rs.added;
         report.deleted += rs.deleted;
         times.reseed += t0.elapsed().as_secs_f64();
+        if changes_volume || self.target_volume <= 0.0 {
+            self.target_volume = volume;
+        }
         self.time = t1;
         self.counters.steps += 1;
         report.times.add(&times);

@@ -305,6 +305,12 @@ fn step_op() -> Op {
             .default_value(DVec3::ZERO)
             .doc("velocity of the liquid the emitter makes (m/s)"),
     )
+    .param(
+        PortSpec::new("volume_control", PortType::Float)
+            .default_value(0.0)
+            .range(0.0, 1e6)
+            .doc("time (s) over which a drift of the liquid's volume is undone by a uniform divergence in the pressure solve (0: off, plain incompressible flow; for scenes without colliders: with cut-cell colliders it drives spurious currents)"),
+    )
     .output(PortSpec::new("liquid", PortType::Engine(EngineKind::Liquid)).doc("the liquid one frame later"))
     .time_dependent();
     Op::new(spec, |ctx: &EvalContext<'_>, mut i| {
@@ -343,6 +349,7 @@ fn step_op() -> Op {
         let target = i.param_int(7)? as u32;
         let tol = i.param_float(8)?;
         let emit_velocity = i.param_vec3(9)?;
+        let volume_control = i.param_float(10)?;
         let mut e = take_liquid(&mut i, 0)?;
         let state = e
             .make_mut::<LiquidState>()
@@ -359,6 +366,7 @@ fn step_op() -> Op {
             ..crate::particles::ReseedOptions::with_target(target)
         };
         p.pressure.rel_tol = tol;
+        p.volume_control = (volume_control > 0.0).then_some(volume_control);
         let colliders: Vec<Collider> = collider.into_iter().collect();
         let emitters: Vec<Emitter> = emitter
             .into_iter()
@@ -412,6 +420,7 @@ fn stats_op() -> Op {
         let voxels: usize = r.leaf_voxels.iter().sum();
         let mut cols: Vec<String> = [
             "sim_time",
+            "volume_error",
             "steps",
             "substeps",
             "particles",
@@ -428,6 +437,7 @@ fn stats_op() -> Op {
         .collect();
         let mut vals = vec![
             s.time,
+            r.volume_error,
             r.steps as f64,
             r.advect_substeps as f64,
             r.particles as f64,

@@ -40,6 +40,10 @@ pub struct PressureProblem<'a> {
     pub density: f64,
     /// Time step (s).
     pub dt: f64,
+    /// Target divergence (1/s) of every liquid voxel after the projection: 0 for
+    /// incompressible flow. The liquid step's volume control sets it to undo volume drift
+    /// (`−(V − V₀) / (V₀ τ)`: the liquid expands or contracts uniformly).
+    pub expansion: f64,
 }
 
 /// Which preconditioner the conjugate gradients use.
@@ -90,8 +94,8 @@ pub struct PressureReport {
     pub faces: usize,
     pub iterations: usize,
     pub relative_residual: f64,
-    /// Largest |discrete divergence| per unit volume (1/s) over liquid voxels, before and
-    /// after the projection.
+    /// Largest |discrete divergence per unit volume − expansion| (1/s) over liquid voxels,
+    /// before and after the projection.
     pub max_divergence_before: f64,
     pub max_divergence_after: f64,
     pub assembly_seconds: f64,
@@ -857,7 +861,7 @@ impl PressureSystem {
 /// u.fill(tree.topology(), |axis, p| if axis == 0 { p.y as f32 } else { 0.1 });
 /// let problem = PressureProblem {
 ///     tree: &tree, liquid_phi: "phi", solid_phi: None, solid_velocity: None,
-///     density: 1000.0, dt: 0.01,
+///     density: 1000.0, dt: 0.01, expansion: 0.0,
 /// };
 /// let report = project(&problem, &mut u, &PressureOptions::default()).unwrap();
 /// assert!(report.max_divergence_after <= 1e-5 * report.max_divergence_before);
@@ -879,6 +883,12 @@ pub fn project(
         problem.dt.is_finite() && problem.dt > 0.0,
         "a finite time step > 0",
     )?;
+    check_param(
+        "expansion",
+        problem.expansion,
+        problem.expansion.is_finite(),
+        "a finite divergence (1/s)",
+    )?;
     let topo = problem.tree.topology();
     check_faces(topo, u)?;
     if let Some(us) = problem.solid_velocity {
@@ -888,14 +898,19 @@ pub fn project(
     let system = PressureSystem::assemble(problem, options)?;
     let outflow = system.net_outflow(u, problem.solid_velocity)?;
     let assembly_seconds = t0.elapsed().as_secs_f64();
+    let target = problem.expansion;
     let max_div = |d: &[f64]| {
         d.iter()
             .zip(&system.volume)
-            .fold(0.0f64, |m, (d, v)| m.max(d.abs() / v))
+            .fold(0.0f64, |m, (d, v)| m.max((d / v - target).abs()))
     };
     let max_divergence_before = max_div(&outflow);
     let t1 = Instant::now();
-    let rhs: Vec<f64> = outflow.iter().map(|d| -d).collect();
+    let rhs: Vec<f64> = outflow
+        .iter()
+        .zip(&system.volume)
+        .map(|(d, v)| target * v - d)
+        .collect();
     let (p, report) = system.solve(&rhs, options)?;
     let g = system.face_gradient(&p)?;
     let solve_seconds = t1.elapsed().as_secs_f64();
