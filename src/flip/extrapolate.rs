@@ -64,18 +64,15 @@ pub struct ExtrapolateStats {
 
 /// Checks that `faces` has one block per tile of `topo` at every level.
 fn check_faces(topo: &Topology, faces: &FaceChannel) -> Result<(), FlipError> {
-    for l in 0..topo.num_levels().max(faces.num_levels()) {
-        let (expected, found) = (topo.tiles_at(l), faces.level(l).len());
-        if expected != found || faces.num_levels() != topo.num_levels() {
-            return Err(FlipError::FaceChannelMismatch {
-                channel: faces.name().to_string(),
-                level: l,
-                expected,
-                found,
-            });
-        }
+    match faces.mismatch(topo) {
+        Some((level, expected, found)) => Err(FlipError::FaceChannelMismatch {
+            channel: faces.name().to_string(),
+            level,
+            expected,
+            found,
+        }),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 /// The unit vector along `axis`.

@@ -445,15 +445,21 @@ impl LiquidState {
             .map_err(|err| FlipError::stage("emit", err))?;
             report.added += rs.added;
             let vf = v.as_vec3();
-            let (pos, vel) = (
-                self.particles.positions().to_vec(),
-                self.particles.velocities_mut(),
-            );
-            vel.par_iter_mut().zip(pos.par_iter()).for_each(|(u, p)| {
-                if shape(p.as_dvec3()) < 0.0 {
-                    *u = vf;
-                }
-            });
+            let inside: Vec<bool> = self
+                .particles
+                .positions()
+                .par_iter()
+                .map(|p| shape(p.as_dvec3()) < 0.0)
+                .collect();
+            self.particles
+                .velocities_mut()
+                .par_iter_mut()
+                .zip(inside.par_iter())
+                .for_each(|(u, &i)| {
+                    if i {
+                        *u = vf;
+                    }
+                });
         }
         Ok(())
     }

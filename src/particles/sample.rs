@@ -28,18 +28,15 @@ pub struct FaceField<'a> {
 
 /// Checks that `faces` has one block per tile of `topo` at every level.
 pub(crate) fn check_faces(topo: &Topology, faces: &FaceChannel) -> Result<(), ParticleError> {
-    for l in 0..topo.num_levels().max(faces.num_levels()) {
-        let (expected, found) = (topo.tiles_at(l), faces.level(l).len());
-        if expected != found || faces.num_levels() != topo.num_levels() {
-            return Err(ParticleError::FaceChannelMismatch {
-                channel: faces.name().to_string(),
-                level: l,
-                expected,
-                found,
-            });
-        }
+    match faces.mismatch(topo) {
+        Some((level, expected, found)) => Err(ParticleError::FaceChannelMismatch {
+            channel: faces.name().to_string(),
+            level,
+            expected,
+            found,
+        }),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 impl<'a> FaceField<'a> {

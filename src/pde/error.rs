@@ -115,16 +115,13 @@ impl std::error::Error for PdeError {}
 
 /// Checks that a face channel has the tree's levels and tile counts.
 pub(crate) fn check_faces(topo: &Topology, c: &FaceChannel) -> Result<(), PdeError> {
-    for l in 0..topo.num_levels().max(c.num_levels()) {
-        let (expected, got) = (topo.tiles_at(l), c.level(l).len());
-        if expected != got || c.num_levels() != topo.num_levels() {
-            return Err(PdeError::TopologyMismatch {
-                channel: c.name().to_string(),
-                level: l,
-                expected,
-                got,
-            });
-        }
+    match c.mismatch(topo) {
+        Some((level, expected, got)) => Err(PdeError::TopologyMismatch {
+            channel: c.name().to_string(),
+            level,
+            expected,
+            got,
+        }),
+        None => Ok(()),
     }
-    Ok(())
 }

@@ -112,6 +112,16 @@ impl FaceChannel {
         }
     }
 
+    /// The first level where this channel does not have one block per tile of `topology`
+    /// (or has another number of levels), as `(level, tiles, blocks)`; `None` when it fits.
+    pub fn mismatch(&self, topology: &Topology) -> Option<(u8, usize, usize)> {
+        (0..topology.num_levels().max(self.num_levels())).find_map(|l| {
+            let (expected, found) = (topology.tiles_at(l), self.level(l).len());
+            (expected != found || self.num_levels() != topology.num_levels())
+                .then_some((l, expected, found))
+        })
+    }
+
     /// The blocks of one level in tile order (empty for a level out of range).
     pub fn level(&self, level: u8) -> &[FaceBlock] {
         self.levels.get(level as usize).map_or(&[], |v| v)
