@@ -271,6 +271,14 @@ fn empty_domain_and_single_particle() {
         "{} particles",
         one.particles.len()
     );
+    // It flies ballistically (its faces keep its own velocity): the fall is g t²/2 less the
+    // one step that advection lags the forces by (g dt² n(n-1)/2 = 0.83 g t²/2 at 6 steps).
+    let fallen = 0.45 - one.positions()[0].y as f64;
+    let free = 0.5 * 9.81 * 0.25f64.powi(2);
+    assert!(
+        fallen > 0.75 * free && fallen < 1.05 * free,
+        "fell {fallen} m in 0.25 s (free fall {free} m)"
+    );
     for q in one.positions() {
         assert!(
             q.cmpge(Vec3::ZERO).all() && q.cmple(Vec3::splat(0.5)).all(),

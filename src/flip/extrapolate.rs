@@ -515,3 +515,82 @@ fn extrapolate_level(
     known.level_mut(l).copy_from_slice(&cur_k);
     (filled, done)
 }
+
+/// Marks as known (1.0) the faces that particles reached (`weight > 0`) far from the liquid and
+/// from the solids: both voxels beside the face have `liquid_phi` and `solid_phi` above
+/// `distance` voxels of the face's level. Spray
+/// and lone particles then keep their own velocity (plus the body forces) and fly
+/// ballistically, instead of taking a velocity extrapolated from liquid that may be far away
+/// (or zero where there is none). Faces within `distance` voxels of the surface are still
+/// extrapolated from the liquid, whose velocity is divergence free. Returns the faces marked.
+pub fn mark_spray_faces(
+    tree: &TileTree,
+    liquid_phi: &str,
+    solid_phi: &str,
+    weight: &FaceChannel,
+    known: &mut FaceChannel,
+    distance: f32,
+) -> Result<usize, FlipError> {
+    let topo = tree.topology();
+    check_faces(topo, weight)?;
+    check_faces(topo, known)?;
+    let phi = tree.channel::<f32>(liquid_phi)?;
+    let solid = tree.channel::<f32>(solid_phi)?;
+    let refined = |l: u8, g: I64Vec3| {
+        let tc = floor_div3(g, TILE);
+        topo.find_tile(l, tc).is_some_and(|t| {
+            let v = g - tc * TILE;
+            let i = (v.z * 25 + v.y * 5 + v.x) as u32;
+            topo.child_mask(t).unwrap_or(0) >> i & 1 == 1
+        })
+    };
+    let mut marked = 0;
+    for l in 0..topo.num_levels() {
+        let far = distance * topo.voxel_size(l) as f32;
+        let origins: Vec<I64Vec3> = topo
+            .level_tiles(l)
+            .map(|id| topo.tile_origin_voxel(id).unwrap_or_default())
+            .collect();
+        marked += known
+            .level_mut(l)
+            .par_iter_mut()
+            .zip(weight.level(l).par_iter())
+            .zip(origins.par_iter())
+            .map_init(
+                || {
+                    (
+                        crate::tree::Accessor::new(topo, phi),
+                        crate::tree::Accessor::new(topo, solid),
+                    )
+                },
+                |(acc, sol), ((k, w), &o)| {
+                    let mut n = 0;
+                    for (f, (k, &w)) in k.iter_mut().zip(w.iter()).enumerate() {
+                        if *k >= 0.5 || w <= 0.0 {
+                            continue;
+                        }
+                        let (axis, c) = face_local(f);
+                        let g = o + c;
+                        let below = g - unit(axis);
+                        // Only faces stored at their own level: a level-of-detail face of a
+                        // refined voxel is rebuilt from the finer faces (and read by the finer
+                        // level's extrapolation), so its unprojected velocity must not stay.
+                        if refined(l, g) || refined(l, below) {
+                            continue;
+                        }
+                        if acc.value_at(l, g, Interp::Linear) > far
+                            && acc.value_at(l, below, Interp::Linear) > far
+                            && sol.value_at(l, g, Interp::Linear) > far
+                            && sol.value_at(l, below, Interp::Linear) > far
+                        {
+                            *k = 1.0;
+                            n += 1;
+                        }
+                    }
+                    n
+                },
+            )
+            .sum::<usize>();
+    }
+    Ok(marked)
+}

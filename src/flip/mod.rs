@@ -15,6 +15,6 @@ pub use extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions, Extrap
 pub use refine::{refine_tree, Adaptivity, ColliderBand, RefineCriterion, COARSEN_MARGIN};
 pub use state::{
     wall_distance, Counters, FrameReport, LiquidParams, LiquidSetup, LiquidState, StageTimes,
-    TransferKind, COLLIDER, LIQUID, MAX_ROOTS, SOLID,
+    TransferKind, COLLIDER, FREE_SURFACE, LIQUID, MAX_ROOTS, SOLID,
 };
 pub use step::{Effects, Emitter};

@@ -74,6 +74,19 @@ fn band_vote(d: f64, dp: Option<(f64, f64)>, level: u8, finest: u8, band: f64, h
     }
 }
 
+/// Whether the voxel of size `h` centred at `c` overlaps the box.
+fn overlaps(b: &Aabb, c: DVec3, h: f64) -> bool {
+    let r = DVec3::splat(0.5 * h);
+    (c + r).cmpgt(b.min).all() && (c - r).cmplt(b.max).all()
+}
+
+/// Whether the voxel of size `h` centred at `c` lies inside the box (to a millionth of `h`,
+/// so voxels whose faces lie on the walls count as inside).
+fn inside(b: &Aabb, c: DVec3, h: f64) -> bool {
+    let r = DVec3::splat((0.5 - 1e-6) * h);
+    (c - r).cmpge(b.min).all() && (c + r).cmple(b.max).all()
+}
+
 /// Refinement wins over keep, keep over coarsen.
 fn combine(a: Action, b: Action) -> Action {
     match (a, b) {
@@ -168,14 +181,20 @@ impl RefineCriterion {
                         let origin = topo.tile_origin_voxel(id)?;
                         let mut out = [Action::Keep; 125];
                         for (v, a) in out.iter_mut().enumerate() {
+                            // Whether the box's wall cuts this voxel, and its parent.
+                            let mut cut = (false, false);
                             if let Some(b) = &self.domain {
-                                let c = tree.spec().voxel_centre(l, origin + voxel_local(v));
-                                let r = DVec3::splat(0.5 * h);
-                                let overlaps =
-                                    (c + r).cmpgt(b.min).all() && (c - r).cmplt(b.max).all();
-                                if !overlaps {
+                                let g = origin + voxel_local(v);
+                                let c = tree.spec().voxel_centre(l, g);
+                                if !overlaps(b, c, h) {
                                     *a = if l > 0 { Action::Coarsen } else { Action::Keep };
                                     continue;
+                                }
+                                cut.0 = !inside(b, c, h);
+                                if l > 0 {
+                                    let gp = crate::math::floor_div3(g, 5);
+                                    let hp = topo.voxel_size(l - 1);
+                                    cut.1 = !inside(b, tree.spec().voxel_centre(l - 1, gp), hp);
                                 }
                             }
                             let at = |ch: &crate::tree::Channel<f32>| -> Result<_, TreeError> {
@@ -212,6 +231,17 @@ impl RefineCriterion {
                                     if d < 0.0 && l < *min_liquid_level {
                                         a = Action::Refine;
                                     } else if d < 0.0 && l == *min_liquid_level {
+                                        a = combine(a, Action::Keep);
+                                    }
+                                    // Liquid in a voxel the wall cuts refines to the finest
+                                    // level: the step classifies voxels by their centres, so
+                                    // one centred in the wall is solid and would cut off the
+                                    // liquid between it and the wall (up to half a voxel,
+                                    // lost to the volume and the pressure). Its children keep
+                                    // it refined.
+                                    if d < 0.0 && cut.0 && l < *finest_level {
+                                        a = Action::Refine;
+                                    } else if cut.1 && dp.is_some_and(|(dp, _)| dp < 0.0) {
                                         a = combine(a, Action::Keep);
                                     }
                                     for (ch, c) in &colliders {

@@ -18,6 +18,10 @@ use rayon::prelude::*;
 
 /// The f32 channel of the liquid level set (negative in the liquid).
 pub const LIQUID: &str = "liquid";
+/// The f32 channel of the particles' level set continued through the box walls by reflection
+/// (negative in the liquid): its zero set is the free surface alone, so the refinement band
+/// follows the free surface and not the wetted walls. [`LIQUID`] is this clipped to the box.
+pub const FREE_SURFACE: &str = "free_surface";
 /// The f32 channel of the solid level set: the box walls and the colliders (negative inside).
 pub const SOLID: &str = "solid";
 /// The f32 channel of the colliders alone (no walls), for collider-driven refinement.
@@ -344,9 +348,10 @@ pub(super) fn particle_radii(
 
 /// The surface level set of the particles into [`LIQUID`]: Zhu & Bridson's averaged spheres
 /// (kernel radius `params.kernel` finest voxels, particle radius `params.radius` voxels of each
-/// particle's leaf), redistanced in a narrow band (the step only needs the band and the
-/// sign), and clipped to the box (liquid never lies in the walls, so volumes and the
-/// pressure's liquid voxels stay inside).
+/// particle's leaf), continued through the walls by reflection and redistanced in a narrow
+/// band (the step only needs the band and the sign) into [`FREE_SURFACE`], and that clipped to
+/// the box into [`LIQUID`] (liquid never lies in the walls, so volumes and the pressure's
+/// liquid voxels stay inside).
 pub(super) fn surface(
     tree: &mut TileTree,
     particles: &Particles,
@@ -359,6 +364,7 @@ pub(super) fn surface(
     opts.kernel = params.kernel * finest;
     opts.redistance.max_passes = params.redistance_passes;
     opts.redistance.tolerance = 1e-3;
+    opts.mirror = if std::env::var("FLOE_NOMIRROR").is_ok() { None } else { Some(*bounds) };
     // Mirror images of the particles within a kernel radius of a wall: the averaged spheres
     // then see liquid continue into the wall, as a wetted wall should, instead of pulling the
     // surface away from it.
@@ -383,12 +389,14 @@ pub(super) fn surface(
             }
         }
     }
-    particles_to_levelset(tree, LIQUID, &positions, Some(&radii), &opts)
+    particles_to_levelset(tree, FREE_SURFACE, &positions, Some(&radii), &opts)
         .map_err(|e| FlipError::stage("surface", e))?;
-    // Clipped to the box (the liquid ends at the walls). This makes the walls a surface for the
-    // refinement band too; clipping only the voxels centred in the walls avoids that but let
-    // resting water drift (0.5 m/s against 0.1 m/s in tests/flip.rs), so it waits for a wall
-    // treatment of its own.
+    let (topo, free, liquid) = tree.split_pair::<f32, f32>(FREE_SURFACE, LIQUID)?;
+    for l in 0..topo.num_levels() {
+        liquid.level_mut(l).copy_from_slice(free.level(l));
+    }
+    // Clipped to the whole box (the liquid ends at the walls). Clipping only the voxels
+    // centred in the walls let resting water drift (0.5 m/s against 0.1 m/s in tests/flip.rs).
     map_box(tree, bounds, |x, d| x.max(d))?;
     Ok(())
 }
@@ -456,7 +464,7 @@ impl LiquidState {
             }
         })?;
         let mut tree = TileTree::new(spec, &roots(&b, h0)?)?;
-        for name in [LIQUID, SOLID] {
+        for name in [LIQUID, FREE_SURFACE, SOLID] {
             tree.add_channel(ChannelSpec::new(
                 name,
                 1e30f32,
@@ -465,7 +473,7 @@ impl LiquidState {
             ))?;
         }
         let criterion = RefineCriterion {
-            liquid_channel: LIQUID.into(),
+            liquid_channel: FREE_SURFACE.into(),
             adaptivity: setup.adaptivity.clone(),
             domain: Some(b),
             liquid_slack: 0.0,
@@ -481,12 +489,12 @@ impl LiquidState {
             }
         };
         // Refine around the shape's exact distance, one level per pass.
-        tree.fill(|p| shape(p) as f32, LIQUID)?;
+        tree.fill(|p| shape(p) as f32, FREE_SURFACE)?;
         ensure_collider_channel(&mut tree, &criterion)?;
         for _ in 0..setup.levels {
             let s =
                 refine_tree(&mut tree, &criterion).map_err(|e| FlipError::stage("refine", e))?;
-            tree.fill(|p| shape(p) as f32, LIQUID)?;
+            tree.fill(|p| shape(p) as f32, FREE_SURFACE)?;
             if s.refined == 0 && s.coarsened == 0 {
                 break;
             }
@@ -648,18 +656,22 @@ impl LiquidState {
             .reblock(topo)
             .map_err(|e| FlipError::stage("reblock", e))?;
         self.velocity = resample(old_topo, &self.velocity, topo)?;
-        self.reseed(inset, solids)
+        self.reseed(inset, solids, FREE_SURFACE)
     }
 
-    /// Reseeds and thins the liquid voxels (level set below `-inset`) from the grid velocity.
+    /// Reseeds and thins the liquid voxels (free-surface level set below `-inset`) from the
+    /// grid velocity.
     pub(super) fn reseed(
         &mut self,
         inset: f64,
         solids: &[Sdf<'_>],
+        channel: &str,
     ) -> Result<crate::particles::ReseedStats, FlipError> {
+        // The free surface, not the liquid clipped to the box: a voxel at a wall is as deep
+        // as the free surface is far, and the walls keep particles out of the walls.
         let liquid = Liquid::ChannelInset {
             tree: &self.tree,
-            name: LIQUID,
+            name: channel,
             inset: inset as f32,
         };
         reseed(

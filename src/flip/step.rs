@@ -10,11 +10,15 @@
 
 use std::time::Instant;
 
-use super::extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions};
+use super::extrapolate::{extrapolate_faces, known_faces, mark_spray_faces, ExtrapolateOptions};
+
+/// Faces reached by particles farther than this many voxels (of their level) from the liquid
+/// keep the particles' velocity: spray flies ballistically (see [`mark_spray_faces`]).
+const SPRAY_DISTANCE: f32 = 1.0;
 use super::refine::refine_tree;
 use super::state::{
     ensure_collider_channel, surface, wall_distance, FrameReport, LiquidState, StageTimes,
-    TransferKind, COLLIDER, LIQUID, SOLID,
+    TransferKind, COLLIDER, FREE_SURFACE, LIQUID, SOLID,
 };
 use super::FlipError;
 use crate::levelset::Collider;
@@ -261,8 +265,9 @@ impl LiquidState {
         let rs = if r.refined + r.coarsened + r.graded > 0 {
             self.refit(&old_topo, slack, &solid_sdf)?
         } else {
-            self.reseed(slack, &solid_sdf)?
+            self.reseed(slack, &solid_sdf, FREE_SURFACE)?
         };
+if std::env::var("FLOE_DEBUG").is_ok() { eprintln!("DBG {}: vol {:.4} speed {:.4} particles {} leaves {:?}", "refit", self.volume().unwrap_or(-1.0), max_face_speed(self.tree.topology(), &self.velocity).unwrap_or(-1.0), self.particles.len(), self.tree.level_stats().iter().map(|s| s.leaf_voxels).collect::<Vec<_>>()); }
         drop(old_topo);
         report.added += rs.added;
         report.deleted += rs.deleted;
@@ -281,6 +286,7 @@ impl LiquidState {
             surface(&mut self.tree, &self.particles, &params, &self.bounds)
         })?;
 
+if std::env::var("FLOE_DEBUG").is_ok() { eprintln!("DBG {}: vol {:.4} speed {:.4} particles {} leaves {:?}", "surface", self.volume().unwrap_or(-1.0), max_face_speed(self.tree.topology(), &self.velocity).unwrap_or(-1.0), self.particles.len(), self.tree.level_stats().iter().map(|s| s.leaf_voxels).collect::<Vec<_>>()); }
         let topo = self.tree.topology();
         let apic = params.transfer == TransferKind::Apic;
         let grid = timed(&mut times.p2g, || p2g(&self.particles, topo, apic))
@@ -317,7 +323,8 @@ impl LiquidState {
             layers: params.extrapolate_layers,
         };
         let t0 = Instant::now();
-        let known = known_faces(&self.tree, LIQUID)?;
+        let mut known = known_faces(&self.tree, LIQUID)?;
+        if std::env::var("FLOE_NOSPRAY").is_err() { mark_spray_faces(&self.tree, LIQUID, SOLID, &grid.weight, &mut known, SPRAY_DISTANCE)?; }
         let old = if matches!(params.transfer, TransferKind::Flip { .. }) {
             let mut old = u.clone();
             for l in 0..topo.num_levels() {
@@ -360,6 +367,26 @@ impl LiquidState {
         };
         let pr = project(&problem, &mut u, &params.pressure)
             .map_err(|e| FlipError::stage("pressure", e))?;
+        if std::env::var("FLOE_DEBUG").is_ok() {
+            eprintln!("DBG pressure: speed {:.4} its {} unknowns {}", max_face_speed(topo, &u).unwrap_or(-1.0), pr.iterations, pr.unknowns);
+            let mut best = Vec::new();
+            for l in 0..topo.num_levels() {
+                for (t, b) in u.level(l).iter().enumerate() {
+                    let o = topo.tile_origin_voxel(crate::tree::TileId::new(l, t as u32)).unwrap();
+                    for (f, x) in b.iter().enumerate() {
+                        if x.abs() > 0.04 {
+                            let (axis, c) = crate::tree::face::face_local(f);
+                            let mut pc = topo.spec().voxel_centre(l, o + c);
+                            pc[axis] -= 0.5 * topo.voxel_size(l);
+                            best.push((x.abs(), l, axis, pc));
+                        }
+                    }
+                }
+            }
+            best.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap());
+            for b in best.iter().take(12) { eprintln!("   {:.3} level {} axis {} at {:.3?}", b.0, b.1, b.2, b.3); }
+            eprintln!("   {} faces > 1 m/s", best.len());
+        }
         self.counters.pressure_solves += 1;
         report.pressure_iterations += pr.iterations;
         report.pressure_iterations_max = report.pressure_iterations_max.max(pr.iterations);
@@ -403,13 +430,14 @@ impl LiquidState {
         // spray step after step.
         self.velocity = u;
         let t0 = Instant::now();
-        let rs = self.reseed(h_of(&self.tree), &solid_sdf)?;
+        let rs = self.reseed(h_of(&self.tree), &solid_sdf, if std::env::var("FLOE_RL").is_ok() { LIQUID } else { FREE_SURFACE })?;
         report.added += rs.added;
         report.deleted += rs.deleted;
         times.reseed += t0.elapsed().as_secs_f64();
         if changes_volume || self.target_volume <= 0.0 {
             self.target_volume = volume;
         }
+if std::env::var("FLOE_DEBUG").is_ok() { eprintln!("DBG {}: vol {:.4} speed {:.4} particles {} leaves {:?}", "end", self.volume().unwrap_or(-1.0), max_face_speed(self.tree.topology(), &self.velocity).unwrap_or(-1.0), self.particles.len(), self.tree.level_stats().iter().map(|s| s.leaf_voxels).collect::<Vec<_>>()); }
         self.time = t1;
         self.counters.steps += 1;
         report.times.add(&times);

@@ -3,8 +3,8 @@
 //! little where they are sparse), then adaptive redistancing.
 
 use super::{redistance, LevelSetError, RedistanceOptions};
-use crate::math::{floor_div3, voxel_local, I64Vec3, Vec3, TILE_VOXELS};
-use crate::tree::{Block, TileId, TileTree};
+use crate::math::{floor_div3, voxel_local, Aabb, I64Vec3, Interp, Vec3, TILE_VOXELS};
+use crate::tree::{Accessor, Block, TileId, TileTree};
 
 use rayon::prelude::*;
 
@@ -25,6 +25,12 @@ pub struct ParticleOptions {
     /// units; about twice the particle spacing). Inside a dense region `x̄ ≈ x`, so jittered
     /// particles leave no holes; near the surface `x̄` moves inward. Erosion is not applied.
     pub kernel: f32,
+    /// Mirror walls (a closed box the liquid cannot leave): before redistancing, every voxel
+    /// centred outside the box takes the value of its mirror image inside it, so the level set
+    /// continues through the walls as the reflection of the liquid and has no zero set along
+    /// them. Liquid touching a wall then has no surface there (a refinement band or an
+    /// extrapolation that reads the level set sees only the free surface). `None`: no walls.
+    pub mirror: Option<Aabb>,
     pub redistance: RedistanceOptions,
 }
 
@@ -37,6 +43,7 @@ impl ParticleOptions {
             erosion: 0.5 * radius,
             full_count: 8,
             kernel: 0.0,
+            mirror: None,
             redistance: RedistanceOptions::default(),
         }
     }
@@ -62,6 +69,14 @@ pub fn particles_to_levelset(
     if !(opts.kernel.is_finite() && opts.kernel >= 0.0) {
         return Err(bad("kernel", format!("must be ≥ 0, got {}", opts.kernel)));
     }
+    if let Some(b) = &opts.mirror {
+        if !(b.min.is_finite() && b.max.is_finite() && b.min.cmplt(b.max).all()) {
+            return Err(bad(
+                "mirror",
+                format!("the mirror box {}..{} is empty or not finite", b.min, b.max),
+            ));
+        }
+    }
     if opts.full_count == 0 {
         return Err(bad("full_count", "must be at least 1".into()));
     }
@@ -83,17 +98,13 @@ pub fn particles_to_levelset(
         ));
     }
     tree.channel::<f32>(name)?;
-    let rmax = radii.map_or(opts.radius, |r| {
-        r.iter().fold(opts.radius, |m, &x| m.max(x))
-    });
     let levels = tree.topology().num_levels();
     let spec = *tree.spec();
     let finest = levels - 1;
     for l in 0..levels {
-        let h = spec.voxel_size(l) as f32;
         // Coarser levels only need the sign and a rough distance (redistancing follows), so
         // their spheres are aggregated per occupied voxel of the level: one sphere at the
-        // particles' mean, large enough to cover the voxel. The finest level uses every particle.
+        // particles' mean holding their volume. The finest level uses every particle.
         let (pts, rad): (Vec<Vec3>, Vec<f32>) = if l == finest {
             (
                 positions.to_vec(),
@@ -102,7 +113,7 @@ pub fn particles_to_levelset(
                     .collect(),
             )
         } else {
-            aggregate(positions, &spec, l, rmax.max(0.87 * h))
+            aggregate(positions, radii, opts.radius, &spec, l)
         };
         let erosion = if l == finest { opts.erosion } else { 0.0 };
         let kernel = if l == finest { opts.kernel } else { 0.0 };
@@ -111,17 +122,84 @@ pub fn particles_to_levelset(
             .level_mut(l)
             .copy_from_slice(&blocks);
     }
+    if let Some(b) = &opts.mirror {
+        mirror_outside(tree, name, b)?;
+    }
     redistance(tree, name, &opts.redistance)?;
     Ok(())
 }
 
+/// Every voxel of `name` centred outside `b` takes the value at its mirror image across the
+/// nearest walls (clamped into the box), read at the voxel's own level (prolonged from coarser
+/// levels where that level has no tile). Only outside values change, and they are read only
+/// from inside, so the result does not depend on the order of the tiles.
+fn mirror_outside(tree: &mut TileTree, name: &str, b: &Aabb) -> Result<(), LevelSetError> {
+    let spec = *tree.spec();
+    let levels = tree.topology().num_levels();
+    for l in 0..levels {
+        let h = spec.voxel_size(l);
+        let (lo, hi) = (b.min + 0.5 * h, b.max - 0.5 * h);
+        let topo = tree.topology();
+        let ch = tree.channel::<f32>(name)?;
+        let ids: Vec<TileId> = topo.level_tiles(l).collect();
+        let blocks: Vec<Option<Block<f32>>> = ids
+            .par_iter()
+            .map_init(
+                || Accessor::new(topo, ch),
+                |acc, &id| -> Result<Option<Block<f32>>, crate::tree::TreeError> {
+                    let o = topo.tile_origin_voxel(id)?;
+                    let mut out = *ch.block(id)?;
+                    let mut changed = false;
+                    for (v, x) in out.iter_mut().enumerate() {
+                        let c = spec.voxel_centre(l, o + voxel_local(v));
+                        if b.contains(c) {
+                            continue;
+                        }
+                        let mut m = c;
+                        for a in 0..3 {
+                            if m[a] < b.min[a] {
+                                m[a] = 2.0 * b.min[a] - m[a];
+                            } else if m[a] > b.max[a] {
+                                m[a] = 2.0 * b.max[a] - m[a];
+                            }
+                            // A box thinner than a voxel of this level has no centre inside.
+                            m[a] = if lo[a] <= hi[a] {
+                                m[a].clamp(lo[a], hi[a])
+                            } else {
+                                0.5 * (b.min[a] + b.max[a])
+                            };
+                        }
+                        if let Some(mv) = spec.voxel_coord(l, m) {
+                            *x = acc.value_at(l, mv, Interp::Linear);
+                            changed = true;
+                        }
+                    }
+                    Ok(changed.then_some(out))
+                },
+            )
+            .collect::<Result<_, _>>()?;
+        let level = tree.channel_mut::<f32>(name)?.level_mut(l);
+        for (dst, src) in level.iter_mut().zip(blocks) {
+            if let Some(src) = src {
+                *dst = src;
+            }
+        }
+    }
+    Ok(())
+}
+
 /// One sphere per occupied voxel of `level`, at the mean of its particles (f64 sums in sorted
-/// order), with radius `radius`.
+/// order), holding their volume: particles sampled at a spacing of about their radius `r`
+/// stand for `r³` each, so a full voxel of size `h` gets radius `(3/4π)^⅓ h ≈ 0.62 h` and
+/// its centre lies 0.62 h inside, while a voxel holding one stray particle stays air (a
+/// sphere covering the whole voxel made it liquid, and every voxel refined from it too).
+/// Never smaller than the largest particle's own sphere.
 fn aggregate(
     positions: &[Vec3],
+    radii: Option<&[f32]>,
+    radius: f32,
     spec: &crate::tree::TreeSpec,
     level: u8,
-    radius: f32,
 ) -> (Vec<Vec3>, Vec<f32>) {
     let mut keys: Vec<(I64Vec3, u32)> = positions
         .par_iter()
@@ -130,19 +208,26 @@ fn aggregate(
         .collect();
     keys.par_sort_unstable_by_key(|&(v, i)| (v.z, v.y, v.x, i));
     let mut pts = Vec::new();
+    let mut rad = Vec::new();
     let mut start = 0;
     while start < keys.len() {
         let key = keys[start].0;
         let mut end = start;
         let mut sum = glam::DVec3::ZERO;
+        let (mut volume, mut largest) = (0.0f64, 0.0f32);
         while end < keys.len() && keys[end].0 == key {
-            sum += positions[keys[end].1 as usize].as_dvec3();
+            let i = keys[end].1 as usize;
+            sum += positions[i].as_dvec3();
+            let r = radii.map_or(radius, |r| r[i]);
+            volume += (r as f64).powi(3);
+            largest = largest.max(r);
             end += 1;
         }
         pts.push((sum / (end - start) as f64).as_vec3());
+        let fat = if std::env::var("FLOE_FAT").is_ok() { 0.87 * spec.voxel_size(level) as f32 } else { 0.0 };
+        rad.push(((0.75 / std::f64::consts::PI * volume).cbrt() as f32).max(largest).max(fat));
         start = end;
     }
-    let rad = vec![radius; pts.len()];
     (pts, rad)
 }
 

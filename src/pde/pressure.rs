@@ -292,11 +292,14 @@ impl Ctx<'_> {
             q[b] += sign;
             voxel_near(self.topo, ct, q)
         };
+        // The liquid level set means nothing inside a solid (a liquid clipped to its walls is
+        // even positive there): a solid lateral neighbour is replaced like a missing one.
+        let fluid = |n: Option<(TileId, u8)>| n.filter(|&(t, v)| !self.in_solid(t, v));
         let mut phi = phi_c;
         for &(b, w, sg) in &laterals[..nl] {
-            if let Some((t, v)) = step(b, sg) {
+            if let Some((t, v)) = fluid(step(b, sg)) {
                 phi += w * (self.phi(t, v) - phi_c);
-            } else if let Some((t, v)) = step(b, -sg) {
+            } else if let Some((t, v)) = fluid(step(b, -sg)) {
                 phi += w * (phi_c - self.phi(t, v));
             }
         }
