@@ -163,6 +163,11 @@ impl RefineCriterion {
     pub fn decide(&self, tree: &TileTree) -> Result<Vec<Vec<[Action; 125]>>, TreeError> {
         let topo = tree.topology();
         let liquid = tree.channel::<f32>(&self.liquid_channel)?;
+        // The domain grown by one finest tile: the tiles just outside the walls exist at the
+        // levels inside, so the level set's halo there holds the mirrored values of its own
+        // level (not the coarser level's, whose error would roughen the surface at the walls).
+        let margin = if std::env::var("FLOE_NOMARGIN").is_ok() { 0.0 } else { 5.0 * topo.voxel_size(tree.spec().levels - 1) };
+        let grown = self.domain.map(|b| Aabb::new(b.min - DVec3::splat(margin), b.max + DVec3::splat(margin))).unwrap_or(Aabb::new(DVec3::ZERO, DVec3::ZERO));
         let colliders = match &self.adaptivity {
             Adaptivity::Adaptive { colliders, .. } => colliders
                 .iter()
@@ -186,7 +191,7 @@ impl RefineCriterion {
                             if let Some(b) = &self.domain {
                                 let g = origin + voxel_local(v);
                                 let c = tree.spec().voxel_centre(l, g);
-                                if !overlaps(b, c, h) {
+                                if !overlaps(&grown, c, h) {
                                     *a = if l > 0 { Action::Coarsen } else { Action::Keep };
                                     continue;
                                 }
