@@ -269,15 +269,24 @@ fn poisson_on_a_sphere_converges_uniform_and_across_jumps() {
     let rate = |rows: &[Errors], f: fn(&Errors) -> f64| {
         order(f(&rows[0]), f(&rows[2]), rows[0].h, rows[2].h)
     };
-    // Measured (docs/numerical-methods.md): uniform p 1.83, grad L1 1.67; adaptive p 1.58,
-    // grad L1 1.70, grad at jump faces away from the surface 0.78. Asserted with a margin.
+    // Measured (docs/numerical-methods.md): uniform p 1.83, grad L1 1.67; adaptive p 1.64,
+    // grad L1 1.74, grad L-inf 1.23 (it sits where the jump planes meet the sphere), grad at
+    // jump faces 0.97, away from the surface 0.79. Asserted with a margin.
     assert!(rate(&uniform, |e| e.p_inf) > 1.7, "uniform p order");
     assert!(rate(&uniform, |e| e.g_l1) > 1.4, "uniform grad L1 order");
     assert!(rate(&adaptive, |e| e.p_inf) > 1.3, "adaptive p order");
     assert!(rate(&adaptive, |e| e.g_l1) > 1.4, "adaptive grad L1 order");
     assert!(
-        rate(&adaptive, |e| e.g_jump_inner) > 0.6,
+        rate(&adaptive, |e| e.g_inf) > 0.9,
+        "adaptive grad L-inf order"
+    );
+    assert!(
+        rate(&adaptive, |e| e.g_jump_inf) > 0.8,
         "adaptive grad order at jumps"
+    );
+    assert!(
+        rate(&adaptive, |e| e.g_jump_inner) > 0.6,
+        "adaptive grad order at jumps away from the surface"
     );
     for rows in [&uniform, &adaptive] {
         for w in rows.windows(2) {
@@ -285,6 +294,13 @@ fn poisson_on_a_sphere_converges_uniform_and_across_jumps() {
         }
     }
     assert!(uniform[2].g_inf < uniform[0].g_inf);
+    // Where the jump planes meet the free surface: the gradient converges in L-inf, row by row.
+    for w in adaptive.windows(2) {
+        assert!(
+            w[1].g_inf < w[0].g_inf && w[1].g_jump_inf < w[0].g_jump_inf,
+            "{w:?}"
+        );
+    }
     assert!(adaptive[2].g_jump_inner < adaptive[1].g_jump_inner);
     assert!(adaptive[1].g_jump_inner < adaptive[0].g_jump_inner);
 }

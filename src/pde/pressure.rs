@@ -316,44 +316,56 @@ impl Ctx<'_> {
             s.phi = phi;
             return Some(s);
         }
+        let unknown = |n: Option<(TileId, u8)>| {
+            leaf(n).and_then(|(t, v)| self.partition.unknown(t, v).map(|u| (t, v, u)))
+        };
         let Some(uc) = uc else {
-            // The coarse centre is in air but the interpolated point is liquid: interpolate
-            // between the liquid lateral neighbours, with the coarse centre's ghost value
-            // (linear extrapolation from the neighbour of largest weight to p = 0 at the
-            // interface) in place of its pressure.
-            let mut best: Option<(usize, f64, f64)> = None; // (unknown, weight, θ)
-            let mut rest = 1.0;
-            let mut others = [(0usize, 0.0f64); 2];
-            let mut no = 0;
-            for &(b, w, sg) in &laterals[..nl] {
-                let Some((t, v)) = leaf(step(b, sg)) else {
-                    continue;
-                };
-                let Some(un) = self.partition.unknown(t, v) else {
-                    continue;
-                };
-                rest -= w;
-                let phi_n = self.phi(t, v);
-                if best.is_none_or(|(_, bw, _)| w > bw) {
-                    if let Some((bu, bw, _)) = best {
-                        others[no] = (bu, bw);
-                        no += 1;
+            // The coarse centre is in air but the interpolated point is liquid: the linear
+            // interpolant is based on the liquid lateral neighbour b of largest weight instead
+            // (the point lies at fraction 1 − w_b from b towards c, and w_o along the other
+            // lateral axis), with c's ghost value (linear extrapolation from b to p = 0 at the
+            // interface) in place of its pressure. The other axis' correction is taken from b's
+            // own lateral neighbour (its ghost value when in air, one-sided when missing).
+            let mut best: Option<(usize, TileId, u8, usize)> = None;
+            for (k, &(b, w, sg)) in laterals[..nl].iter().enumerate() {
+                if let Some((t, v, un)) = unknown(step(b, sg)) {
+                    if best.is_none_or(|(bk, ..)| w > laterals[bk].1) {
+                        best = Some((k, t, v, un));
                     }
-                    best = Some((un, w, self.theta(phi_n, phi_c)));
-                } else {
-                    others[no] = (un, w);
-                    no += 1;
                 }
             }
-            let Some((bu, bw, theta)) = best else {
+            let Some((k, bt, bv, ub)) = best else {
                 s.phi = phi_c.max(0.0);
                 return Some(s);
             };
+            let phi_b = self.phi(bt, bv);
+            let mut wb = 1.0 - (1.0 - laterals[k].1) / self.theta(phi_b, phi_c);
             s.kind = SideKind::Liquid;
-            s.push(bu, bw + rest * (1.0 - 1.0 / theta));
-            for &(u, w) in &others[..no] {
-                s.push(u, w);
+            if nl == 2 {
+                let (ob, ow, osg) = laterals[1 - k];
+                let gb = voxel_coord(self.topo, bt, bv);
+                let from_b = |sign: i64| {
+                    let mut q = gb;
+                    q[ob] += sign;
+                    voxel_near(self.topo, ct, q)
+                };
+                match leaf(from_b(osg)) {
+                    Some((t, v)) => match self.partition.unknown(t, v) {
+                        Some(un) => {
+                            wb -= ow;
+                            s.push(un, ow);
+                        }
+                        None => wb -= ow / self.theta(phi_b, self.phi(t, v)),
+                    },
+                    None => {
+                        if let Some((_, _, uo)) = unknown(from_b(-osg)) {
+                            wb += ow;
+                            s.push(uo, -ow);
+                        }
+                    }
+                }
             }
+            s.push(ub, wb);
             return Some(s);
         };
         s.kind = SideKind::Liquid;
