@@ -33,6 +33,7 @@
 mod cells;
 mod error;
 mod pressure;
+mod rows;
 pub mod viscosity;
 
 pub use self::cells::{cover, voxel_near, Cover};

@@ -14,6 +14,7 @@
 
 use super::cells::{cover, voxel_coord, voxel_near, Cover};
 use super::error::{check_faces, PdeError};
+use super::rows::{Col, RowMajor};
 use crate::math::{floor_div, DVec3, I64Vec3, Interp, TILE_VOXELS};
 use crate::sparse::{
     pcg, AmgOptions, AmgPreconditioner, BlockPartition, Jacobi, PcgOptions, SegmentedMatrix,
@@ -172,7 +173,7 @@ const MAX_STENCIL: usize = 8;
 struct RowBuild {
     row: FaceRow,
     len: u8,
-    stencil: [(u32, f64); MAX_STENCIL],
+    stencil: [(Col, f64); MAX_STENCIL],
 }
 
 #[derive(Clone, Copy, PartialEq, Eq)]
@@ -189,7 +190,7 @@ struct Side {
     phi: f64,
     coarse: bool,
     len: u8,
-    stencil: [(u32, f64); 5],
+    stencil: [(Col, f64); 5],
 }
 
 impl Side {
@@ -199,11 +200,11 @@ impl Side {
             phi: 0.0,
             coarse: false,
             len: 0,
-            stencil: [(0, 0.0); 5],
+            stencil: [((0, 0), 0.0); 5],
         }
     }
-    fn push(&mut self, unknown: usize, w: f64) {
-        self.stencil[self.len as usize] = (unknown as u32, w);
+    fn push(&mut self, unknown: Col, w: f64) {
+        self.stencil[self.len as usize] = (unknown, w);
         self.len += 1;
     }
 }
@@ -225,6 +226,12 @@ impl Ctx<'_> {
     fn in_solid(&self, t: TileId, v: u8) -> bool {
         self.solid
             .is_some_and(|s| s.level(t.level)[t.index as usize][v as usize] < 0.0)
+    }
+    /// The unknown of a voxel as a matrix column (tile block, rank in the tile).
+    fn unknown(&self, t: TileId, v: u8) -> Option<Col> {
+        let b = self.partition.block(t)?;
+        let u = self.partition.unknown(t, v)?;
+        Some((b as u32, (u - self.partition.partition().offset(b)) as u8))
     }
     fn refined(&self, t: TileId, v: u8) -> bool {
         self.topo.child_mask(t).unwrap_or(0) >> v & 1 == 1
@@ -251,9 +258,9 @@ impl Ctx<'_> {
                     phi,
                     coarse: false,
                     len: 0,
-                    stencil: [(0, 0.0); 5],
+                    stencil: [((0, 0), 0.0); 5],
                 };
-                if let Some(u) = self.partition.unknown(tile, voxel) {
+                if let Some(u) = self.unknown(tile, voxel) {
                     s.kind = SideKind::Liquid;
                     s.push(u, 1.0);
                 }
@@ -300,13 +307,13 @@ impl Ctx<'_> {
                 phi += w * (phi_c - self.phi(t, v));
             }
         }
-        let uc = self.partition.unknown(ct, cv);
+        let uc = self.unknown(ct, cv);
         let mut s = Side {
             kind: SideKind::Air,
             phi,
             coarse: true,
             len: 0,
-            stencil: [(0, 0.0); 5],
+            stencil: [((0, 0), 0.0); 5],
         };
         let leaf = |n: Option<(TileId, u8)>| {
             n.filter(|&(t, v)| !self.refined(t, v) && !self.in_solid(t, v))
@@ -317,7 +324,7 @@ impl Ctx<'_> {
             return Some(s);
         }
         let unknown = |n: Option<(TileId, u8)>| {
-            leaf(n).and_then(|(t, v)| self.partition.unknown(t, v).map(|u| (t, v, u)))
+            leaf(n).and_then(|(t, v)| self.unknown(t, v).map(|u| (t, v, u)))
         };
         let Some(uc) = uc else {
             // The coarse centre is in air but the interpolated point is liquid: the linear
@@ -326,7 +333,7 @@ impl Ctx<'_> {
             // lateral axis), with c's ghost value (linear extrapolation from b to p = 0 at the
             // interface) in place of its pressure. The other axis' correction is taken from b's
             // own lateral neighbour (its ghost value when in air, one-sided when missing).
-            let mut best: Option<(usize, TileId, u8, usize)> = None;
+            let mut best: Option<(usize, TileId, u8, Col)> = None;
             for (k, &(b, w, sg)) in laterals[..nl].iter().enumerate() {
                 if let Some((t, v, un)) = unknown(step(b, sg)) {
                     if best.is_none_or(|(bk, ..)| w > laterals[bk].1) {
@@ -350,7 +357,7 @@ impl Ctx<'_> {
                     voxel_near(self.topo, ct, q)
                 };
                 match leaf(from_b(osg)) {
-                    Some((t, v)) => match self.partition.unknown(t, v) {
+                    Some((t, v)) => match self.unknown(t, v) {
                         Some(un) => {
                             wb -= ow;
                             s.push(un, ow);
@@ -372,7 +379,7 @@ impl Ctx<'_> {
         let mut wc = 1.0;
         for &(b, w, sg) in &laterals[..nl] {
             match leaf(step(b, sg)) {
-                Some((t, v)) => match self.partition.unknown(t, v) {
+                Some((t, v)) => match self.unknown(t, v) {
                     Some(un) => {
                         wc -= w;
                         s.push(un, w);
@@ -380,9 +387,7 @@ impl Ctx<'_> {
                     None => wc -= w / self.theta(phi_c, self.phi(t, v)),
                 },
                 None => {
-                    if let Some(uo) =
-                        leaf(step(b, -sg)).and_then(|(t, v)| self.partition.unknown(t, v))
-                    {
+                    if let Some(uo) = leaf(step(b, -sg)).and_then(|(t, v)| self.unknown(t, v)) {
                         wc += w;
                         s.push(uo, -w);
                     }
@@ -488,7 +493,7 @@ impl Ctx<'_> {
                         let mut rb = RowBuild {
                             row,
                             len: 0,
-                            stencil: [(0, 0.0); MAX_STENCIL],
+                            stencil: [((0, 0), 0.0); MAX_STENCIL],
                         };
                         for (side, sign) in [(&lo, 1.0), (&up, -1.0)] {
                             for &(u, w) in &side.stencil[..side.len as usize] {
@@ -631,33 +636,28 @@ impl PressureSystem {
             .iter()
             .flat_map(|t| t.iter().flat_map(|b| b.iter().map(|r| r.row)))
             .collect();
-        let cols = partition.partition();
-        let b = SegmentedMatrix::<f64>::assemble(&faces, cols, |fb, asm| {
-            let rb = &built[fb / FACE_BLOCKS_PER_TILE][fb % FACE_BLOCKS_PER_TILE];
-            for (r, row) in rb.iter().enumerate() {
-                for &(u, w) in &row.stencil[..row.len as usize] {
-                    asm.add(r, u as usize, w)?;
-                }
-            }
-            Ok(())
-        })
-        .map_err(PdeError::Assembly)?;
+        // B's rows in row-major order (the tiles' face stencils, concatenated) and the face
+        // weights A_f F_f c_f; B is written block by block from them, and A = Bᵀ W B is formed
+        // per block row from Bᵀ and these rows.
+        let entries: usize = built
+            .iter()
+            .flat_map(|t| t.iter().flat_map(|b| b.iter().map(|r| r.len as usize)))
+            .sum();
+        let mut stencils = RowMajor::with_capacity(rows.len(), entries);
+        for rb in built.iter().flat_map(|t| t.iter().flatten()) {
+            stencils.push_pairs(&rb.stencil[..rb.len as usize]);
+        }
         drop(built);
-        let weights = SegmentedMatrix::<f64>::assemble(&faces, &faces, |fb, asm| {
-            let first = faces.offset(fb);
-            for r in 0..faces.size(fb) {
-                let row = &rows[first + r];
-                let w = row.area * row.fraction * row.coefficient;
-                if w > 0.0 {
-                    asm.add(r, first + r, w)?;
-                }
-            }
-            Ok(())
-        })
-        .map_err(PdeError::Assembly)?;
+        let weights: Vec<f64> = rows
+            .iter()
+            .map(|r| r.area * r.fraction * r.coefficient)
+            .collect();
+        let b = stencils
+            .to_matrix::<f64>(&faces, partition.partition())
+            .map_err(PdeError::Assembly)?;
         let bt = b.transpose();
-        let a = bt
-            .spgemm(&weights.spgemm(&b).map_err(PdeError::Assembly)?)
+        let a = stencils
+            .gram::<f64>(&bt, Some(&weights))
             .map_err(PdeError::Assembly)?;
         let volume: Vec<f64> = (0..partition.len())
             .into_par_iter()

@@ -30,6 +30,7 @@
 //! ```
 
 use super::error::{check_faces, PdeError};
+use super::rows::RowMajor;
 use crate::math::{floor_div3, voxel_local, I64Vec3, Interp, TILE};
 use crate::sparse::{
     pcg, AmgOptions, AmgPreconditioner, BlockPartition, Jacobi, PcgOptions, SegmentedMatrix,
@@ -875,30 +876,25 @@ impl ViscositySystem {
         }
         // Rows in blocks of at most 125, tile by tile.
         let mut row_sizes = Vec::new();
-        let mut row_blocks = Vec::new();
-        for (t, r) in tile_rows.iter().enumerate() {
+        for r in &tile_rows {
             let mut s = 0;
             while s < r.len() {
                 let n = (r.len() - s).min(MAX_BLOCK);
                 row_sizes.push(n);
-                row_blocks.push((t, s));
                 s += n;
             }
         }
         let rows = BlockPartition::from_sizes(&row_sizes).map_err(PdeError::Assembly)?;
-        let samples = SegmentedMatrix::<f64>::assemble(&rows, &columns, |br, asm| {
-            let (t, s) = row_blocks[br];
-            let r = &tile_rows[t];
-            for lr in 0..rows.size(br) {
-                let row = s + lr;
-                for e in r.ptr[row] as usize..r.ptr[row + 1] as usize {
-                    let (cb, lc) = r.cols[e];
-                    asm.add_local(lr, cb as usize, lc as usize, r.vals[e])?;
-                }
+        // The tiles' rows concatenated (row order = the row blocks' order), written block by
+        // block into B; A = BᵀB per block row from Bᵀ and these rows.
+        let entries: usize = tile_rows.iter().map(|r| r.cols.len()).sum();
+        let mut samples_rm = RowMajor::with_capacity(rows.len(), entries);
+        for r in &tile_rows {
+            for k in 0..r.len() {
+                let (a, b) = (r.ptr[k] as usize, r.ptr[k + 1] as usize);
+                samples_rm.push_row(&r.cols[a..b], &r.vals[a..b]);
             }
-            Ok(())
-        })
-        .map_err(PdeError::Assembly)?;
+        }
         let consts: Vec<f64> = tile_rows
             .iter()
             .flat_map(|r| r.consts.iter().copied())
@@ -908,11 +904,14 @@ impl ViscositySystem {
             .flat_map(|r| r.mass.iter().copied())
             .collect();
         drop(tile_rows);
+        let samples = samples_rm
+            .to_matrix::<f64>(&rows, &columns)
+            .map_err(PdeError::Assembly)?;
         let bt = samples.transpose();
-        let matrix = bt
-            .spgemm(&samples)
-            .map_err(PdeError::Assembly)?
-            .convert::<f32>();
+        let matrix = samples_rm
+            .gram::<f32>(&bt, None)
+            .map_err(PdeError::Assembly)?;
+        drop(samples_rm);
         let mut rhs = vec![0.0; columns.len()];
         bt.spmv(&consts, &mut rhs).map_err(PdeError::Assembly)?;
         rhs.iter_mut().for_each(|r| *r = -*r);
