@@ -14,6 +14,7 @@
 
 use super::cells::{cover, voxel_coord, voxel_near, Cover};
 use super::error::{check_faces, PdeError};
+use super::rows::{Col, RowMajor};
 use crate::math::{floor_div, DVec3, I64Vec3, Interp, TILE_VOXELS};
 use crate::sparse::{
     pcg, AmgOptions, AmgPreconditioner, BlockPartition, Jacobi, PcgOptions, SegmentedMatrix,
@@ -172,7 +173,7 @@ const MAX_STENCIL: usize = 8;
 struct RowBuild {
     row: FaceRow,
     len: u8,
-    stencil: [(u32, f64); MAX_STENCIL],
+    stencil: [(Col, f64); MAX_STENCIL],
 }
 
 #[derive(Clone, Copy, PartialEq, Eq)]
@@ -189,7 +190,7 @@ struct Side {
     phi: f64,
     coarse: bool,
     len: u8,
-    stencil: [(u32, f64); 5],
+    stencil: [(Col, f64); 5],
 }
 
 impl Side {
@@ -199,11 +200,11 @@ impl Side {
             phi: 0.0,
             coarse: false,
             len: 0,
-            stencil: [(0, 0.0); 5],
+            stencil: [((0, 0), 0.0); 5],
         }
     }
-    fn push(&mut self, unknown: usize, w: f64) {
-        self.stencil[self.len as usize] = (unknown as u32, w);
+    fn push(&mut self, unknown: Col, w: f64) {
+        self.stencil[self.len as usize] = (unknown, w);
         self.len += 1;
     }
 }
@@ -225,6 +226,12 @@ impl Ctx<'_> {
     fn in_solid(&self, t: TileId, v: u8) -> bool {
         self.solid
             .is_some_and(|s| s.level(t.level)[t.index as usize][v as usize] < 0.0)
+    }
+    /// The unknown of a voxel as a matrix column (tile block, rank in the tile).
+    fn unknown(&self, t: TileId, v: u8) -> Option<Col> {
+        let b = self.partition.block(t)?;
+        let u = self.partition.unknown(t, v)?;
+        Some((b as u32, (u - self.partition.partition().offset(b)) as u8))
     }
     fn refined(&self, t: TileId, v: u8) -> bool {
         self.topo.child_mask(t).unwrap_or(0) >> v & 1 == 1
@@ -251,9 +258,9 @@ impl Ctx<'_> {
                     phi,
                     coarse: false,
                     len: 0,
-                    stencil: [(0, 0.0); 5],
+                    stencil: [((0, 0), 0.0); 5],
                 };
-                if let Some(u) = self.partition.unknown(tile, voxel) {
+                if let Some(u) = self.unknown(tile, voxel) {
                     s.kind = SideKind::Liquid;
                     s.push(u, 1.0);
                 }
@@ -300,13 +307,13 @@ impl Ctx<'_> {
                 phi += w * (phi_c - self.phi(t, v));
             }
         }
-        let uc = self.partition.unknown(ct, cv);
+        let uc = self.unknown(ct, cv);
         let mut s = Side {
             kind: SideKind::Air,
             phi,
             coarse: true,
             len: 0,
-            stencil: [(0, 0.0); 5],
+            stencil: [((0, 0), 0.0); 5],
         };
         let leaf = |n: Option<(TileId, u8)>| {
             n.filter(|&(t, v)| !self.refined(t, v) && !self.in_solid(t, v))
@@ -316,51 +323,63 @@ impl Ctx<'_> {
             s.phi = phi;
             return Some(s);
         }
+        let unknown = |n: Option<(TileId, u8)>| {
+            leaf(n).and_then(|(t, v)| self.unknown(t, v).map(|u| (t, v, u)))
+        };
         let Some(uc) = uc else {
-            // The coarse centre is in air but the interpolated point is liquid: interpolate
-            // between the liquid lateral neighbours, with the coarse centre's ghost value
-            // (linear extrapolation from the neighbour of largest weight to p = 0 at the
-            // interface) in place of its pressure.
-            let mut best: Option<(usize, f64, f64)> = None; // (unknown, weight, θ)
-            let mut rest = 1.0;
-            let mut others = [(0usize, 0.0f64); 2];
-            let mut no = 0;
-            for &(b, w, sg) in &laterals[..nl] {
-                let Some((t, v)) = leaf(step(b, sg)) else {
-                    continue;
-                };
-                let Some(un) = self.partition.unknown(t, v) else {
-                    continue;
-                };
-                rest -= w;
-                let phi_n = self.phi(t, v);
-                if best.is_none_or(|(_, bw, _)| w > bw) {
-                    if let Some((bu, bw, _)) = best {
-                        others[no] = (bu, bw);
-                        no += 1;
+            // The coarse centre is in air but the interpolated point is liquid: the linear
+            // interpolant is based on the liquid lateral neighbour b of largest weight instead
+            // (the point lies at fraction 1 − w_b from b towards c, and w_o along the other
+            // lateral axis), with c's ghost value (linear extrapolation from b to p = 0 at the
+            // interface) in place of its pressure. The other axis' correction is taken from b's
+            // own lateral neighbour (its ghost value when in air, one-sided when missing).
+            let mut best: Option<(usize, TileId, u8, Col)> = None;
+            for (k, &(b, w, sg)) in laterals[..nl].iter().enumerate() {
+                if let Some((t, v, un)) = unknown(step(b, sg)) {
+                    if best.is_none_or(|(bk, ..)| w > laterals[bk].1) {
+                        best = Some((k, t, v, un));
                     }
-                    best = Some((un, w, self.theta(phi_n, phi_c)));
-                } else {
-                    others[no] = (un, w);
-                    no += 1;
                 }
             }
-            let Some((bu, bw, theta)) = best else {
+            let Some((k, bt, bv, ub)) = best else {
                 s.phi = phi_c.max(0.0);
                 return Some(s);
             };
+            let phi_b = self.phi(bt, bv);
+            let mut wb = 1.0 - (1.0 - laterals[k].1) / self.theta(phi_b, phi_c);
             s.kind = SideKind::Liquid;
-            s.push(bu, bw + rest * (1.0 - 1.0 / theta));
-            for &(u, w) in &others[..no] {
-                s.push(u, w);
+            if nl == 2 {
+                let (ob, ow, osg) = laterals[1 - k];
+                let gb = voxel_coord(self.topo, bt, bv);
+                let from_b = |sign: i64| {
+                    let mut q = gb;
+                    q[ob] += sign;
+                    voxel_near(self.topo, ct, q)
+                };
+                match leaf(from_b(osg)) {
+                    Some((t, v)) => match self.unknown(t, v) {
+                        Some(un) => {
+                            wb -= ow;
+                            s.push(un, ow);
+                        }
+                        None => wb -= ow / self.theta(phi_b, self.phi(t, v)),
+                    },
+                    None => {
+                        if let Some((_, _, uo)) = unknown(from_b(-osg)) {
+                            wb += ow;
+                            s.push(uo, -ow);
+                        }
+                    }
+                }
             }
+            s.push(ub, wb);
             return Some(s);
         };
         s.kind = SideKind::Liquid;
         let mut wc = 1.0;
         for &(b, w, sg) in &laterals[..nl] {
             match leaf(step(b, sg)) {
-                Some((t, v)) => match self.partition.unknown(t, v) {
+                Some((t, v)) => match self.unknown(t, v) {
                     Some(un) => {
                         wc -= w;
                         s.push(un, w);
@@ -368,9 +387,7 @@ impl Ctx<'_> {
                     None => wc -= w / self.theta(phi_c, self.phi(t, v)),
                 },
                 None => {
-                    if let Some(uo) =
-                        leaf(step(b, -sg)).and_then(|(t, v)| self.partition.unknown(t, v))
-                    {
+                    if let Some(uo) = leaf(step(b, -sg)).and_then(|(t, v)| self.unknown(t, v)) {
                         wc += w;
                         s.push(uo, -w);
                     }
@@ -476,7 +493,7 @@ impl Ctx<'_> {
                         let mut rb = RowBuild {
                             row,
                             len: 0,
-                            stencil: [(0, 0.0); MAX_STENCIL],
+                            stencil: [((0, 0), 0.0); MAX_STENCIL],
                         };
                         for (side, sign) in [(&lo, 1.0), (&up, -1.0)] {
                             for &(u, w) in &side.stencil[..side.len as usize] {
@@ -619,33 +636,28 @@ impl PressureSystem {
             .iter()
             .flat_map(|t| t.iter().flat_map(|b| b.iter().map(|r| r.row)))
             .collect();
-        let cols = partition.partition();
-        let b = SegmentedMatrix::<f64>::assemble(&faces, cols, |fb, asm| {
-            let rb = &built[fb / FACE_BLOCKS_PER_TILE][fb % FACE_BLOCKS_PER_TILE];
-            for (r, row) in rb.iter().enumerate() {
-                for &(u, w) in &row.stencil[..row.len as usize] {
-                    asm.add(r, u as usize, w)?;
-                }
-            }
-            Ok(())
-        })
-        .map_err(PdeError::Assembly)?;
+        // B's rows in row-major order (the tiles' face stencils, concatenated) and the face
+        // weights A_f F_f c_f; B is written block by block from them, and A = Bᵀ W B is formed
+        // per block row from Bᵀ and these rows.
+        let entries: usize = built
+            .iter()
+            .flat_map(|t| t.iter().flat_map(|b| b.iter().map(|r| r.len as usize)))
+            .sum();
+        let mut stencils = RowMajor::with_capacity(rows.len(), entries);
+        for rb in built.iter().flat_map(|t| t.iter().flatten()) {
+            stencils.push_pairs(&rb.stencil[..rb.len as usize]);
+        }
         drop(built);
-        let weights = SegmentedMatrix::<f64>::assemble(&faces, &faces, |fb, asm| {
-            let first = faces.offset(fb);
-            for r in 0..faces.size(fb) {
-                let row = &rows[first + r];
-                let w = row.area * row.fraction * row.coefficient;
-                if w > 0.0 {
-                    asm.add(r, first + r, w)?;
-                }
-            }
-            Ok(())
-        })
-        .map_err(PdeError::Assembly)?;
+        let weights: Vec<f64> = rows
+            .iter()
+            .map(|r| r.area * r.fraction * r.coefficient)
+            .collect();
+        let b = stencils
+            .to_matrix::<f64>(&faces, partition.partition())
+            .map_err(PdeError::Assembly)?;
         let bt = b.transpose();
-        let a = bt
-            .spgemm(&weights.spgemm(&b).map_err(PdeError::Assembly)?)
+        let a = stencils
+            .gram::<f64>(&bt, Some(&weights))
             .map_err(PdeError::Assembly)?;
         let volume: Vec<f64> = (0..partition.len())
             .into_par_iter()
