@@ -107,10 +107,16 @@ fn bench_redistance(c: &mut Criterion) {
         correct_coarse: false,
         ..corrected
     };
+    // The correction with the linear expansion at the band's edge instead of the fit.
+    let linear_edge = RedistanceOptions {
+        fit_band_edge: false,
+        ..corrected
+    };
     let mut g = c.benchmark_group("levelset/redistance");
     g.sample_size(10);
     for (id, t, opts) in [
         ("adaptive", &adaptive, corrected),
+        ("adaptive_linear_edge", &adaptive, linear_edge),
         ("adaptive_uncorrected", &adaptive, uncorrected),
         ("uniform", &uniform, corrected),
     ] {

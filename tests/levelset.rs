@@ -278,10 +278,13 @@ fn redistance_distorted_sphere() {
     // Every band voxel, not a percentile.
     assert!(band.max <= 0.05, "|∇φ| off by {} in the band", band.max);
     assert!(band.rms() < 0.02, "rms {}", band.rms());
-    // Across the band's edge a central difference reads a coarser leaf, accurate to its own
-    // (5× larger) voxel; the fine-to-coarse correction brings it from 7.9 % to 6.4 %.
+    // Across the band's edge a central difference reads a coarser leaf through the halo's
+    // prolongation: 7.9 % with no correction, 6.4 % with the linear expansion alone, 4.4 % with
+    // the leaves next to the band fitted to the band's continuation. Every voxel, band edge
+    // included, within 5 %.
     assert!(edge.count > 1000);
-    assert!(edge.max < 0.07, "|∇φ| across the edge off by {}", edge.max);
+    assert!(edge.max <= 0.05, "|∇φ| across the edge off by {}", edge.max);
+    assert!(edge.rms() < 0.035, "rms across the edge {}", edge.rms());
     let (n, moved) = zero_set_motion(&tree, |p| distort(p, sphere(p)), |_| true);
     println!("sphere zero set: {n} crossings, max motion {moved:.4} voxel");
     assert!(n > 1000);

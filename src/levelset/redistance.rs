@@ -12,7 +12,12 @@
 //!    read a snapshot and write a second buffer (Jacobi between tiles), so the result does not
 //!    depend on the thread count; passes repeat until the largest change is below the tolerance,
 //!    and after the first pass only tiles with a changed tile among their 27 neighbours sweep.
-//! 4. The result replaces φ on every level, and the level-of-detail values are restricted again.
+//! 4. Fine to coarse (`correct_coarse`): each coarser level's refined voxels are frozen at the
+//!    restriction of the finer result, the leaves next to them are set from it, and the other
+//!    leaves are swept again. Next to the finest band those leaves are a least-squares fit that
+//!    makes the linear prolongation into the band's halo ring continue the band's values
+//!    (`fit_band_edge`), because every difference across the band's edge reads them there.
+//! 5. The result replaces φ on every level, and the level-of-detail values are restricted again.
 
 use super::LevelSetError;
 use crate::math::{prolongation_weights, voxel_index, voxel_local, I64Vec3, Interp, TILE_VOXELS};
@@ -36,6 +41,12 @@ pub struct RedistanceOptions {
     /// other leaves swept again). The finest level is the same either way; without it the
     /// coarse leaves around a band keep their own, coarser interface estimate.
     pub correct_coarse: bool,
+    /// With `correct_coarse`: fit the leaves next to the finest band so that the linear
+    /// prolongation into the band's halo ring continues the band's values (least squares over
+    /// the ring voxels), instead of the linear expansion of the nearest refined voxel. This is
+    /// what differences across the band's edge read (6.4 % → 4.4 % worst |∇φ| − 1 on the
+    /// distorted sphere of tests/levelset.rs).
+    pub fit_band_edge: bool,
 }
 
 impl Default for RedistanceOptions {
@@ -44,6 +55,7 @@ impl Default for RedistanceOptions {
             tolerance: 1e-4,
             max_passes: 500,
             correct_coarse: true,
+            fit_band_edge: true,
         }
     }
 }
@@ -204,14 +216,27 @@ fn run(
                 })
                 .collect::<Result<_, TreeError>>()?
         };
-        let masks: Vec<u128> = restricted
-            .iter()
-            .zip(&interface[l])
-            .map(|((_, c), f)| c | f)
+        // Then the leaves next to refined voxels are fitted so that the prolongation into the
+        // finer tiles' halo rings continues the finer result (see `fit_band_edge`).
+        let refined: Vec<u128> = (0..restricted.len())
+            .map(|i| tree.topology().child_mask(TileId::new(ul, i as u32)))
+            .collect::<Result<_, _>>()?;
+        let (mut coarse, edge): (Vec<Block<f32>>, Vec<u128>) = restricted.into_iter().unzip();
+        // Only next to the finest band: at coarser levels the rings are themselves coarse, a
+        // leaf's 25-voxel ring faces span kinks of φ that extrapolation cannot cross, and the
+        // linear expansion is the better value (exact for planes; the fit made the box's level
+        // 0 worse, 0.0003 → 0.10 voxel).
+        let fitted = if l + 2 == corrected && opts.fit_band_edge {
+            fit_band_edge(tree, a_name, ul, &refined, &interface[l], &mut coarse)?
+        } else {
+            vec![0; coarse.len()]
+        };
+        let masks: Vec<u128> = (0..coarse.len())
+            .map(|i| edge[i] | fitted[i] | interface[l][i])
             .collect();
         {
             let a = tree.channel_mut::<f32>(a_name)?;
-            for (blk, (v, _)) in a.level_mut(ul).iter_mut().zip(restricted) {
+            for (blk, v) in a.level_mut(ul).iter_mut().zip(coarse) {
                 *blk = v;
             }
         }
@@ -298,6 +323,260 @@ fn band_edge_values(
         }
     }
     Ok(set)
+}
+
+/// Damped Jacobi iterations of the band-edge fit (ω, count). Measured on the distorted sphere
+/// (docs/levelset.md): the residual stops changing after about ten.
+const FIT_OMEGA: f64 = 0.5;
+const FIT_ITERATIONS: usize = 12;
+
+/// Sets the leaves of level `l` next to refined voxels (not refined, not interface-frozen;
+/// `coarse` holds level `l` with its refined voxels at the restriction of level `l + 1`) to the
+/// least-squares fit of the finer level's continuation: every face-ring voxel of a level-`l + 1`
+/// tile without a same-level neighbour on that side is the linear prolongation of 2×2×2 (or
+/// fewer) values of `coarse`, and should equal the finer values extrapolated linearly across
+/// the face (`2φ₀ − φ₁`, the one-sided difference continued, second order). A coarse value
+/// cannot make the prolongation exact — its tangential interpolation error is fixed by the
+/// curvature — but the fit centres that error instead of adding it to the coarse level's own,
+/// which is what differences across the band's edge read. Damped Jacobi on the normal
+/// equations, parallel over tiles in two gather phases (ring residuals per finer tile, then
+/// the update per coarse tile), so the result does not depend on the thread count. Returns
+/// the voxels that some ring voxel reads (their values are the fit and must stay frozen); a
+/// fit that would change a leaf's sign keeps the old value.
+fn fit_band_edge(
+    tree: &TileTree,
+    a_name: &str,
+    l: u8,
+    refined: &[u128],
+    interface: &[u128],
+    coarse: &mut [Block<f32>],
+) -> Result<Vec<u128>, TreeError> {
+    let topo = tree.topology();
+    let fine = tree.channel::<f32>(a_name)?.level(l + 1);
+    let candidates: Vec<u128> = (0..coarse.len())
+        .map(|i| {
+            let near = topo.near_finer(TileId::new(l, i as u32))?;
+            Ok(near & !refined[i] & !interface[i])
+        })
+        .collect::<Result<_, TreeError>>()?;
+    let start: Vec<Block<f32>> = coarse.to_vec();
+    let mut observed = vec![0u128; coarse.len()];
+    for it in 0..FIT_ITERATIONS {
+        let residuals: Vec<Ring> = (0..fine.len())
+            .into_par_iter()
+            .map(|i| ring_residuals(topo, fine, coarse, TileId::new(l + 1, i as u32)))
+            .collect::<Result<_, TreeError>>()?;
+        let updated: Vec<(Block<f32>, u128)> = coarse
+            .par_iter()
+            .enumerate()
+            .map(|(i, blk)| {
+                let id = TileId::new(l, i as u32);
+                fit_tile(topo, &residuals, id, candidates[i], blk)
+            })
+            .collect::<Result<_, TreeError>>()?;
+        for (i, (blk, seen)) in updated.into_iter().enumerate() {
+            coarse[i] = blk;
+            if it == 0 {
+                observed[i] = seen;
+            }
+        }
+    }
+    for (i, blk) in coarse.iter_mut().enumerate() {
+        let mut m = observed[i];
+        while m != 0 {
+            let v = m.trailing_zeros() as usize;
+            m &= m - 1;
+            let (new, old) = (blk[v], start[i][v]);
+            if !new.is_finite() || (new < 0.0) != (old < 0.0) || new == 0.0 {
+                blk[v] = old;
+            }
+        }
+    }
+    Ok(observed)
+}
+
+/// Residuals (target − prolongation) of a tile's face-ring voxels, `[face][u][w]` with face
+/// `2·axis + (side > 0)` and `u`, `w` the local coordinates on the next two axes; NaN where the
+/// ring voxel lies at the domain's edge or reads no usable value. Faces with a same-level
+/// neighbour have none (`faces` bit clear).
+struct Ring {
+    /// Bit `face`: the face has observations.
+    faces: u8,
+    r: [f32; 150],
+}
+
+/// Level-`l` value at `q + d` (`q` local to tile `id`, `d` a 26-offset): the tile and voxel.
+#[inline]
+fn neighbour_voxel(nb: &[u32; 27], q: I64Vec3, d: I64Vec3) -> Option<(u32, usize)> {
+    let p = q + d;
+    let t = I64Vec3::new(p.x.div_euclid(5), p.y.div_euclid(5), p.z.div_euclid(5));
+    let tile = nb[crate::tree::neighbor_slot(t)];
+    let pl = p - t * 5;
+    (tile != crate::tree::NONE).then(|| (tile, voxel_index(pl.x, pl.y, pl.z)))
+}
+
+fn ring_residuals(
+    topo: &Topology,
+    fine: &[Block<f32>],
+    coarse: &[Block<f32>],
+    id: TileId,
+) -> Result<Ring, TreeError> {
+    let mut out = Ring {
+        faces: 0,
+        r: [f32::NAN; 150],
+    };
+    let own = topo.neighbors(id)?;
+    for face in 0..6 {
+        let mut e = I64Vec3::ZERO;
+        e[face / 2] = if face % 2 == 0 { -1 } else { 1 };
+        if own[crate::tree::neighbor_slot(e)] == crate::tree::NONE {
+            out.faces |= 1 << face;
+        }
+    }
+    if out.faces == 0 {
+        return Ok(out);
+    }
+    let Some((pt, pv)) = topo.parent(id)? else {
+        return Ok(out);
+    };
+    // The parent voxel's 3³ neighbourhood at level l (NaN outside the domain).
+    let pnb = topo.neighbors(pt)?;
+    let pq = voxel_local(pv as usize);
+    let mut n = [f32::NAN; 27];
+    for (k, nv) in n.iter_mut().enumerate() {
+        if let Some((t, v)) = neighbour_voxel(pnb, pq, crate::tree::slot_offset(k)) {
+            *nv = coarse[t as usize][v];
+        }
+    }
+    let f = &fine[id.index as usize];
+    for face in (0..6).filter(|f| out.faces >> f & 1 == 1) {
+        let (a, sgn) = (face / 2, if face % 2 == 0 { -1i64 } else { 1 });
+        let (b1, b2) = ((a + 1) % 3, (a + 2) % 3);
+        let sa = if sgn < 0 { 4 } else { 0 };
+        let wa = prolongation_weights(Interp::Linear, sa);
+        for u in 0..5 {
+            let w1 = prolongation_weights(Interp::Linear, u);
+            for w in 0..5 {
+                let w2 = prolongation_weights(Interp::Linear, w);
+                let mut q0 = I64Vec3::ZERO;
+                q0[a] = if sgn < 0 { 0 } else { 4 };
+                q0[b1] = u as i64;
+                q0[b2] = w as i64;
+                let mut q1 = q0;
+                q1[a] -= sgn;
+                let (f0, f1) = (
+                    f[voxel_index(q0.x, q0.y, q0.z)] as f64,
+                    f[voxel_index(q1.x, q1.y, q1.z)] as f64,
+                );
+                if f0.abs() >= FAR as f64 || f1.abs() >= FAR as f64 {
+                    continue;
+                }
+                let target = 2.0 * f0 - f1;
+                // Members: coarse voxel c = P + sgn·e_a plus offsets; relative to P the offset
+                // along a is sgn + δ_a, tangential δ.
+                let mut value = 0.0f64;
+                for (da, &wta) in wa.iter().enumerate() {
+                    for (d1, &wt1) in w1.iter().enumerate() {
+                        for (d2, &wt2) in w2.iter().enumerate() {
+                            let wt = (wta * wt1 * wt2) as f64;
+                            if wt == 0.0 {
+                                continue;
+                            }
+                            let mut o = I64Vec3::ZERO;
+                            o[a] = sgn + da as i64 - 1;
+                            o[b1] = d1 as i64 - 1;
+                            o[b2] = d2 as i64 - 1;
+                            value += wt * n[crate::tree::neighbor_slot(o)] as f64;
+                        }
+                    }
+                }
+                let r = target - value;
+                if r.is_finite() && value.abs() < FAR as f64 {
+                    out.r[face * 25 + u * 5 + w] = r as f32;
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// One damped Jacobi update of the candidate voxels of a coarse tile from the ring residuals
+/// of the finer tiles around; returns the block and the voxels with at least one observation.
+fn fit_tile(
+    topo: &Topology,
+    residuals: &[Ring],
+    id: TileId,
+    candidates: u128,
+    blk: &Block<f32>,
+) -> Result<(Block<f32>, u128), TreeError> {
+    let mut out = *blk;
+    let mut seen = 0u128;
+    if candidates == 0 {
+        return Ok((out, seen));
+    }
+    let nb = topo.neighbors(id)?;
+    let mut m = candidates;
+    while m != 0 {
+        let v = m.trailing_zeros() as usize;
+        m &= m - 1;
+        let q = voxel_local(v);
+        let (mut num, mut den) = (0.0f64, 0.0f64);
+        for k in 0..27 {
+            if k == 13 {
+                continue;
+            }
+            let d = crate::tree::slot_offset(k);
+            let Some((t, pv)) = neighbour_voxel(nb, q, d) else {
+                continue;
+            };
+            let Some(child) = topo.child(TileId::new(id.level, t), pv as u8)? else {
+                continue;
+            };
+            let ring = &residuals[child.index as usize];
+            // The leaf relative to the refined voxel P.
+            let o = -d;
+            for a in 0..3 {
+                let (b1, b2) = ((a + 1) % 3, (a + 2) % 3);
+                for sgn in [-1i64, 1] {
+                    let da = o[a] - sgn + 1;
+                    if !(0..3).contains(&da) {
+                        continue;
+                    }
+                    let sa = if sgn < 0 { 4 } else { 0 };
+                    let wa = prolongation_weights(Interp::Linear, sa)[da as usize];
+                    if wa == 0.0 {
+                        continue;
+                    }
+                    let face = 2 * a + (sgn > 0) as usize;
+                    if ring.faces >> face & 1 == 0 {
+                        continue;
+                    }
+                    let (i1, i2) = ((o[b1] + 1) as usize, (o[b2] + 1) as usize);
+                    for u in 0..5 {
+                        let w1 = prolongation_weights(Interp::Linear, u)[i1];
+                        if w1 == 0.0 {
+                            continue;
+                        }
+                        for w in 0..5 {
+                            let w2 = prolongation_weights(Interp::Linear, w)[i2];
+                            let r = ring.r[face * 25 + u * 5 + w];
+                            if w2 == 0.0 || r.is_nan() {
+                                continue;
+                            }
+                            let wt = (wa * w1 * w2) as f64;
+                            num += wt * r as f64;
+                            den += wt * wt;
+                        }
+                    }
+                }
+            }
+        }
+        if den > 0.0 {
+            out[v] = (out[v] as f64 + FIT_OMEGA * num / den) as f32;
+            seen |= 1 << v;
+        }
+    }
+    Ok((out, seen))
 }
 
 /// Sweeps level `l` of channel `a` (with `b` as the second buffer) until no voxel changes by
