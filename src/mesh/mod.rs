@@ -26,8 +26,11 @@
 //! ```
 
 use crate::io::TriMesh;
-use crate::math::{floor_div3, pow5, voxel_local, DVec3, I64Vec3, Interp, Vec3, TILE};
-use crate::tree::{build_halo, CoordHasher, Halo, TileId, TileTree, Topology, TreeError};
+use crate::math::{
+    floor_div3, pow5, prolongation_weights, voxel_index, voxel_local, DVec3, I64Vec3, Interp, Vec3,
+    TILE,
+};
+use crate::tree::{build_halo, Channel, CoordHasher, Halo, TileId, TileTree, Topology, TreeError};
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::fmt;
@@ -303,7 +306,7 @@ pub fn extract_surface(
         .par_iter()
         .map_init(
             || tree.accessor::<f32>(name).expect("channel checked"),
-            |acc, &(l, v)| coarse_voxel(topo, &lat, finest, l, v, acc, iso),
+            |acc, &(l, v)| coarse_voxel(ch, topo, &lat, finest, l, v, acc, iso),
         )
         .collect();
 
@@ -440,7 +443,117 @@ fn owns(topo: &Topology, finest: u8, tc: I64Vec3, m: I64Vec3) -> bool {
     false
 }
 
+/// The level-`k` field (`Accessor::value_at(k, p, Linear)`, bit for bit) on the box
+/// `lo..=hi` of level-`k` voxels, for boxes in or next to the footprint of a level-`l` leaf:
+/// stored values where a level-`k` tile exists, otherwise the linear prolongation of the
+/// level-`k − 1` box around it (computed once for the whole box), and `value_at` at level `l`
+/// itself. This replaces one recursive `value_at` per footprint corner (8 coarser lookups per
+/// level, each a hash) by one pass per level.
+struct FieldBox {
+    lo: I64Vec3,
+    dim: I64Vec3,
+    vals: Vec<f32>,
+}
+
+impl FieldBox {
+    #[inline]
+    fn get(&self, p: I64Vec3) -> f32 {
+        let r = p - self.lo;
+        self.vals[((r.z * self.dim.y + r.y) * self.dim.x + r.x) as usize]
+    }
+
+    fn new(
+        ch: &Channel<f32>,
+        topo: &Topology,
+        acc: &mut crate::tree::Accessor<'_, f32>,
+        l: u8,
+        k: u8,
+        lo: I64Vec3,
+        hi: I64Vec3,
+    ) -> Self {
+        let dim = hi - lo + I64Vec3::ONE;
+        let mut vals = Vec::with_capacity((dim.x * dim.y * dim.z) as usize);
+        if k == l {
+            for z in lo.z..=hi.z {
+                for y in lo.y..=hi.y {
+                    for x in lo.x..=hi.x {
+                        vals.push(acc.value_at(l, I64Vec3::new(x, y, z), Interp::Linear));
+                    }
+                }
+            }
+            return Self { lo, dim, vals };
+        }
+        let (tlo, thi) = (floor_div3(lo, TILE), floor_div3(hi, TILE));
+        let parent = Self::new(
+            ch,
+            topo,
+            acc,
+            l,
+            k - 1,
+            tlo - I64Vec3::ONE,
+            thi + I64Vec3::ONE,
+        );
+        let tdim = thi - tlo + I64Vec3::ONE;
+        let mut tiles = Vec::with_capacity((tdim.x * tdim.y * tdim.z) as usize);
+        for z in tlo.z..=thi.z {
+            for y in tlo.y..=thi.y {
+                for x in tlo.x..=thi.x {
+                    tiles.push(topo.find_tile(k, I64Vec3::new(x, y, z)).map(|t| t.index));
+                }
+            }
+        }
+        let level = ch.level(k);
+        for z in lo.z..=hi.z {
+            for y in lo.y..=hi.y {
+                for x in lo.x..=hi.x {
+                    let p = I64Vec3::new(x, y, z);
+                    let tc = floor_div3(p, TILE);
+                    let r = tc - tlo;
+                    let s = p - tc * TILE;
+                    vals.push(
+                        match tiles[((r.z * tdim.y + r.y) * tdim.x + r.x) as usize] {
+                            Some(i) => level[i as usize][voxel_index(s.x, s.y, s.z)],
+                            None => prolong_linear(s, |d| parent.get(tc + d)),
+                        },
+                    );
+                }
+            }
+        }
+        Self { lo, dim, vals }
+    }
+}
+
+/// The linear prolongation of `tree::halo` (same weights, same order of operations, so the
+/// same bits): fine voxel at local position `s` from the 3³ coarse values around its parent.
+#[inline]
+fn prolong_linear(s: I64Vec3, get: impl Fn(I64Vec3) -> f32) -> f32 {
+    let wx = prolongation_weights(Interp::Linear, s.x as usize);
+    let wy = prolongation_weights(Interp::Linear, s.y as usize);
+    let wz = prolongation_weights(Interp::Linear, s.z as usize);
+    let mut a = 0.0f32;
+    for (k, &z) in wz.iter().enumerate() {
+        if z == 0.0 {
+            continue;
+        }
+        for (j, &y) in wy.iter().enumerate() {
+            if y == 0.0 {
+                continue;
+            }
+            for (i, &x) in wx.iter().enumerate() {
+                if x == 0.0 {
+                    continue;
+                }
+                let d = I64Vec3::new(i as i64 - 1, j as i64 - 1, k as i64 - 1);
+                a += z * y * x * get(d);
+            }
+        }
+    }
+    a
+}
+
+#[allow(clippy::too_many_arguments)]
 fn coarse_voxel(
+    ch: &Channel<f32>,
     topo: &Topology,
     lat: &Lattice,
     finest: u8,
@@ -452,35 +565,127 @@ fn coarse_voxel(
     let mut patch = Patch::default();
     let n = pow5((finest - l) as u32);
     let o = v * n;
-    // Every lattice corner of the footprint (plus one layer) evaluated once.
-    let w = (n + 1) as usize;
-    let mut vals = vec![0f32; w * w * w];
-    for z in 0..=n {
-        for y in 0..=n {
-            for x in 0..=n {
-                let i = ((z as usize * w) + y as usize) * w + x as usize;
-                vals[i] = acc.value_at(finest, o + I64Vec3::new(x, y, z), Interp::Linear) - iso;
+    // Every lattice corner of the footprint (plus one layer), prolonged level by level once.
+    let field = FieldBox::new(ch, topo, acc, l, finest, o, o + I64Vec3::splat(n));
+    let (mut below, mut above) = (false, false);
+    for &x in &field.vals {
+        let inside = x - iso < 0.0;
+        below |= inside;
+        above |= !inside;
+    }
+    if !(below && above) {
+        return patch;
+    }
+    // Only the corners of the upper layer can lie in a finest tile (the leaf's own footprint
+    // holds none); a tile table over that layer replaces a hash per corner.
+    let (tlo, thi) = (floor_div3(o, TILE), floor_div3(o + I64Vec3::splat(n), TILE));
+    let tdim = thi - tlo + I64Vec3::ONE;
+    let mut fine_tiles = Vec::with_capacity((tdim.x * tdim.y * tdim.z) as usize);
+    for z in tlo.z..=thi.z {
+        for y in tlo.y..=thi.y {
+            for x in tlo.x..=thi.x {
+                fine_tiles.push(topo.find_tile(finest, I64Vec3::new(x, y, z)).is_some());
             }
         }
     }
+    let in_fine = |p: I64Vec3| {
+        let r = floor_div3(p, TILE) - tlo;
+        fine_tiles[((r.z * tdim.y + r.y) * tdim.x + r.x) as usize]
+    };
     let mut f = [0f32; 8];
     for z in 0..n {
         for y in 0..n {
             for x in 0..n {
                 let m = o + I64Vec3::new(x, y, z);
-                if (0..8).any(|c| {
-                    topo.find_tile(finest, floor_div3(m + corner(c), TILE))
-                        .is_some()
-                }) {
+                let boundary = x == n - 1 || y == n - 1 || z == n - 1;
+                if boundary && (0..8).any(|c| in_fine(m + corner(c))) {
                     continue;
                 }
                 for (c, fc) in f.iter_mut().enumerate() {
-                    let q = I64Vec3::new(x, y, z) + corner(c);
-                    *fc = vals[((q.z as usize * w) + q.y as usize) * w + q.x as usize];
+                    *fc = field.get(m + corner(c)) - iso;
                 }
                 patch.cell(lat, m, &f);
             }
         }
     }
     patch
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tree::{ChannelSpec, Restriction, TreeSpec};
+
+    /// The footprint fields equal `value_at` bit for bit on coarse leaves of levels 1 and 2 of
+    /// a 4-level narrow band (next to finer tiles, so level 1's boxes mix stored level-2 values
+    /// of refined neighbours with prolonged ones), which is what keeps the corner values one
+    /// global function. (Level 0's 126³ footprints would make the test slow.)
+    #[test]
+    fn footprint_field_is_value_at() {
+        let spec = TreeSpec::new(DVec3::ZERO, 1.0, 4).unwrap();
+        let roots: Vec<I64Vec3> = (0..8)
+            .map(|i| I64Vec3::new(i & 1, i >> 1 & 1, i >> 2 & 1))
+            .collect();
+        let c = DVec3::new(5.1, 4.9, 5.2);
+        let sdf = move |p: DVec3| (p - c).length() - 2.7;
+        let tree = {
+            let mut t =
+                TileTree::build(spec, &roots, |v| sdf(v.centre).abs() < 1.1 * v.size).unwrap();
+            t.add_channel(ChannelSpec::new(
+                "phi",
+                3.0f32,
+                Restriction::Mean,
+                Interp::Linear,
+            ))
+            .unwrap();
+            t.fill(|p| (sdf(p) + 0.01 * (7.0 * p.x).sin()) as f32, "phi")
+                .unwrap();
+            t.restrict::<f32>("phi").unwrap();
+            t
+        };
+        let topo = tree.topology();
+        let ch = tree.channel::<f32>("phi").unwrap();
+        let finest = 3;
+        let mut acc = tree.accessor::<f32>("phi").unwrap();
+        let mut reference = tree.accessor::<f32>("phi").unwrap();
+        let mut checked = [0usize; 3];
+        for l in 1..finest {
+            for id in topo.level_tiles(l) {
+                let mask = topo.child_mask(id).unwrap();
+                let o = topo.tile_origin_voxel(id).unwrap();
+                for vi in (0..125).filter(|&vi| mask >> vi & 1 == 0) {
+                    if checked[l as usize] >= 150 {
+                        break;
+                    }
+                    let v = o + voxel_local(vi);
+                    let margin = 3f64.sqrt() * spec.voxel_size(l);
+                    // Leaves next to a refined voxel or near the surface, as the mesher visits.
+                    if !near_surface(&mut acc, l, v, 0.0, margin)
+                        && topo.near_finer(id).unwrap() >> vi & 1 == 0
+                    {
+                        continue;
+                    }
+                    let n = pow5((finest - l) as u32);
+                    let lo = v * n;
+                    let hi = lo + I64Vec3::splat(n);
+                    let field = FieldBox::new(ch, topo, &mut acc, l, finest, lo, hi);
+                    for z in lo.z..=hi.z {
+                        for y in lo.y..=hi.y {
+                            for x in lo.x..=hi.x {
+                                let p = I64Vec3::new(x, y, z);
+                                let want = reference.value_at(finest, p, Interp::Linear);
+                                assert_eq!(
+                                    field.get(p).to_bits(),
+                                    want.to_bits(),
+                                    "level {l} leaf {v} corner {p}"
+                                );
+                            }
+                        }
+                    }
+                    checked[l as usize] += 1;
+                }
+            }
+        }
+        assert!(checked[1..].iter().all(|&c| c >= 150), "{checked:?}");
+    }
 }
