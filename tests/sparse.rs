@@ -218,6 +218,44 @@ fn spgemm_and_galerkin_match_dense_reference() {
     let sym = s.spgemm(&s.transpose()).unwrap();
     assert!(sym.is_symmetric(1e-12));
     assert!(sym.galerkin(&b).unwrap().is_symmetric(1e-12));
+    let want_ab = dense_mul(&da, &db, p1.len(), p2.len(), p3.len());
+    // The product stores exactly the structural non-zeros (i, j) with a_ik b_kj stored for
+    // some k (the symbolic pass sizes the output, the numeric pass fills it), and its local
+    // rows are right: SpMV streams the sparse blocks by them.
+    let (ap, ai, _) = a.to_csr();
+    let (bp, bi, _) = b.to_csr();
+    let mut structural = 0;
+    let mut seen = vec![usize::MAX; p3.len()];
+    for i in 0..p1.len() {
+        for &k in &ai[ap[i]..ap[i + 1]] {
+            for &j in &bi[bp[k]..bp[k + 1]] {
+                if seen[j] != i {
+                    seen[j] = i;
+                    structural += 1;
+                }
+            }
+        }
+    }
+    assert_eq!(c.nnz(), structural, "stored entries of A B");
+    let x: Vec<f64> = (0..p3.len()).map(|_| rng.signed()).collect();
+    let mut y = vec![0.0; p1.len()];
+    c.spmv(&x, &mut y).unwrap();
+    let want_y: Vec<f64> = (0..p1.len())
+        .map(|i| {
+            (0..p3.len())
+                .map(|j| want_ab[i * p3.len() + j] * x[j])
+                .sum()
+        })
+        .collect();
+    assert_close(&y, &want_y, 1e-11, "(A B) x");
+    // A square matrix times itself (both operands the same matrix).
+    let (q, dq) = random_matrix(&mut rng, &p2, &p2, 12);
+    assert_close(
+        &q.spgemm(&q).unwrap().to_dense(),
+        &dense_mul(&dq, &dq, n2, n2, n2),
+        1e-12,
+        "Q Q",
+    );
 }
 
 #[test]

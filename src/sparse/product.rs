@@ -2,7 +2,7 @@
 //! over output block rows: each block row is computed independently from read-only inputs,
 //! so there are no locks and the result is the same at any thread count.
 
-use super::matrix::RowParts;
+use super::vector::zeroed_large;
 use super::{Scalar, SegmentedMatrix, SparseError};
 use rayon::prelude::*;
 
@@ -49,10 +49,10 @@ impl<T: Scalar> SegmentedMatrix<T> {
         }
         let entry_row: Vec<usize> = start.iter().map(|&s| block_entry[s]).collect();
         let lptr_row: Vec<usize> = start.iter().map(|&s| block_lptr[s]).collect();
-        let mut local_ptr = vec![0u16; block_lptr[nnzb]];
-        let mut local_col = vec![0u8; block_entry[nnzb]];
-        let mut local_row = vec![0u8; block_entry[nnzb]];
-        let mut values = vec![T::default(); block_entry[nnzb]];
+        let mut local_ptr = zeroed_large::<u16>(block_lptr[nnzb]);
+        let mut local_col = zeroed_large::<u8>(block_entry[nnzb]);
+        let mut local_row = zeroed_large::<u8>(block_entry[nnzb]);
+        let mut values = zeroed_large::<T>(block_entry[nnzb]);
         let out = OutRows {
             local_ptr: &mut local_ptr,
             local_col: &mut local_col,
@@ -67,21 +67,23 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 let blk = self.block(b, self.rows.size(i));
                 let n = blk.values.len();
                 let ptr = &mut o.local_ptr[q * (nr + 1)..(q + 1) * (nr + 1)];
+                // Counts shifted by two and summed, so that `ptr[c + 1]` is the fill cursor
+                // of output row c and ends as its end: no separate cursor array.
                 for &c in blk.local_col {
-                    ptr[c as usize + 1] += 1;
+                    if let Some(p) = ptr.get_mut(c as usize + 2) {
+                        *p += 1;
+                    }
                 }
-                for r in 0..nr {
-                    ptr[r + 1] += ptr[r];
+                for r in 2..nr + 1 {
+                    ptr[r] += ptr[r - 1];
                 }
-                let mut next = [0u16; 126];
-                next[..nr + 1].copy_from_slice(ptr);
                 let lc = &mut o.local_col[base..base + n];
                 let lr = &mut o.local_row[base..base + n];
                 let vs = &mut o.values[base..base + n];
                 let e0 = self.block_entry[b];
                 let src_rows = &self.local_row[e0..e0 + n];
                 for ((&r, &c), &w) in src_rows.iter().zip(blk.local_col).zip(blk.values) {
-                    let slot = &mut next[c as usize];
+                    let slot = &mut ptr[c as usize + 1];
                     let p = *slot as usize;
                     *slot += 1;
                     if let (Some(lc), Some(lr), Some(vs)) =
@@ -112,6 +114,15 @@ impl<T: Scalar> SegmentedMatrix<T> {
     /// `C = A B` (Gustavson's row-by-row product, in parallel over block rows of `A`, f64
     /// accumulation in a fixed order). The column partition of `A` must equal the row
     /// partition of `B`.
+    ///
+    /// Two passes over the block rows of `A`. The symbolic pass counts the entries of every
+    /// output block with bit masks: each row of `B` is summarised by one 128-bit column mask
+    /// per block it touches (for a 7-point stencil: the diagonal block plus one per tile face
+    /// the cell lies on, about 2 instead of its 7 entries), so counting costs a fraction of
+    /// the product. Both passes walk the rows of `A` and `B` merged across their blocks
+    /// (row-major copies built once, in parallel), so no empty local row is visited. The output arrays are then
+    /// laid out once and the numeric pass writes every block row in place, block-major, with
+    /// no intermediate copy.
     pub fn spgemm(&self, b: &SegmentedMatrix<T>) -> Result<SegmentedMatrix<T>, SparseError> {
         if self.cols != b.rows {
             return Err(SparseError::DimensionMismatch {
@@ -121,184 +132,258 @@ impl<T: Scalar> SegmentedMatrix<T> {
             });
         }
         // Merged rows address a block by a 24-bit position in its block row.
-        if let Some(k) = (0..b.rows.num_blocks())
-            .find(|&k| b.block_row_ptr[k + 1] - b.block_row_ptr[k] >= 1 << 24)
-        {
-            return Err(SparseError::IndexOutOfRange {
-                what: "SpGEMM: stored blocks in a block row of B (at most 2^24)",
-                index: k,
-                len: 1 << 24,
-            });
+        for (m, what) in [
+            (
+                b,
+                "SpGEMM: stored blocks in a block row of B (at most 2^24)",
+            ),
+            (
+                self,
+                "SpGEMM: stored blocks in a block row of A (at most 2^24)",
+            ),
+        ] {
+            if let Some(k) = (0..m.rows.num_blocks())
+                .find(|&k| m.block_row_ptr[k + 1] - m.block_row_ptr[k] >= 1 << 24)
+            {
+                return Err(SparseError::IndexOutOfRange {
+                    what,
+                    index: k,
+                    len: 1 << 24,
+                });
+            }
         }
-        // B's rows merged across the blocks of each block row (a transient row-major copy:
-        // per entry the block position and local column packed in a u32, and the value), so
-        // the product walks one contiguous list per B row as a plain CSR product would.
         let merged: Vec<MergedRows> = (0..b.rows.num_blocks())
             .into_par_iter()
-            .map(|k| {
-                let nk = b.rows.size(k);
-                let nnz = b.block_entry[b.block_row_ptr[k + 1]] - b.block_entry[b.block_row_ptr[k]];
-                let mut m = MergedRows {
-                    ptr: Vec::with_capacity(nk + 1),
-                    key: Vec::with_capacity(nnz),
-                    val: Vec::with_capacity(nnz),
-                };
-                m.ptr.push(0);
-                for c in 0..nk {
-                    for (q, blk) in b.block_row(k).enumerate() {
-                        let (cs, vs) = blk.row(c);
-                        for (&c2, &w) in cs.iter().zip(vs) {
-                            m.key.push(((q as u32) << 8) | c2 as u32);
-                            m.val.push(w.to_f64());
-                        }
-                    }
-                    m.ptr.push(m.key.len() as u32);
-                }
-                m
-            })
+            .map(|k| MergedRows::new(b, k))
             .collect();
-        let parts: Vec<RowParts<T>> = (0..self.rows.num_blocks())
+        let same = std::ptr::eq(self, b);
+        let merged_a: Vec<MergedRows> = if same {
+            Vec::new()
+        } else {
+            (0..self.rows.num_blocks())
+                .into_par_iter()
+                .map(|i| MergedRows::new(self, i))
+                .collect()
+        };
+        let merged_a = if same { &merged } else { &merged_a };
+        let plans: Vec<RowPlan> = (0..self.rows.num_blocks())
             .into_par_iter()
             .map_init(Scratch::default, |s, i| {
-                self.spgemm_block_row(b, &merged, i, s)
+                self.spgemm_plan(b, &merged_a[i], &merged, i, s)
             })
             .collect();
-        Ok(SegmentedMatrix::from_parts(
-            self.rows.clone(),
-            b.cols.clone(),
-            parts,
-        ))
+        // Output layout from the counts.
+        let nbr = self.rows.num_blocks();
+        let mut block_row_ptr = Vec::with_capacity(nbr + 1);
+        let mut block_col = Vec::new();
+        let mut block_entry = vec![0usize];
+        let mut block_lptr = vec![0usize];
+        let mut entry_row = Vec::with_capacity(nbr + 1);
+        let mut lptr_row = Vec::with_capacity(nbr + 1);
+        block_row_ptr.push(0);
+        for (i, plan) in plans.iter().enumerate() {
+            entry_row.push(*block_entry.last().unwrap_or(&0));
+            lptr_row.push(*block_lptr.last().unwrap_or(&0));
+            let stride = self.rows.size(i) + 1;
+            for (&j, &n) in plan.cand.iter().zip(&plan.count) {
+                if n > 0 {
+                    block_col.push(j);
+                    block_entry.push(block_entry.last().unwrap_or(&0) + n as usize);
+                    block_lptr.push(block_lptr.last().unwrap_or(&0) + stride);
+                }
+            }
+            block_row_ptr.push(block_col.len());
+        }
+        entry_row.push(*block_entry.last().unwrap_or(&0));
+        lptr_row.push(*block_lptr.last().unwrap_or(&0));
+        let nnz = entry_row[nbr];
+        let mut local_ptr = zeroed_large::<u16>(lptr_row[nbr]);
+        let mut local_col = zeroed_large::<u8>(nnz);
+        let mut local_row = zeroed_large::<u8>(nnz);
+        let mut values = zeroed_large::<T>(nnz);
+        let out = OutRows {
+            local_ptr: &mut local_ptr,
+            local_col: &mut local_col,
+            local_row: &mut local_row,
+            values: &mut values,
+        };
+        out.for_each(&lptr_row, &entry_row, 0, nbr, 0, 0, &|i, o| {
+            SCRATCH.with(|s| {
+                self.spgemm_numeric(&merged_a[i], &merged, &plans[i], i, o, &mut s.borrow_mut())
+            })
+        });
+        Ok(SegmentedMatrix {
+            rows: self.rows.clone(),
+            cols: b.cols.clone(),
+            block_row_ptr,
+            block_col,
+            block_entry,
+            block_lptr,
+            local_ptr,
+            local_col,
+            local_row,
+            values,
+        })
     }
 
-    fn spgemm_block_row(
+    /// Symbolic pass of block row `i`: the candidate output block columns, the slot of every
+    /// B block met, and the number of entries of every candidate block.
+    fn spgemm_plan(
         &self,
         b: &SegmentedMatrix<T>,
+        ma: &MergedRows,
         merged: &[MergedRows],
         i: usize,
         s: &mut Scratch,
-    ) -> RowParts<T> {
+    ) -> RowPlan {
         let nr = self.rows.size(i);
-        let a_blocks = self.block_row_ptr[i]..self.block_row_ptr[i + 1];
-        // Symbolic phase on blocks: the output block columns.
-        s.jcols.clear();
-        for ab in a_blocks.clone() {
-            let k = self.block_col[ab] as usize;
-            s.jcols
-                .extend_from_slice(&b.block_col[b.block_row_ptr[k]..b.block_row_ptr[k + 1]]);
+        let a_cols = &self.block_col[self.block_row_ptr[i]..self.block_row_ptr[i + 1]];
+        let mut cand = Vec::new();
+        for &k in a_cols {
+            let k = k as usize;
+            cand.extend_from_slice(&b.block_col[b.block_row_ptr[k]..b.block_row_ptr[k + 1]]);
         }
-        s.jcols.sort_unstable();
-        s.jcols.dedup();
-        let m = s.jcols.len();
-        s.soff.clear();
-        s.soff.push(0);
-        for &j in &s.jcols {
-            s.soff
-                .push(s.soff.last().unwrap() + b.cols.size(j as usize) as u32);
-        }
-        let width = *s.soff.last().unwrap() as usize;
-        let words = width.div_ceil(64);
-        if s.acc.len() < width {
-            s.acc.resize(width, 0.0);
-        }
-        if s.bits.len() < words {
-            s.bits.resize(words, 0);
-        }
-        // Every A block of this block row, and for each the B blocks it meets with their
-        // accumulator column offsets (built once per block row, not per entry).
-        let mut arefs = Vec::with_capacity(a_blocks.len());
-        let mut brefs = Vec::new();
-        let mut bstart = Vec::with_capacity(a_blocks.len() + 1);
-        for ab in a_blocks.clone() {
-            let k = self.block_col[ab] as usize;
-            arefs.push((k, self.block(ab, nr)));
-            bstart.push(brefs.len());
-            for bb in b.block_row_ptr[k]..b.block_row_ptr[k + 1] {
-                let slot = s.jcols.binary_search(&b.block_col[bb]).unwrap_or(0);
-                brefs.push(s.soff[slot] as usize);
+        cand.sort_unstable();
+        cand.dedup();
+        let m = cand.len();
+        let mut slot = Vec::new();
+        let mut slot_start = Vec::with_capacity(a_cols.len() + 1);
+        for &k in a_cols {
+            let k = k as usize;
+            slot_start.push(slot.len() as u32);
+            for &j in &b.block_col[b.block_row_ptr[k]..b.block_row_ptr[k + 1]] {
+                slot.push(cand.binary_search(&j).unwrap_or(0) as u32);
             }
         }
-        bstart.push(brefs.len());
-        // Numeric phase, one local row at a time; entries are kept row-major in `tmp`.
-        // The touched columns of a row are marked in a bitmap over the accumulator, which
-        // then yields them in increasing order (no sort) and is cleared as it is read.
+        slot_start.push(slot.len() as u32);
+        let mut count = vec![0u32; m];
+        s.bits.clear();
+        s.bits.resize(m, [0; 2]);
+        for r in 0..nr {
+            s.touched.clear();
+            for ea in ma.ptr[r] as usize..ma.ptr[r + 1] as usize {
+                let key = ma.key[ea];
+                let q = (key >> 8) as usize;
+                let c = (key & 0xff) as usize;
+                let mb = &merged[a_cols[q] as usize];
+                let sl = &slot[slot_start[q] as usize..slot_start[q + 1] as usize];
+                for mi in mb.mptr[c] as usize..mb.mptr[c + 1] as usize {
+                    let t = sl[mb.mq[mi] as usize] as usize;
+                    let w = &mut s.bits[t];
+                    if w[0] | w[1] == 0 {
+                        s.touched.push(t as u32);
+                    }
+                    w[0] |= mb.mbits[mi][0];
+                    w[1] |= mb.mbits[mi][1];
+                }
+            }
+            for &t in &s.touched {
+                let w = &mut s.bits[t as usize];
+                count[t as usize] += w[0].count_ones() + w[1].count_ones();
+                *w = [0; 2];
+            }
+        }
+        RowPlan {
+            cand,
+            count,
+            slot,
+            slot_start,
+        }
+    }
+
+    /// Numeric pass of block row `i`, written in place into its output slices.
+    fn spgemm_numeric(
+        &self,
+        ma: &MergedRows,
+        merged: &[MergedRows],
+        plan: &RowPlan,
+        i: usize,
+        o: OutRows<'_, T>,
+        s: &mut Scratch,
+    ) {
+        let nr = self.rows.size(i);
+        let a_cols = &self.block_col[self.block_row_ptr[i]..self.block_row_ptr[i + 1]];
+        let m = plan.cand.len();
+        // Entry cursor of every slot (relative to the block row), and its output block.
+        s.cursor.clear();
+        s.base.clear();
+        s.out_slots.clear();
+        let mut e = 0usize;
+        for (t, &n) in plan.count.iter().enumerate() {
+            s.cursor.push(e);
+            s.base.push(e);
+            if n > 0 {
+                s.out_slots.push(t as u32);
+            }
+            e += n as usize;
+        }
+        s.bits.clear();
+        s.bits.resize(m, [0; 2]);
+        if s.acc.len() < 128 * m {
+            s.acc.resize(128 * m, 0.0);
+        }
         let Scratch {
             acc,
             bits,
-            tmp,
-            row_start,
-            ..
-        } = &mut *s;
-        tmp.clear();
-        row_start.clear();
-        let bits = &mut bits[..words];
+            touched,
+            cursor,
+            base,
+            out_slots,
+        } = s;
+        let OutRows {
+            local_ptr: lp,
+            local_col: lc,
+            local_row: lr,
+            values: vs,
+        } = o;
         for r in 0..nr {
-            row_start.push(tmp.len());
-            for (ka, (k, ablk)) in arefs.iter().enumerate() {
-                let (acs, avs) = ablk.row(r);
-                let bs = &brefs[bstart[ka]..bstart[ka + 1]];
-                let mb = &merged[*k];
-                for (&c, &v) in acs.iter().zip(avs) {
-                    let v = v.to_f64();
-                    let c = c as usize;
-                    let (e0, e1) = (mb.ptr[c] as usize, mb.ptr[c + 1] as usize);
-                    for (&key, &w) in mb.key[e0..e1].iter().zip(&mb.val[e0..e1]) {
-                        let idx = bs[(key >> 8) as usize] + (key & 0xff) as usize;
-                        let p = v * w;
-                        let (word, bit) = (idx >> 6, 1u64 << (idx & 63));
-                        if bits[word] & bit == 0 {
-                            bits[word] |= bit;
-                            acc[idx] = p;
-                        } else {
-                            acc[idx] += p;
-                        }
+            touched.clear();
+            for ea in ma.ptr[r] as usize..ma.ptr[r + 1] as usize {
+                let key = ma.key[ea];
+                let v = ma.val[ea];
+                let q = (key >> 8) as usize;
+                let c = (key & 0xff) as usize;
+                let mb = &merged[a_cols[q] as usize];
+                let sl = &plan.slot[plan.slot_start[q] as usize..plan.slot_start[q + 1] as usize];
+                for mi in mb.mptr[c] as usize..mb.mptr[c + 1] as usize {
+                    let t = sl[mb.mq[mi] as usize] as usize;
+                    let w = &mut bits[t];
+                    if w[0] | w[1] == 0 {
+                        touched.push(t as u32);
+                    }
+                    w[0] |= mb.mbits[mi][0];
+                    w[1] |= mb.mbits[mi][1];
+                }
+                let (e0, e1) = (mb.ptr[c] as usize, mb.ptr[c + 1] as usize);
+                for (&key, &w) in mb.key[e0..e1].iter().zip(&mb.val[e0..e1]) {
+                    let idx = ((sl[(key >> 8) as usize] as usize) << 7) | (key & 0x7f) as usize;
+                    acc[idx] += v * w;
+                }
+            }
+            for &t in touched.iter() {
+                let t = t as usize;
+                let mut p = cursor[t];
+                for (half, &word) in bits[t].iter().enumerate() {
+                    let mut x = word;
+                    while x != 0 {
+                        let c = (half << 6) | x.trailing_zeros() as usize;
+                        let idx = (t << 7) | c;
+                        lc[p] = c as u8;
+                        lr[p] = r as u8;
+                        vs[p] = T::from_f64(acc[idx]);
+                        acc[idx] = 0.0;
+                        p += 1;
+                        x &= x - 1;
                     }
                 }
+                bits[t] = [0; 2];
+                cursor[t] = p;
             }
-            for (wi, word) in bits.iter_mut().enumerate() {
-                let mut x = *word;
-                while x != 0 {
-                    let idx = wi * 64 + x.trailing_zeros() as usize;
-                    tmp.push((idx as u32, acc[idx]));
-                    x &= x - 1;
-                }
-                *word = 0;
+            for (q, &t) in out_slots.iter().enumerate() {
+                let t = t as usize;
+                lp[q * (nr + 1) + r + 1] = (cursor[t] - base[t]) as u16;
             }
         }
-        row_start.push(tmp.len());
-        // Reorder the row-major entries into block-major per-block CSR. Within a row the
-        // entries are sorted by accumulator index, so those of each output block come in
-        // increasing block order: one cursor per row walks through them block by block.
-        let mut parts = RowParts::new();
-        parts.local_col.reserve(tmp.len());
-        parts.values.reserve(tmp.len());
-        s.cursor.clear();
-        s.cursor.extend_from_slice(&s.row_start[..nr]);
-        for slot in 0..m {
-            let (lo, hi) = (s.soff[slot], s.soff[slot + 1]);
-            let first = parts.values.len();
-            let ptr_start = parts.local_ptr.len();
-            parts.local_ptr.push(0);
-            for r in 0..nr {
-                let end = s.row_start[r + 1];
-                let mut p = s.cursor[r];
-                while p < end && s.tmp[p].0 < hi {
-                    let (idx, v) = s.tmp[p];
-                    parts.local_col.push((idx - lo) as u8);
-                    parts.values.push(T::from_f64(v));
-                    p += 1;
-                }
-                s.cursor[r] = p;
-                parts.local_ptr.push((parts.values.len() - first) as u16);
-            }
-            let n = parts.values.len() - first;
-            if n == 0 {
-                parts.local_ptr.truncate(ptr_start);
-            } else {
-                parts.block_col.push(s.jcols[slot]);
-                parts.block_nnz.push(n);
-            }
-        }
-        parts
     }
 
     /// The Galerkin product `P^T A P` (with `self` = A), built from [`Self::transpose`] and two
@@ -393,22 +478,108 @@ impl<T: Send> OutRows<'_, T> {
     }
 }
 
-/// The rows of one block row of B merged across its blocks.
+/// The rows of one block row of B merged across its blocks, with a column mask per row and
+/// touched block for the symbolic pass.
 struct MergedRows {
     ptr: Vec<u32>,
     /// Block position within the block row (high 24 bits) and local column (low 8 bits).
     key: Vec<u32>,
     val: Vec<f64>,
+    /// The masks of row `c` are `mptr[c]..mptr[c + 1]`: block position and 128-bit mask of
+    /// local columns.
+    mptr: Vec<u32>,
+    mq: Vec<u32>,
+    mbits: Vec<[u64; 2]>,
 }
 
-/// Per-thread scratch of the SpGEMM (reused across block rows).
+impl MergedRows {
+    /// Block row `k` of `b`, merged: a counting pass over the blocks' row pointers sizes the
+    /// rows, then each block streams its rows into place (blocks in order, so every merged row
+    /// lists its entries by block, then by column).
+    fn new<T: Scalar>(b: &SegmentedMatrix<T>, k: usize) -> Self {
+        let nk = b.rows.size(k);
+        let blocks = b.block_row_ptr[k]..b.block_row_ptr[k + 1];
+        let mut ptr = vec![0u32; nk + 1];
+        let mut mptr = vec![0u32; nk + 1];
+        for bb in blocks.clone() {
+            let lp = &b.local_ptr[b.block_lptr[bb]..b.block_lptr[bb] + nk + 1];
+            for (c, w) in lp.windows(2).enumerate() {
+                let n = (w[1] - w[0]) as u32;
+                ptr[c + 1] += n;
+                mptr[c + 1] += (n > 0) as u32;
+            }
+        }
+        for c in 0..nk {
+            ptr[c + 1] += ptr[c];
+            mptr[c + 1] += mptr[c];
+        }
+        let nnz = ptr[nk] as usize;
+        let nm = mptr[nk] as usize;
+        let mut key = vec![0u32; nnz];
+        let mut val = vec![0.0f64; nnz];
+        let mut mq = vec![0u32; nm];
+        let mut mbits = vec![[0u64; 2]; nm];
+        let mut cur: Vec<u32> = ptr[..nk].to_vec();
+        let mut mcur: Vec<u32> = mptr[..nk].to_vec();
+        for (q, bb) in blocks.enumerate() {
+            let lp = &b.local_ptr[b.block_lptr[bb]..b.block_lptr[bb] + nk + 1];
+            let e0 = b.block_entry[bb];
+            let e1 = b.block_entry[bb + 1];
+            let lc = &b.local_col[e0..e1];
+            let vs = &b.values[e0..e1];
+            for (c, w) in lp.windows(2).enumerate() {
+                let (s, t) = (w[0] as usize, w[1] as usize);
+                if s == t {
+                    continue;
+                }
+                let mut mask = [0u64; 2];
+                let mut p = cur[c] as usize;
+                for (&c2, &v) in lc[s..t].iter().zip(&vs[s..t]) {
+                    key[p] = ((q as u32) << 8) | c2 as u32;
+                    val[p] = v.to_f64();
+                    mask[(c2 >> 6) as usize & 1] |= 1 << (c2 & 63);
+                    p += 1;
+                }
+                cur[c] = p as u32;
+                let mi = mcur[c] as usize;
+                mq[mi] = q as u32;
+                mbits[mi] = mask;
+                mcur[c] += 1;
+            }
+        }
+        MergedRows {
+            ptr,
+            key,
+            val,
+            mptr,
+            mq,
+            mbits,
+        }
+    }
+}
+
+/// The symbolic result of one output block row.
+struct RowPlan {
+    /// Candidate output block columns (sorted) and the entries of each.
+    cand: Vec<u32>,
+    count: Vec<u32>,
+    /// Slot in `cand` of every B block met, grouped by A block (`slot_start`).
+    slot: Vec<u32>,
+    slot_start: Vec<u32>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
+}
+
+/// Per-thread scratch of the SpGEMM (reused across block rows). `acc` is all zero between
+/// uses: every entry set by a row is reset when the row is read out.
 #[derive(Default)]
 struct Scratch {
-    jcols: Vec<u32>,
-    soff: Vec<u32>,
     acc: Vec<f64>,
-    bits: Vec<u64>,
-    tmp: Vec<(u32, f64)>,
-    row_start: Vec<usize>,
+    bits: Vec<[u64; 2]>,
+    touched: Vec<u32>,
     cursor: Vec<usize>,
+    base: Vec<usize>,
+    out_slots: Vec<u32>,
 }

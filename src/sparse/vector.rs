@@ -95,3 +95,35 @@ where
         );
     }
 }
+
+/// Output arrays at least this large (in bytes) ask for transparent huge pages.
+const HUGE_MIN_BYTES: usize = 4 << 20;
+
+/// `n` default (zero) values, in memory the kernel may back with transparent huge pages.
+pub(crate) fn zeroed_large<T: Clone + Default>(n: usize) -> Vec<T> {
+    let v = vec![T::default(); n];
+    advise_huge(&v);
+    v
+}
+
+#[cfg(target_os = "linux")]
+fn advise_huge<T>(v: &[T]) {
+    const HUGE: usize = 2 << 20;
+    let bytes = std::mem::size_of_val(v);
+    if bytes < HUGE_MIN_BYTES {
+        return;
+    }
+    let start = v.as_ptr() as usize;
+    let lo = start.div_ceil(HUGE) * HUGE;
+    let hi = (start + bytes) / HUGE * HUGE;
+    if hi > lo {
+        // SAFETY: the range lies inside the live allocation of `v`; MADV_HUGEPAGE is advice
+        // only (it never changes the contents) and a failure is harmless, so it is ignored.
+        unsafe {
+            libc::madvise(lo as *mut libc::c_void, hi - lo, libc::MADV_HUGEPAGE);
+        }
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn advise_huge<T>(_: &[T]) {}
