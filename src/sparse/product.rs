@@ -152,12 +152,12 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 });
             }
         }
-        let merged: Vec<MergedRows> = (0..b.rows.num_blocks())
+        let merged: Vec<MergedRows<T>> = (0..b.rows.num_blocks())
             .into_par_iter()
             .map(|k| MergedRows::new(b, k))
             .collect();
         let same = std::ptr::eq(self, b);
-        let merged_a: Vec<MergedRows> = if same {
+        let merged_a: Vec<MergedRows<T>> = if same {
             Vec::new()
         } else {
             (0..self.rows.num_blocks())
@@ -231,8 +231,8 @@ impl<T: Scalar> SegmentedMatrix<T> {
     fn spgemm_plan(
         &self,
         b: &SegmentedMatrix<T>,
-        ma: &MergedRows,
-        merged: &[MergedRows],
+        ma: &MergedRows<T>,
+        merged: &[MergedRows<T>],
         i: usize,
         s: &mut Scratch,
     ) -> RowPlan {
@@ -294,8 +294,8 @@ impl<T: Scalar> SegmentedMatrix<T> {
     /// Numeric pass of block row `i`, written in place into its output slices.
     fn spgemm_numeric(
         &self,
-        ma: &MergedRows,
-        merged: &[MergedRows],
+        ma: &MergedRows<T>,
+        merged: &[MergedRows<T>],
         plan: &RowPlan,
         i: usize,
         o: OutRows<'_, T>,
@@ -340,7 +340,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
             touched.clear();
             for ea in ma.ptr[r] as usize..ma.ptr[r + 1] as usize {
                 let key = ma.key[ea];
-                let v = ma.val[ea];
+                let v = ma.val[ea].to_f64();
                 let q = (key >> 8) as usize;
                 let c = (key & 0xff) as usize;
                 let mb = &merged[a_cols[q] as usize];
@@ -357,7 +357,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 let (e0, e1) = (mb.ptr[c] as usize, mb.ptr[c + 1] as usize);
                 for (&key, &w) in mb.key[e0..e1].iter().zip(&mb.val[e0..e1]) {
                     let idx = ((sl[(key >> 8) as usize] as usize) << 7) | (key & 0x7f) as usize;
-                    acc[idx] += v * w;
+                    acc[idx] += v * w.to_f64();
                 }
             }
             for &t in touched.iter() {
@@ -480,11 +480,12 @@ impl<T: Send> OutRows<'_, T> {
 
 /// The rows of one block row of B merged across its blocks, with a column mask per row and
 /// touched block for the symbolic pass.
-struct MergedRows {
+struct MergedRows<T> {
     ptr: Vec<u32>,
     /// Block position within the block row (high 24 bits) and local column (low 8 bits).
     key: Vec<u32>,
-    val: Vec<f64>,
+    /// Values in the matrix's own type (half the memory for f32 matrices).
+    val: Vec<T>,
     /// The masks of row `c` are `mptr[c]..mptr[c + 1]`: block position and 128-bit mask of
     /// local columns.
     mptr: Vec<u32>,
@@ -492,11 +493,11 @@ struct MergedRows {
     mbits: Vec<[u64; 2]>,
 }
 
-impl MergedRows {
+impl<T: Scalar> MergedRows<T> {
     /// Block row `k` of `b`, merged: a counting pass over the blocks' row pointers sizes the
     /// rows, then each block streams its rows into place (blocks in order, so every merged row
     /// lists its entries by block, then by column).
-    fn new<T: Scalar>(b: &SegmentedMatrix<T>, k: usize) -> Self {
+    fn new(b: &SegmentedMatrix<T>, k: usize) -> Self {
         let nk = b.rows.size(k);
         let blocks = b.block_row_ptr[k]..b.block_row_ptr[k + 1];
         let mut ptr = vec![0u32; nk + 1];
@@ -516,7 +517,7 @@ impl MergedRows {
         let nnz = ptr[nk] as usize;
         let nm = mptr[nk] as usize;
         let mut key = vec![0u32; nnz];
-        let mut val = vec![0.0f64; nnz];
+        let mut val = vec![T::default(); nnz];
         let mut mq = vec![0u32; nm];
         let mut mbits = vec![[0u64; 2]; nm];
         let mut cur: Vec<u32> = ptr[..nk].to_vec();
@@ -536,7 +537,7 @@ impl MergedRows {
                 let mut p = cur[c] as usize;
                 for (&c2, &v) in lc[s..t].iter().zip(&vs[s..t]) {
                     key[p] = ((q as u32) << 8) | c2 as u32;
-                    val[p] = v.to_f64();
+                    val[p] = v;
                     mask[(c2 >> 6) as usize & 1] |= 1 << (c2 & 63);
                     p += 1;
                 }
