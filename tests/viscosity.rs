@@ -36,15 +36,9 @@ fn boxes(nx: i64, ny: i64, nz: i64) -> Vec<I64Vec3> {
     r
 }
 
-/// Max over the leaf x faces whose centre satisfies `pick` of |u − exact| (and the count).
-fn max_error(
-    tree: &TileTree,
-    u: &FaceChannel,
-    pick: impl Fn(DVec3) -> bool,
-    exact: impl Fn(DVec3) -> f64,
-) -> (f64, usize) {
+/// Calls `f(level, centre, u)` for every x face with leaves on both sides at its level.
+fn for_each_leaf_x_face(tree: &TileTree, u: &FaceChannel, mut f: impl FnMut(u8, DVec3, f64)) {
     let topo = tree.topology();
-    let (mut err, mut n) = (0.0f64, 0);
     for l in 0..topo.num_levels() {
         for id in topo.level_tiles(l) {
             let mask = topo.child_mask(id).unwrap();
@@ -56,7 +50,6 @@ fn max_error(
                 let c = floe::math::voxel_local(v);
                 let g = o + c;
                 let p = floe::tree::face::face_centre(topo.spec(), l, 0, g);
-                // Only faces with leaves on both sides at this level.
                 let lower = g - I64Vec3::X;
                 let tc = floe::math::floor_div3(lower, 5);
                 let Some(t) = topo.find_tile(l, tc) else {
@@ -64,15 +57,33 @@ fn max_error(
                 };
                 let lc = lower - tc * 5;
                 let lv = floe::math::voxel_index(lc.x, lc.y, lc.z);
-                if topo.child_mask(t).unwrap() >> lv & 1 == 1 || !pick(p) {
+                if topo.child_mask(t).unwrap() >> lv & 1 == 1 {
                     continue;
                 }
-                let got = u.block(id).unwrap()[face_index(0, c.x, c.y, c.z)] as f64;
-                err = err.max((got - exact(p)).abs());
-                n += 1;
+                f(
+                    l,
+                    p,
+                    u.block(id).unwrap()[face_index(0, c.x, c.y, c.z)] as f64,
+                );
             }
         }
     }
+}
+
+/// Max over the leaf x faces whose centre satisfies `pick` of |u − exact| (and the count).
+fn max_error(
+    tree: &TileTree,
+    u: &FaceChannel,
+    pick: impl Fn(DVec3) -> bool,
+    exact: impl Fn(DVec3) -> f64,
+) -> (f64, usize) {
+    let (mut err, mut n) = (0.0f64, 0);
+    for_each_leaf_x_face(tree, u, |_, p, got| {
+        if pick(p) {
+            err = err.max((got - exact(p)).abs());
+            n += 1;
+        }
+    });
     (err, n)
 }
 
@@ -150,55 +161,27 @@ fn poiseuille(refine: bool) -> (f64, usize) {
 /// refined z slab) over the checked x faces.
 fn print_rows(tree: &TileTree, u: &FaceChannel, exact: impl Fn(DVec3) -> f64, u_max: f64) {
     use std::collections::BTreeMap;
-    let topo = tree.topology();
     let mut m: BTreeMap<(u8, i64, i64), (f64, f64, usize)> = BTreeMap::new();
-    for l in 0..topo.num_levels() {
-        for id in topo.level_tiles(l) {
-            let mask = topo.child_mask(id).unwrap();
-            let o = topo.tile_origin_voxel(id).unwrap();
-            for v in 0..125usize {
-                if mask >> v & 1 == 1 {
-                    continue;
-                }
-                let c = floe::math::voxel_local(v);
-                let g = o + c;
-                let p = floe::tree::face::face_centre(topo.spec(), l, 0, g);
-                let lower = g - I64Vec3::X;
-                let tc = floe::math::floor_div3(lower, 5);
-                let Some(t) = topo.find_tile(l, tc) else {
-                    continue;
-                };
-                let lc = lower - tc * 5;
-                let lv = floe::math::voxel_index(lc.x, lc.y, lc.z);
-                if topo.child_mask(t).unwrap() >> lv & 1 == 1 {
-                    continue;
-                }
-                if !((p.x - 0.3).abs() < 0.1
-                    && p.y > 0.03
-                    && p.y < 0.13
-                    && (p.z - 0.05).abs() < 0.03)
-                {
-                    continue;
-                }
-                let got = u.block(id).unwrap()[face_index(0, c.x, c.y, c.z)] as f64;
-                let e = (got - exact(p)) / u_max;
-                let zc = if p.z < 0.04 {
-                    0
-                } else if p.z < 0.06 {
-                    1
-                } else {
-                    2
-                };
-                let key = (l, (p.y * 1e4).round() as i64, zc);
-                let ent = m
-                    .entry(key)
-                    .or_insert((f64::INFINITY, f64::NEG_INFINITY, 0));
-                ent.0 = ent.0.min(e);
-                ent.1 = ent.1.max(e);
-                ent.2 += 1;
-            }
+    for_each_leaf_x_face(tree, u, |l, p, got| {
+        if !((p.x - 0.3).abs() < 0.1 && p.y > 0.03 && p.y < 0.13 && (p.z - 0.05).abs() < 0.03) {
+            return;
         }
-    }
+        let e = (got - exact(p)) / u_max;
+        let zc = if p.z < 0.04 {
+            0
+        } else if p.z < 0.06 {
+            1
+        } else {
+            2
+        };
+        let key = (l, (p.y * 1e4).round() as i64, zc);
+        let ent = m
+            .entry(key)
+            .or_insert((f64::INFINITY, f64::NEG_INFINITY, 0));
+        ent.0 = ent.0.min(e);
+        ent.1 = ent.1.max(e);
+        ent.2 += 1;
+    });
     for ((l, y, zc), (lo, hi, n)) in m {
         println!(
             "L{l} y={:.4} z{zc}: err [{:+.3}%, {:+.3}%] n={n}",
