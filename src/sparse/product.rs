@@ -49,54 +49,46 @@ impl<T: Scalar> SegmentedMatrix<T> {
         }
         let entry_row: Vec<usize> = start.iter().map(|&s| block_entry[s]).collect();
         let lptr_row: Vec<usize> = start.iter().map(|&s| block_lptr[s]).collect();
-        let mut local_ptr = zeroed_large::<u16>(block_lptr[nnzb]);
-        let mut local_col = zeroed_large::<u8>(block_entry[nnzb]);
-        let mut local_row = zeroed_large::<u8>(block_entry[nnzb]);
-        let mut values = zeroed_large::<T>(block_entry[nnzb]);
-        let out = OutRows {
-            local_ptr: &mut local_ptr,
-            local_col: &mut local_col,
-            local_row: &mut local_row,
-            values: &mut values,
-        };
-        out.for_each(&lptr_row, &entry_row, 0, nbc, 0, 0, &|j, o| {
-            let nr = rows_t.size(j);
-            let mut base = 0usize;
-            for (q, &(i, b)) in src[start[j]..start[j + 1]].iter().enumerate() {
-                let i = i as usize;
-                let blk = self.block(b, self.rows.size(i));
-                let n = blk.values.len();
-                let ptr = &mut o.local_ptr[q * (nr + 1)..(q + 1) * (nr + 1)];
-                // Counts shifted by two and summed, so that `ptr[c + 1]` is the fill cursor
-                // of output row c and ends as its end: no separate cursor array.
-                for &c in blk.local_col {
-                    if let Some(p) = ptr.get_mut(c as usize + 2) {
-                        *p += 1;
+        let mut out = Payload::<T>::zeroed(block_lptr[nnzb], block_entry[nnzb]);
+        out.rows()
+            .for_each(&lptr_row, &entry_row, 0, nbc, 0, 0, &|j, o| {
+                let nr = rows_t.size(j);
+                let mut base = 0usize;
+                for (q, &(i, b)) in src[start[j]..start[j + 1]].iter().enumerate() {
+                    let i = i as usize;
+                    let blk = self.block(b, self.rows.size(i));
+                    let n = blk.values.len();
+                    let ptr = &mut o.local_ptr[q * (nr + 1)..(q + 1) * (nr + 1)];
+                    // Counts shifted by two and summed, so that `ptr[c + 1]` is the fill cursor
+                    // of output row c and ends as its end: no separate cursor array.
+                    for &c in blk.local_col {
+                        if let Some(p) = ptr.get_mut(c as usize + 2) {
+                            *p += 1;
+                        }
                     }
-                }
-                for r in 2..nr + 1 {
-                    ptr[r] += ptr[r - 1];
-                }
-                let lc = &mut o.local_col[base..base + n];
-                let lr = &mut o.local_row[base..base + n];
-                let vs = &mut o.values[base..base + n];
-                let e0 = self.block_entry[b];
-                let src_rows = &self.local_row[e0..e0 + n];
-                for ((&r, &c), &w) in src_rows.iter().zip(blk.local_col).zip(blk.values) {
-                    let slot = &mut ptr[c as usize + 1];
-                    let p = *slot as usize;
-                    *slot += 1;
-                    if let (Some(lc), Some(lr), Some(vs)) =
-                        (lc.get_mut(p), lr.get_mut(p), vs.get_mut(p))
-                    {
-                        *lc = r;
-                        *lr = c;
-                        *vs = w;
+                    for r in 2..nr + 1 {
+                        ptr[r] += ptr[r - 1];
                     }
+                    let lc = &mut o.local_col[base..base + n];
+                    let lr = &mut o.local_row[base..base + n];
+                    let vs = &mut o.values[base..base + n];
+                    let e0 = self.block_entry[b];
+                    let src_rows = &self.local_row[e0..e0 + n];
+                    for ((&r, &c), &w) in src_rows.iter().zip(blk.local_col).zip(blk.values) {
+                        let slot = &mut ptr[c as usize + 1];
+                        let p = *slot as usize;
+                        *slot += 1;
+                        if let (Some(lc), Some(lr), Some(vs)) =
+                            (lc.get_mut(p), lr.get_mut(p), vs.get_mut(p))
+                        {
+                            *lc = r;
+                            *lr = c;
+                            *vs = w;
+                        }
+                    }
+                    base += n;
                 }
-                base += n;
-            }
-        });
+            });
         SegmentedMatrix {
             rows: rows_t,
             cols: cols_t,
@@ -104,10 +96,10 @@ impl<T: Scalar> SegmentedMatrix<T> {
             block_col,
             block_entry,
             block_lptr,
-            local_ptr,
-            local_col,
-            local_row,
-            values,
+            local_ptr: out.local_ptr,
+            local_col: out.local_col,
+            local_row: out.local_row,
+            values: out.values,
         }
     }
 
@@ -197,21 +189,13 @@ impl<T: Scalar> SegmentedMatrix<T> {
         entry_row.push(*block_entry.last().unwrap_or(&0));
         lptr_row.push(*block_lptr.last().unwrap_or(&0));
         let nnz = entry_row[nbr];
-        let mut local_ptr = zeroed_large::<u16>(lptr_row[nbr]);
-        let mut local_col = zeroed_large::<u8>(nnz);
-        let mut local_row = zeroed_large::<u8>(nnz);
-        let mut values = zeroed_large::<T>(nnz);
-        let out = OutRows {
-            local_ptr: &mut local_ptr,
-            local_col: &mut local_col,
-            local_row: &mut local_row,
-            values: &mut values,
-        };
-        out.for_each(&lptr_row, &entry_row, 0, nbr, 0, 0, &|i, o| {
-            SCRATCH.with(|s| {
-                self.spgemm_numeric(&merged_a[i], &merged, &plans[i], i, o, &mut s.borrow_mut())
-            })
-        });
+        let mut out = Payload::<T>::zeroed(lptr_row[nbr], nnz);
+        out.rows()
+            .for_each(&lptr_row, &entry_row, 0, nbr, 0, 0, &|i, o| {
+                SCRATCH.with(|s| {
+                    self.spgemm_numeric(&merged_a[i], &merged, &plans[i], i, o, &mut s.borrow_mut())
+                })
+            });
         Ok(SegmentedMatrix {
             rows: self.rows.clone(),
             cols: b.cols.clone(),
@@ -219,10 +203,10 @@ impl<T: Scalar> SegmentedMatrix<T> {
             block_col,
             block_entry,
             block_lptr,
-            local_ptr,
-            local_col,
-            local_row,
-            values,
+            local_ptr: out.local_ptr,
+            local_col: out.local_col,
+            local_row: out.local_row,
+            values: out.values,
         })
     }
 
@@ -391,6 +375,34 @@ impl<T: Scalar> SegmentedMatrix<T> {
     pub fn galerkin(&self, p: &SegmentedMatrix<T>) -> Result<SegmentedMatrix<T>, SparseError> {
         let ap = self.spgemm(p)?;
         p.transpose().spgemm(&ap)
+    }
+}
+
+/// The payload arrays of a product's output, allocated zeroed (in huge pages when large).
+struct Payload<T> {
+    local_ptr: Vec<u16>,
+    local_col: Vec<u8>,
+    local_row: Vec<u8>,
+    values: Vec<T>,
+}
+
+impl<T: Clone + Default> Payload<T> {
+    fn zeroed(local_ptrs: usize, entries: usize) -> Self {
+        Self {
+            local_ptr: zeroed_large(local_ptrs),
+            local_col: zeroed_large(entries),
+            local_row: zeroed_large(entries),
+            values: zeroed_large(entries),
+        }
+    }
+
+    fn rows(&mut self) -> OutRows<'_, T> {
+        OutRows {
+            local_ptr: &mut self.local_ptr,
+            local_col: &mut self.local_col,
+            local_row: &mut self.local_row,
+            values: &mut self.values,
+        }
     }
 }
 
