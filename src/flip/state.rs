@@ -7,7 +7,7 @@ use super::extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions};
 use super::refine::{refine_tree, Adaptivity, RefineCriterion};
 use super::FlipError;
 use crate::levelset::{particles_to_levelset, Collider, ParticleOptions};
-use crate::math::{voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3};
+use crate::math::{voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE};
 use crate::particles::{
     p2g, reseed, AdvectOptions, FaceField, Liquid, Particles, ReseedOptions, Sdf,
 };
@@ -402,14 +402,11 @@ fn map_box(
     let (topo, ch) = tree.split_mut::<f32>(LIQUID)?;
     let spec = *topo.spec();
     for l in 0..topo.num_levels() {
-        let origins: Vec<I64Vec3> = topo
-            .level_tiles(l)
-            .map(|id| topo.tile_origin_voxel(id).unwrap_or_default())
-            .collect();
         ch.level_mut(l)
             .par_iter_mut()
-            .zip(origins.par_iter())
-            .for_each(|(b, &o)| {
+            .zip(topo.tile_coords(l).par_iter())
+            .for_each(|(b, &tc)| {
+                let o = tc * TILE;
                 for (v, x) in b.iter_mut().enumerate() {
                     let c = spec.voxel_centre(l, o + voxel_local(v));
                     *x = f(*x, bounds.signed_distance(c) as f32);
@@ -611,16 +608,13 @@ pub(super) fn resample(
     let field = FaceField::new(old_topo, old).map_err(|e| FlipError::stage("refine", e))?;
     let mut u = FaceChannel::new(old.name(), new_topo, 0.0);
     for l in 0..new_topo.num_levels() {
-        let origins: Vec<I64Vec3> = new_topo
-            .level_tiles(l)
-            .map(|id| new_topo.tile_origin_voxel(id).unwrap_or_default())
-            .collect();
         u.level_mut(l)
             .par_iter_mut()
-            .zip(origins.par_iter())
+            .zip(new_topo.tile_coords(l).par_iter())
             .for_each_init(
                 || field.sampler(),
-                |s, (b, &o)| {
+                |s, (b, &tc)| {
+                    let o = tc * TILE;
                     for (f, x) in b.iter_mut().enumerate() {
                         let (axis, c) = face_local(f);
                         *x = s.face_value(l, axis, o + c) as f32;

@@ -18,7 +18,7 @@ use super::state::{
 };
 use super::FlipError;
 use crate::levelset::Collider;
-use crate::math::{Aabb, DVec3, Vec3};
+use crate::math::{Aabb, DVec3, Vec3, TILE};
 use crate::particles::{
     advect, g2p, max_face_speed, p2g, reseed, Liquid, ReseedOptions, Sdf, Transfer,
 };
@@ -477,14 +477,11 @@ fn collider_velocity(tree: &TileTree, colliders: &[Collider], t: f64) -> FaceCha
     let mut u = FaceChannel::new("collider_velocity", topo, 0.0);
     for l in 0..topo.num_levels() {
         let h = spec.voxel_size(l);
-        let origins: Vec<_> = topo
-            .level_tiles(l)
-            .map(|id| topo.tile_origin_voxel(id).unwrap_or_default())
-            .collect();
         u.level_mut(l)
             .par_iter_mut()
-            .zip(origins.par_iter())
-            .for_each(|(b, &o)| {
+            .zip(topo.tile_coords(l).par_iter())
+            .for_each(|(b, &tc)| {
+                let o = tc * TILE;
                 for (f, x) in b.iter_mut().enumerate() {
                     let (axis, c) = face_local(f);
                     let p = face_centre(&spec, l, axis, o + c);

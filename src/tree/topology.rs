@@ -512,6 +512,12 @@ impl Topology {
             + size_of::<Self>()
     }
 
+    /// Tile coordinates of a level in storage order (origin voxel = coordinate × `TILE`;
+    /// empty for out-of-range levels): for traversals that zip tiles with a channel's blocks.
+    pub fn tile_coords(&self, level: u8) -> &[I64Vec3] {
+        self.levels.get(level as usize).map_or(&[], |l| &l.coords)
+    }
+
     /// Tile ids of a level in storage order (empty for out-of-range levels).
     pub fn level_tiles(&self, level: u8) -> impl Iterator<Item = TileId> + '_ {
         (0..self.tiles_at(level) as u32).map(move |i| TileId::new(level, i))
