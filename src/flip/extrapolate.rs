@@ -516,16 +516,17 @@ fn extrapolate_level(
     (filled, done)
 }
 
-/// Marks as known (1.0) the faces that particles reached (`weight > 0`) far from the liquid and
-/// from the solids: both voxels beside the face have `liquid_phi` and `solid_phi` above
-/// `distance` voxels of the face's level. Spray
-/// and lone particles then keep their own velocity (plus the body forces) and fly
+/// Marks as known (1.0) the faces that particles reached (`weight > 0`) away from the liquid
+/// and from the solids: neither voxel beside the face has a known face (so it is not next to a
+/// liquid voxel), and `solid_phi` at both voxels is above `distance` finest voxels (a coarse
+/// voxel's own size would keep every coarse face of a small box from flying). Spray and lone particles then keep their own velocity (plus the body forces) and fly
 /// ballistically, instead of taking a velocity extrapolated from liquid that may be far away
-/// (or zero where there is none). Faces within `distance` voxels of the surface are still
-/// extrapolated from the liquid, whose velocity is divergence free. Returns the faces marked.
+/// (or zero where there is none). Faces next to the liquid are still extrapolated from it,
+/// whose velocity is divergence free. The liquid's level set is not used: a lone particle's
+/// own sphere is too small to make a liquid voxel but would hide it from a distance test.
+/// Returns the faces marked.
 pub fn mark_spray_faces(
     tree: &TileTree,
-    liquid_phi: &str,
     solid_phi: &str,
     weight: &FaceChannel,
     known: &mut FaceChannel,
@@ -534,7 +535,6 @@ pub fn mark_spray_faces(
     let topo = tree.topology();
     check_faces(topo, weight)?;
     check_faces(topo, known)?;
-    let phi = tree.channel::<f32>(liquid_phi)?;
     let solid = tree.channel::<f32>(solid_phi)?;
     let refined = |l: u8, g: I64Vec3| {
         let tc = floor_div3(g, TILE);
@@ -545,25 +545,31 @@ pub fn mark_spray_faces(
         })
     };
     let mut marked = 0;
+    let far = distance * topo.voxel_size(topo.num_levels() - 1) as f32;
     for l in 0..topo.num_levels() {
-        let far = distance * topo.voxel_size(l) as f32;
-        let origins: Vec<I64Vec3> = topo
-            .level_tiles(l)
-            .map(|id| topo.tile_origin_voxel(id).unwrap_or_default())
-            .collect();
+        // The flags before this level's marking: a face marked here must not make its
+        // neighbours look liquid-adjacent (and the result must not depend on the tile order).
+        let before: Vec<FaceBlock> = known.level(l).to_vec();
+        let near_liquid = |g: I64Vec3| {
+            let tc = floor_div3(g, TILE);
+            topo.find_tile(l, tc).is_some_and(|t| {
+                let c = g - tc * TILE;
+                let b = &before[t.index as usize];
+                (0..3).any(|a| {
+                    let e = c + unit(a);
+                    b[face_index(a, c.x, c.y, c.z)] >= 0.5 || b[face_index(a, e.x, e.y, e.z)] >= 0.5
+                })
+            })
+        };
         marked += known
             .level_mut(l)
             .par_iter_mut()
             .zip(weight.level(l).par_iter())
-            .zip(origins.par_iter())
+            .zip(topo.tile_coords(l).par_iter())
             .map_init(
-                || {
-                    (
-                        crate::tree::Accessor::new(topo, phi),
-                        crate::tree::Accessor::new(topo, solid),
-                    )
-                },
-                |(acc, sol), ((k, w), &o)| {
+                || crate::tree::Accessor::new(topo, solid),
+                |sol, ((k, w), &tc)| {
+                    let o = tc * TILE;
                     let mut n = 0;
                     for (f, (k, &w)) in k.iter_mut().zip(w.iter()).enumerate() {
                         if *k >= 0.5 || w <= 0.0 {
@@ -578,8 +584,8 @@ pub fn mark_spray_faces(
                         if refined(l, g) || refined(l, below) {
                             continue;
                         }
-                        if acc.value_at(l, g, Interp::Linear) > far
-                            && acc.value_at(l, below, Interp::Linear) > far
+                        if !near_liquid(g)
+                            && !near_liquid(below)
                             && sol.value_at(l, g, Interp::Linear) > far
                             && sol.value_at(l, below, Interp::Linear) > far
                         {

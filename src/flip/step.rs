@@ -89,7 +89,8 @@ fn timed<T>(slot: &mut f64, f: impl FnOnce() -> T) -> T {
 
 impl LiquidState {
     /// Advances the liquid by `frame_dt` seconds in steps of at most `params.step_cfl` finest
-    /// voxels at the maximum grid speed (one step when it is infinite), applying `effects`.
+    /// voxels at the maximum grid speed and at most `params.wave_cfl · √(h/|g|)` seconds (one
+    /// step when both are infinite), applying `effects`.
     /// Returns what the frame did (also kept in `self.last`).
     pub fn advance(
         &mut self,
@@ -156,6 +157,12 @@ impl LiquidState {
                 .for_each(|(v, a)| *v += *a * s);
         }
         let h = self.finest_voxel();
+        let g = self.params.gravity.length();
+        let wave_dt = if g > 0.0 {
+            self.params.wave_cfl * (h / g).sqrt()
+        } else {
+            f64::INFINITY
+        };
         let t_end = self.time + frame_dt;
         let mut steps = 0u32;
         while self.time < t_end - 1e-9 * frame_dt {
@@ -164,15 +171,19 @@ impl LiquidState {
                 .map_err(|e| FlipError::stage("advect", e))?;
             report.max_speed = report.max_speed.max(speed);
             let dt = if steps + 1 >= self.params.max_steps {
-                report.capped = remaining * speed > self.params.step_cfl * h;
+                report.capped =
+                    remaining * speed > self.params.step_cfl * h || remaining > wave_dt * 1.000001;
                 remaining
-            } else if self.params.step_cfl.is_finite() && speed > 0.0 {
-                let n = (remaining * speed / (self.params.step_cfl * h))
-                    .ceil()
-                    .max(1.0);
-                remaining / n
             } else {
-                remaining
+                let cfl = if self.params.step_cfl.is_finite() && speed > 0.0 {
+                    remaining * speed / (self.params.step_cfl * h)
+                } else {
+                    0.0
+                };
+                // A tiny relative slack, so a frame that is a whole number of wave steps is not
+                // split once more by rounding.
+                let n = cfl.max(remaining / wave_dt * (1.0 - 1e-9)).ceil().max(1.0);
+                remaining / n
             };
             self.step(dt, effects, &mut report)?;
             steps += 1;
@@ -324,7 +335,7 @@ if std::env::var("FLOE_DEBUG").is_ok() { eprintln!("DBG {}: vol {:.4} speed {:.4
         };
         let t0 = Instant::now();
         let mut known = known_faces(&self.tree, LIQUID)?;
-        if std::env::var("FLOE_NOSPRAY").is_err() { mark_spray_faces(&self.tree, LIQUID, SOLID, &grid.weight, &mut known, SPRAY_DISTANCE)?; }
+        if std::env::var("FLOE_NOSPRAY").is_err() { mark_spray_faces(&self.tree, SOLID, &grid.weight, &mut known, SPRAY_DISTANCE)?; }
         let old = if matches!(params.transfer, TransferKind::Flip { .. }) {
             let mut old = u.clone();
             for l in 0..topo.num_levels() {
