@@ -303,6 +303,7 @@ fn liquid_rests_on_a_collider_for_five_seconds() {
             false,
             Some(block(DVec3::new(0.0, 0.1, 0.0), DVec3::new(0.5, top, 0.5))),
         );
+        s.params.wave_cfl = 0.3;
         let colliders = [shelf];
         let effects = Effects {
             colliders: &colliders,

@@ -88,7 +88,7 @@ impl Default for LiquidParams {
             transfer: TransferKind::Flip { ratio: 0.97 },
             advect: AdvectOptions::default(),
             step_cfl: f64::INFINITY,
-            wave_cfl: 0.3,
+            wave_cfl: f64::INFINITY,
             max_steps: 64,
             reseed: ReseedOptions::default(),
             pressure: PressureOptions::default(),
