@@ -112,9 +112,12 @@ impl<T: Scalar> SegmentedMatrix<T> {
     /// per block it touches (for a 7-point stencil: the diagonal block plus one per tile face
     /// the cell lies on, about 2 instead of its 7 entries), so counting costs a fraction of
     /// the product. Both passes walk the rows of `A` and `B` merged across their blocks
-    /// (row-major copies built once, in parallel), so no empty local row is visited. The output arrays are then
-    /// laid out once and the numeric pass writes every block row in place, block-major, with
-    /// no intermediate copy.
+    /// (row-major copies built once, in parallel), so no empty local row is visited. The
+    /// symbolic pass keeps every output row's masks (slot and 128-bit mask per touched output
+    /// block, about a third of the output's size), so the numeric pass only multiplies and
+    /// adds into a dense accumulator and reads the masks out. The output arrays are laid out
+    /// once and the numeric pass writes every block row in place, block-major, with no
+    /// intermediate copy.
     pub fn spgemm(&self, b: &SegmentedMatrix<T>) -> Result<SegmentedMatrix<T>, SparseError> {
         if self.cols != b.rows {
             return Err(SparseError::DimensionMismatch {
@@ -241,37 +244,54 @@ impl<T: Scalar> SegmentedMatrix<T> {
         }
         slot_start.push(slot.len() as u32);
         let mut count = vec![0u32; m];
+        let mut mask_ptr = Vec::with_capacity(nr + 1);
+        mask_ptr.push(0u32);
+        let mut mask_slot = Vec::with_capacity(4 * nr);
+        let mut mask_bits = Vec::with_capacity(4 * nr);
         s.bits.clear();
         s.bits.resize(m, [0; 2]);
+        s.touched.clear();
+        s.touched.resize(m + 1, 0);
+        // Plain slices (see the numeric pass).
+        let bits: &mut [[u64; 2]] = &mut s.bits;
+        let touched: &mut [u32] = &mut s.touched;
         for r in 0..nr {
-            s.touched.clear();
+            let mut nt = 0;
             for ea in ma.ptr[r] as usize..ma.ptr[r + 1] as usize {
                 let key = ma.key[ea];
                 let q = (key >> 8) as usize;
                 let c = (key & 0xff) as usize;
                 let mb = &merged[a_cols[q] as usize];
                 let sl = &slot[slot_start[q] as usize..slot_start[q + 1] as usize];
-                for mi in mb.mptr[c] as usize..mb.mptr[c + 1] as usize {
-                    let t = sl[mb.mq[mi] as usize] as usize;
-                    let w = &mut s.bits[t];
-                    if w[0] | w[1] == 0 {
-                        s.touched.push(t as u32);
-                    }
-                    w[0] |= mb.mbits[mi][0];
-                    w[1] |= mb.mbits[mi][1];
+                let (m0, m1) = (mb.mptr[c] as usize, mb.mptr[c + 1] as usize);
+                for (&mq, mbits) in mb.mq[m0..m1].iter().zip(&mb.mbits[m0..m1]) {
+                    let t = sl[mq as usize] as usize;
+                    let w = &mut bits[t];
+                    // Branch-free first-touch record (`touched` has one spare entry).
+                    touched[nt] = t as u32;
+                    nt += (w[0] | w[1] == 0) as usize;
+                    w[0] |= mbits[0];
+                    w[1] |= mbits[1];
                 }
             }
-            for &t in &s.touched {
-                let w = &mut s.bits[t as usize];
+            // The row's column masks are kept, which spares the numeric pass the mask work.
+            for &t in &touched[..nt] {
+                let w = &mut bits[t as usize];
                 count[t as usize] += w[0].count_ones() + w[1].count_ones();
+                mask_slot.push(t);
+                mask_bits.push(*w);
                 *w = [0; 2];
             }
+            mask_ptr.push(mask_slot.len() as u32);
         }
         RowPlan {
             cand,
             count,
             slot,
             slot_start,
+            mask_ptr,
+            mask_slot,
+            mask_bits,
         }
     }
 
@@ -291,29 +311,28 @@ impl<T: Scalar> SegmentedMatrix<T> {
         // Entry cursor of every slot (relative to the block row), and its output block.
         s.cursor.clear();
         s.base.clear();
-        s.out_slots.clear();
+        s.out_pos.clear();
         let mut e = 0usize;
-        for (t, &n) in plan.count.iter().enumerate() {
+        let mut q = 0u32;
+        for &n in &plan.count {
             s.cursor.push(e);
             s.base.push(e);
-            if n > 0 {
-                s.out_slots.push(t as u32);
-            }
+            // Position of the slot's block among the block row's output blocks.
+            s.out_pos.push(q);
+            q += (n > 0) as u32;
             e += n as usize;
         }
-        s.bits.clear();
-        s.bits.resize(m, [0; 2]);
         if s.acc.len() < 128 * m {
             s.acc.resize(128 * m, 0.0);
         }
-        let Scratch {
-            acc,
-            bits,
-            touched,
-            cursor,
-            base,
-            out_slots,
-        } = s;
+        // Plain slices, so that the output stores (u8 slices may alias anything as far as
+        // the optimiser knows) do not force the scratch vectors' pointers to be reloaded.
+        let acc: &mut [f64] = &mut s.acc[..128 * m];
+        let cursor: &mut [usize] = &mut s.cursor;
+        let base: &[usize] = &s.base;
+        let out_pos: &[u32] = &s.out_pos;
+        let mask_slot: &[u32] = &plan.mask_slot;
+        let mask_bits: &[[u64; 2]] = &plan.mask_bits;
         let OutRows {
             local_ptr: lp,
             local_col: lc,
@@ -321,7 +340,6 @@ impl<T: Scalar> SegmentedMatrix<T> {
             values: vs,
         } = o;
         for r in 0..nr {
-            touched.clear();
             for ea in ma.ptr[r] as usize..ma.ptr[r + 1] as usize {
                 let key = ma.key[ea];
                 let v = ma.val[ea].to_f64();
@@ -329,25 +347,17 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 let c = (key & 0xff) as usize;
                 let mb = &merged[a_cols[q] as usize];
                 let sl = &plan.slot[plan.slot_start[q] as usize..plan.slot_start[q + 1] as usize];
-                for mi in mb.mptr[c] as usize..mb.mptr[c + 1] as usize {
-                    let t = sl[mb.mq[mi] as usize] as usize;
-                    let w = &mut bits[t];
-                    if w[0] | w[1] == 0 {
-                        touched.push(t as u32);
-                    }
-                    w[0] |= mb.mbits[mi][0];
-                    w[1] |= mb.mbits[mi][1];
-                }
                 let (e0, e1) = (mb.ptr[c] as usize, mb.ptr[c + 1] as usize);
                 for (&key, &w) in mb.key[e0..e1].iter().zip(&mb.val[e0..e1]) {
                     let idx = ((sl[(key >> 8) as usize] as usize) << 7) | (key & 0x7f) as usize;
                     acc[idx] += v * w.to_f64();
                 }
             }
-            for &t in touched.iter() {
+            let (m0, m1) = (plan.mask_ptr[r] as usize, plan.mask_ptr[r + 1] as usize);
+            for (&t, bits) in mask_slot[m0..m1].iter().zip(&mask_bits[m0..m1]) {
                 let t = t as usize;
                 let mut p = cursor[t];
-                for (half, &word) in bits[t].iter().enumerate() {
+                for (half, &word) in bits.iter().enumerate() {
                     let mut x = word;
                     while x != 0 {
                         let c = (half << 6) | x.trailing_zeros() as usize;
@@ -360,12 +370,19 @@ impl<T: Scalar> SegmentedMatrix<T> {
                         x &= x - 1;
                     }
                 }
-                bits[t] = [0; 2];
                 cursor[t] = p;
+                // The row's end in its output block; rows that do not touch the block keep
+                // 0 here until the pass below.
+                lp[out_pos[t] as usize * (nr + 1) + r + 1] = (p - base[t]) as u16;
             }
-            for (q, &t) in out_slots.iter().enumerate() {
-                let t = t as usize;
-                lp[q * (nr + 1) + r + 1] = (cursor[t] - base[t]) as u16;
+        }
+        // Row ends are non-decreasing, so a running maximum fills in the rows that did not
+        // touch a block (the output arrays start zeroed).
+        for ptr in lp.chunks_exact_mut(nr + 1) {
+            let mut end = 0u16;
+            for x in ptr.iter_mut() {
+                end = end.max(*x);
+                *x = end;
             }
         }
     }
@@ -579,6 +596,11 @@ struct RowPlan {
     /// Slot in `cand` of every B block met, grouped by A block (`slot_start`).
     slot: Vec<u32>,
     slot_start: Vec<u32>,
+    /// The column masks of every local row: `mask_ptr[r]..mask_ptr[r + 1]` index the slots
+    /// it touches (increasing) and their 128-bit masks of local columns.
+    mask_ptr: Vec<u32>,
+    mask_slot: Vec<u32>,
+    mask_bits: Vec<[u64; 2]>,
 }
 
 thread_local! {
@@ -594,5 +616,5 @@ struct Scratch {
     touched: Vec<u32>,
     cursor: Vec<usize>,
     base: Vec<usize>,
-    out_slots: Vec<u32>,
+    out_pos: Vec<u32>,
 }
