@@ -114,10 +114,10 @@ impl<T: Scalar> SegmentedMatrix<T> {
     /// the product. Both passes walk the rows of `A` and `B` merged across their blocks
     /// (row-major copies built once, in parallel), so no empty local row is visited. The
     /// symbolic pass keeps every output row's masks (slot and 128-bit mask per touched output
-    /// block, about a third of the output's size), so the numeric pass only multiplies and
-    /// adds into a dense accumulator and reads the masks out. The output arrays are laid out
-    /// once and the numeric pass writes every block row in place, block-major, with no
-    /// intermediate copy.
+    /// block: 20 bytes each, about 30% of the output's bytes for an f64 stencil product), so
+    /// the numeric pass only multiplies and adds into a dense accumulator and reads the masks
+    /// out. The output arrays are laid out once and the numeric pass writes every block row in
+    /// place, block-major, with no intermediate copy.
     pub fn spgemm(&self, b: &SegmentedMatrix<T>) -> Result<SegmentedMatrix<T>, SparseError> {
         if self.cols != b.rows {
             return Err(SparseError::DimensionMismatch {
