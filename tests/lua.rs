@@ -317,6 +317,7 @@ fn examples_load_with_their_declarations() {
             "advect_points",
             "point_grid",
             "refine_band",
+            "refine_region",
             "vortex_force",
             "wave_emitter"
         ]

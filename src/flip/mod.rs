@@ -12,7 +12,10 @@ mod step;
 
 pub use error::FlipError;
 pub use extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions, ExtrapolateStats};
-pub use refine::{refine_tree, Adaptivity, ColliderBand, RefineCriterion, COARSEN_MARGIN};
+pub use refine::{
+    refine_tree, refine_tree_with, Adaptivity, ColliderBand, RefineCriterion, VoxelVote,
+    COARSEN_MARGIN,
+};
 pub use state::{
     wall_distance, Counters, FrameReport, LiquidParams, LiquidSetup, LiquidState, StageTimes,
     TransferKind, COLLIDER, LIQUID, MAX_ROOTS, SOLID,

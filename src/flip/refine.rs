@@ -10,7 +10,7 @@
 
 use rayon::prelude::*;
 
-use crate::math::{voxel_local, Aabb, DVec3};
+use crate::math::{voxel_local, Aabb, DVec3, Vec3};
 use crate::tree::{Action, RestructureStats, TileId, TileTree, TreeError};
 
 /// A collider that attracts resolution: its signed-distance channel on the tree, the band
@@ -239,10 +239,148 @@ pub fn refine_tree(
     tree: &mut TileTree,
     criterion: &RefineCriterion,
 ) -> Result<RestructureStats, String> {
+    refine_tree_with(tree, criterion, None)
+}
+
+/// A user's refinement vote per leaf voxel, combined with [`RefineCriterion`]'s (in graphs: a
+/// Lua `refine` kernel connected to `liquid.step`). `Sync`, since the liquid step may call it
+/// from any thread; it must give the same votes at any thread count.
+pub trait VoxelVote: Sync {
+    /// Votes for `pos.len()` leaf voxels at simulation time `time` (s): voxel `i` has its
+    /// centre at `pos[i]` (m), is at `level[i]`, and the liquid level set at its own level is
+    /// `sdf[i]` (m, negative inside). Writes one action per voxel into `out` (same length).
+    /// An error is a message naming the vote's source; the step fails with it.
+    fn vote(
+        &self,
+        time: f64,
+        pos: &[Vec3],
+        level: &[u8],
+        sdf: &[f32],
+        out: &mut [Action],
+    ) -> Result<(), String>;
+}
+
+/// [`refine_tree`] with an optional user vote (and the time it is asked at) combined into the
+/// criterion's decisions: refinement wins over keep, keep over coarsen. The vote is asked for
+/// every leaf voxel that overlaps the criterion's domain (outside it the criterion's decision
+/// stands, so a vote never grows the domain), in the order level, tile, voxel; so a user's
+/// coarsen only counts where the criterion agrees, a whole tile must agree to coarsen, and the
+/// restructure's grading holds as always.
+pub fn refine_tree_with(
+    tree: &mut TileTree,
+    criterion: &RefineCriterion,
+    user: Option<(&dyn VoxelVote, f64)>,
+) -> Result<RestructureStats, String> {
     criterion.validate(tree)?;
-    let decisions = criterion.decide(tree).map_err(|e| e.to_string())?;
+    let mut decisions = criterion.decide(tree).map_err(|e| e.to_string())?;
+    if let Some((vote, time)) = user {
+        combine_vote(tree, criterion, vote, time, &mut decisions)?;
+    }
     tree.restructure(|v| decisions[v.level as usize][v.tile.index as usize][v.voxel as usize])
         .map_err(|e| e.to_string())
+}
+
+/// Asks `vote` about the leaf voxels in the domain and combines its answers into `decisions`.
+fn combine_vote(
+    tree: &TileTree,
+    criterion: &RefineCriterion,
+    vote: &dyn VoxelVote,
+    time: f64,
+    decisions: &mut [Vec<[Action; 125]>],
+) -> Result<(), String> {
+    let topo = tree.topology();
+    let spec = *tree.spec();
+    let liquid = tree
+        .channel::<f32>(&criterion.liquid_channel)
+        .map_err(|e| e.to_string())?;
+    // Per tile, the voxels asked (leaves in the domain) as a bit mask; the elements are laid
+    // out by tile in that order, so every layout decision is independent of the thread count.
+    let masks: Vec<Vec<u128>> = (0..topo.num_levels())
+        .map(|l| {
+            let h = topo.voxel_size(l);
+            let r = DVec3::splat(0.5 * h);
+            (0..topo.tiles_at(l) as u32)
+                .into_par_iter()
+                .map(|t| {
+                    let id = TileId::new(l, t);
+                    let (Ok(children), Ok(origin)) =
+                        (topo.child_mask(id), topo.tile_origin_voxel(id))
+                    else {
+                        return 0;
+                    };
+                    (0..125).fold(0u128, |m, v| {
+                        let c = spec.voxel_centre(l, origin + voxel_local(v));
+                        let inside = criterion.domain.as_ref().is_none_or(|b| {
+                            (c + r).cmpgt(b.min).all() && (c - r).cmplt(b.max).all()
+                        });
+                        if children >> v & 1 == 0 && inside {
+                            m | 1 << v
+                        } else {
+                            m
+                        }
+                    })
+                })
+                .collect()
+        })
+        .collect();
+    let counts: Vec<Vec<usize>> = masks
+        .iter()
+        .map(|m| m.iter().map(|m| m.count_ones() as usize).collect())
+        .collect();
+    let total: usize = counts.iter().flatten().sum();
+    let mut pos = vec![Vec3::ZERO; total];
+    let mut level = vec![0u8; total];
+    let mut sdf = vec![0f32; total];
+    let mut out = vec![Action::Keep; total];
+    let (mut p_rest, mut l_rest, mut s_rest) = (&mut pos[..], &mut level[..], &mut sdf[..]);
+    for (l, (masks, counts)) in masks.iter().zip(&counts).enumerate() {
+        let l = l as u8;
+        let mut parts = Vec::with_capacity(counts.len());
+        for &n in counts {
+            let (p, pr) = std::mem::take(&mut p_rest).split_at_mut(n);
+            let (lv, lr) = std::mem::take(&mut l_rest).split_at_mut(n);
+            let (s, sr) = std::mem::take(&mut s_rest).split_at_mut(n);
+            (p_rest, l_rest, s_rest) = (pr, lr, sr);
+            parts.push((p, lv, s));
+        }
+        parts
+            .into_par_iter()
+            .zip(masks.par_iter())
+            .enumerate()
+            .try_for_each(|(t, ((p, lv, s), &mask))| {
+                let id = TileId::new(l, t as u32);
+                let origin = topo.tile_origin_voxel(id)?;
+                let block = liquid.block(id)?;
+                let asked = (0..125).filter(|v| mask >> v & 1 == 1);
+                for (i, v) in asked.enumerate() {
+                    p[i] = spec.voxel_centre(l, origin + voxel_local(v)).as_vec3();
+                    lv[i] = l;
+                    s[i] = block[v];
+                }
+                Ok::<(), TreeError>(())
+            })
+            .map_err(|e| e.to_string())?;
+    }
+    vote.vote(time, &pos, &level, &sdf, &mut out)?;
+    let mut rest = &out[..];
+    for (l, (masks, counts)) in masks.iter().zip(&counts).enumerate() {
+        let mut parts = Vec::with_capacity(counts.len());
+        for &n in counts {
+            let (a, r) = rest.split_at(n);
+            rest = r;
+            parts.push(a);
+        }
+        decisions[l]
+            .par_iter_mut()
+            .zip(parts.into_par_iter().zip(masks.par_iter()))
+            .for_each(|(d, (votes, &mask))| {
+                let asked = (0..125).filter(|v| mask >> v & 1 == 1);
+                for (v, &u) in asked.zip(votes) {
+                    d[v] = combine(d[v], u);
+                }
+            });
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -4,7 +4,7 @@
 //! of what the steps did.
 
 use super::extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions};
-use super::refine::{refine_tree, Adaptivity, RefineCriterion};
+use super::refine::{refine_tree, refine_tree_with, Adaptivity, RefineCriterion, VoxelVote};
 use super::FlipError;
 use crate::levelset::{particles_to_levelset, Collider, ParticleOptions};
 use crate::math::{voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE};
@@ -234,6 +234,8 @@ pub struct Counters {
     pub pressure_solves: u64,
     pub viscosity_solves: u64,
     pub emissions: u64,
+    /// Refinement passes that asked a user vote (`Effects::refine`, `adapt_with`).
+    pub user_votes: u64,
 }
 
 /// What one frame (`LiquidState::advance`) did.
@@ -682,6 +684,14 @@ impl LiquidState {
     /// Refines or coarsens the tree to the criterion with the current surface, one level per
     /// pass until nothing changes, refitting particles, surface and velocity.
     fn adapt(&mut self) -> Result<usize, FlipError> {
+        self.adapt_with(None)
+    }
+
+    /// Like [`LiquidState::set_adaptivity`] with the criterion unchanged, but with a user vote
+    /// combined into the criterion (see [`super::refine::refine_tree_with`]), asked at the
+    /// state's time: refines or coarsens the tree until nothing changes, then refits particles,
+    /// surface and grid velocity. Returns the passes that changed the tree.
+    pub fn adapt_with(&mut self, vote: Option<&dyn VoxelVote>) -> Result<usize, FlipError> {
         self.criterion.liquid_slack = 0.0;
         ensure_collider_channel(&mut self.tree, &self.criterion)?;
         let b = self.bounds;
@@ -690,7 +700,8 @@ impl LiquidState {
         let mut changed = 0;
         for _ in 0..self.tree.spec().levels {
             let old = self.tree.topology().clone();
-            let r = refine_tree(&mut self.tree, &self.criterion)
+            let asked = self.vote_at(vote, self.time);
+            let r = refine_tree_with(&mut self.tree, &self.criterion, asked)
                 .map_err(|e| FlipError::stage("refine", e))?;
             if r.refined + r.coarsened + r.graded == 0 {
                 break;
@@ -704,6 +715,19 @@ impl LiquidState {
             self.velocity = grid_velocity(&self.tree, &self.particles, &self.params)?;
         }
         Ok(changed)
+    }
+}
+
+impl LiquidState {
+    /// A user vote with the time it is asked at, counted in `counters.user_votes`.
+    pub(super) fn vote_at<'a>(
+        &mut self,
+        vote: Option<&'a dyn VoxelVote>,
+        time: f64,
+    ) -> Option<(&'a dyn VoxelVote, f64)> {
+        let v = vote?;
+        self.counters.user_votes += 1;
+        Some((v, time))
     }
 }
 

@@ -11,7 +11,7 @@
 use std::time::Instant;
 
 use super::extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions};
-use super::refine::refine_tree;
+use super::refine::{refine_tree_with, VoxelVote};
 use super::state::{
     ensure_collider_channel, surface, wall_distance, FrameReport, LiquidState, StageTimes,
     TransferKind, COLLIDER, LIQUID, SOLID,
@@ -52,6 +52,9 @@ pub struct Effects<'a> {
     /// An extra acceleration per particle (m/s², in the state's particle order, applied once
     /// per frame before the first step).
     pub accel: Option<&'a [Vec3]>,
+    /// A user refinement vote combined into the criterion at every step's refinement, asked
+    /// at the step's end time (see [`super::refine::refine_tree_with`]).
+    pub refine: Option<&'a dyn VoxelVote>,
 }
 
 /// The solids of a step at time `t`: the walls and the colliders, as one signed distance.
@@ -253,7 +256,8 @@ impl LiquidState {
                 .fill(|p| solids.colliders_only(p) as f32, COLLIDER)?;
         }
         let old_topo = self.tree.topology().clone();
-        let r = refine_tree(&mut self.tree, &self.criterion)
+        let vote = self.vote_at(effects.refine, t1);
+        let r = refine_tree_with(&mut self.tree, &self.criterion, vote)
             .map_err(|e| FlipError::stage("refine", e))?;
         self.criterion.liquid_slack = 0.0;
         times.refine += t0.elapsed().as_secs_f64();

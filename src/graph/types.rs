@@ -28,17 +28,20 @@ pub enum EngineKind {
     Mesh,
     /// A collider (`collider`).
     Collider,
+    /// A user refinement criterion (`criterion`): a Lua refine kernel with its parameters.
+    Criterion,
 }
 
 impl EngineKind {
     /// All engine kinds, in documentation order.
-    pub const ALL: [EngineKind; 6] = [
+    pub const ALL: [EngineKind; 7] = [
         EngineKind::Tree,
         EngineKind::LevelSet,
         EngineKind::Particles,
         EngineKind::Liquid,
         EngineKind::Mesh,
         EngineKind::Collider,
+        EngineKind::Criterion,
     ];
 
     /// The name used in JSON and docs.
@@ -50,6 +53,7 @@ impl EngineKind {
             EngineKind::Liquid => "liquid",
             EngineKind::Mesh => "mesh",
             EngineKind::Collider => "collider",
+            EngineKind::Criterion => "criterion",
         }
     }
 }
@@ -77,7 +81,8 @@ pub enum PortType {
     Vec3Array,
     /// `string[]`
     StringArray,
-    /// An engine value (`tree`, `levelset`, `particles`, `liquid`, `mesh`, `collider`).
+    /// An engine value (`tree`, `levelset`, `particles`, `liquid`, `mesh`, `collider`,
+    /// `criterion`).
     Engine(EngineKind),
     /// `any`: accepts every type; only for inputs of inspecting nodes such as writers.
     Any,

@@ -1,6 +1,7 @@
 //! The liquid nodes (`liquid.*`): create a liquid in a closed box (`liquid.source`), set its
 //! refinement criterion (`liquid.refine`), advance it by one frame with optional effects
-//! (`liquid.step`), and read it out (`liquid.stats`, `liquid.particles`, `liquid.tree`). They
+//! (`liquid.step`; a Lua refine kernel's `<name>.criterion` node adds a criterion of the
+//! user's own, on its `criterion` input), and read it out (`liquid.stats`, `liquid.particles`, `liquid.tree`). They
 //! adapt graph values to `crate::flip` calls; a liquid travels between nodes as an engine value
 //! of kind `liquid` holding a `flip::LiquidState`, stepped in place when uniquely owned.
 
@@ -9,13 +10,16 @@ use std::sync::Arc;
 use super::{engine_input, engine_opt, Op};
 use crate::flip::{
     Adaptivity, ColliderBand, Effects, Emitter, LiquidParams, LiquidSetup, LiquidState,
-    TransferKind, COLLIDER,
+    TransferKind, VoxelVote, COLLIDER,
 };
 use crate::graph::{
     EngineKind, EngineValue, EvalContext, Inputs, NodeError, NodeSpec, PortSpec, PortType, Value,
 };
 use crate::levelset::Collider;
 use crate::math::{Aabb, DVec3, Vec3};
+use crate::script::{LuaCriterion, RefineDecision};
+use crate::tree::Action;
+use rayon::prelude::*;
 
 fn liquid_port(doc: &str) -> PortSpec {
     PortSpec::new("liquid", PortType::Engine(EngineKind::Liquid))
@@ -101,6 +105,52 @@ fn criterion(i: &Inputs<'_>, p0: usize, levels: u8) -> Result<Adaptivity, NodeEr
     })
 }
 
+/// The optional `criterion` input of `liquid.source` and `liquid.step`.
+fn criterion_port() -> PortSpec {
+    PortSpec::new("criterion", PortType::Engine(EngineKind::Criterion)).doc(
+        "a refinement criterion of your own (a Lua refine kernel's `<name>.criterion` node), \
+         asked about every leaf voxel at every refinement and combined with the built-in one: \
+         refine wins over keep, keep over coarsen (optional)",
+    )
+}
+
+/// A Lua criterion as the liquid step's vote: its decisions as tree actions, and its errors
+/// naming the input and the kernel.
+struct LuaVote<'a> {
+    criterion: &'a LuaCriterion,
+    frame: i64,
+}
+
+impl VoxelVote for LuaVote<'_> {
+    fn vote(
+        &self,
+        time: f64,
+        pos: &[Vec3],
+        level: &[u8],
+        sdf: &[f32],
+        out: &mut [Action],
+    ) -> Result<(), String> {
+        let c = self.criterion;
+        let mut d = vec![RefineDecision::Keep; pos.len()];
+        c.apply(self.frame, time, pos, level, sdf, &mut d)
+            .map_err(|e| {
+                format!(
+                    "input criterion: refine kernel \"{}\" (node \"{}\") failed: {e}",
+                    c.kernel().type_name,
+                    c.node_id()
+                )
+            })?;
+        out.par_iter_mut().zip(d.par_iter()).for_each(|(a, d)| {
+            *a = match d {
+                RefineDecision::Coarsen => Action::Coarsen,
+                RefineDecision::Keep => Action::Keep,
+                RefineDecision::Refine => Action::Refine,
+            }
+        });
+        Ok(())
+    }
+}
+
 fn source_op() -> Op {
     let spec = NodeSpec::new(
         "liquid.source",
@@ -115,6 +165,7 @@ fn source_op() -> Op {
         PortSpec::new("shape", PortType::Engine(EngineKind::Collider))
             .doc("the shape filled with liquid at the start (its inside); none: an empty box"),
     )
+    .input(criterion_port())
     .param(
         PortSpec::new("min", PortType::Vec3)
             .default_value(DVec3::ZERO)
@@ -151,7 +202,7 @@ fn source_op() -> Op {
     let spec = criterion_ports(spec).output(
         PortSpec::new("liquid", PortType::Engine(EngineKind::Liquid)).doc("the liquid at time 0"),
     );
-    Op::new(spec, |_, i| {
+    Op::new(spec, |ctx: &EvalContext<'_>, i| {
         let shape: Option<&Collider> = engine_opt(&i, 0, "a collider")?;
         let (lo, hi) = (i.param_vec3(0)?, i.param_vec3(1)?);
         if !lo.cmplt(hi).all() {
@@ -172,7 +223,14 @@ fn source_op() -> Op {
             fill: shape.cloned(),
             fill_velocity: i.param_vec3(5)?,
         };
-        let state = LiquidState::new(&setup, params).map_err(err)?;
+        let mut state = LiquidState::new(&setup, params).map_err(err)?;
+        if let Some(criterion) = engine_opt::<LuaCriterion>(&i, 1, "a criterion")? {
+            let vote = LuaVote {
+                criterion,
+                frame: ctx.frame,
+            };
+            state.adapt_with(Some(&vote)).map_err(err)?;
+        }
         Ok(vec![Value::Engine(EngineValue::new(
             EngineKind::Liquid,
             state,
@@ -248,6 +306,7 @@ fn step_op() -> Op {
             .default_value(Value::Vec3Array(Arc::default()))
             .doc("extra acceleration per particle (m/s², in the order of liquid.particles), applied once per frame; empty for none"),
     )
+    .input(criterion_port())
     .param(
         PortSpec::new("gravity", PortType::Vec3)
             .default_value(DVec3::new(0.0, -9.81, 0.0))
@@ -351,6 +410,10 @@ fn step_op() -> Op {
         let emit_velocity = i.param_vec3(9)?;
         let volume_control = i.param_float(10)?;
         let mut e = take_liquid(&mut i, 0)?;
+        let vote = engine_opt::<LuaCriterion>(&i, 6, "a criterion")?.map(|criterion| LuaVote {
+            criterion,
+            frame: ctx.frame,
+        });
         let state = e
             .make_mut::<LiquidState>()
             .ok_or_else(|| NodeError::new("input liquid: expected a liquid"))?;
@@ -382,6 +445,7 @@ fn step_op() -> Op {
             emitters: &emitters,
             kill: &kills,
             accel: (!accel.is_empty()).then_some(&accel[..]),
+            refine: vote.as_ref().map(|v| v as &dyn VoxelVote),
         };
         if !(ctx.fps.is_finite() && ctx.fps > 0.0) {
             return Err(NodeError::new(format!(

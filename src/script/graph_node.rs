@@ -13,6 +13,11 @@
 //! | `velocity` | `positions: vec3[]`, `time: float` | `velocities: vec3[]` |
 //! | `refine` | `positions: vec3[]`, `levels: int[]`, `sdf: float[]` | `decisions: int[]`, `coarsen: int`, `keep: int`, `refine: int` |
 //!
+//! A `refine` kernel is also registered as `<name>.criterion`: no inputs, the node's
+//! parameters, and one output `criterion` (engine kind `criterion`, a [`LuaCriterion`]) for
+//! `liquid.step`'s and `liquid.source`'s `criterion` input, which ask the kernel about the
+//! liquid's leaf voxels at every refinement.
+//!
 //! ```
 //! use floe::graph::Registry;
 //! let mut reg = Registry::new();
@@ -31,11 +36,15 @@ use std::sync::Arc;
 use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 
+use super::criterion::LuaCriterion;
 use super::error::ScriptError;
 use super::run::{CallContext, RefineDecision};
 use super::spec::{load_dir, KernelKind, LuaNode, PortSpec};
 use super::types::{is_engine, PortType, ScriptValue};
-use crate::graph::{self, EvalContext, Inputs, NodeError, NodeSpec, NodeType, Registry, Value};
+use crate::graph::{
+    self, EngineKind, EngineValue, EvalContext, Inputs, NodeError, NodeSpec, NodeType, Registry,
+    Value,
+};
 
 /// How a Lua node runs in a graph.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -44,6 +53,8 @@ pub enum GraphMode {
     Evaluate,
     /// The kernel on arrays, with ports derived from the kernel kind.
     Kernel(KernelKind),
+    /// A `refine` kernel bound to its parameters as a `criterion` value (`<name>.criterion`).
+    Criterion,
 }
 
 /// A Lua node registered as a graph node type.
@@ -108,6 +119,29 @@ impl LuaNodeType {
                 mode: GraphMode::Kernel(kind),
                 spec: spec.time_dependent(),
             });
+            if kind == KernelKind::Refine {
+                let doc = format!(
+                    "{} (Lua refine kernel from {} as a refinement criterion: connect it to \
+                     liquid.step's `criterion` input, and to liquid.source's for the first tree)",
+                    node.doc, node.file
+                );
+                let mut spec = NodeSpec::new(
+                    &format!("{}.criterion", node.type_name),
+                    &node.category,
+                    doc.trim_start(),
+                );
+                spec.params = node.params.iter().map(graph_port).collect();
+                spec.outputs = vec![graph::PortSpec::new(
+                    "criterion",
+                    PortType::Engine(EngineKind::Criterion),
+                )
+                .doc("the kernel with these parameters, asked per leaf voxel at every refinement")];
+                out.push(LuaNodeType {
+                    node: node.clone(),
+                    mode: GraphMode::Criterion,
+                    spec,
+                });
+            }
         }
         Ok(out)
     }
@@ -197,6 +231,13 @@ impl NodeType for LuaNodeType {
                         })
                     })
                     .collect()
+            }
+            GraphMode::Criterion => {
+                let c = LuaCriterion::new(&self.node, ctx.node_id, params).map_err(fail)?;
+                Ok(vec![Value::Engine(EngineValue::new(
+                    EngineKind::Criterion,
+                    c,
+                ))])
             }
             GraphMode::Kernel(kind) => {
                 let pos = points(inputs.get(0)?, "positions")?;

@@ -21,6 +21,7 @@
 //! # Ok::<(), floe::script::ScriptError>(())
 //! ```
 
+mod criterion;
 mod error;
 mod graph_node;
 mod run;
@@ -28,6 +29,7 @@ mod sandbox;
 mod spec;
 mod types;
 
+pub use criterion::LuaCriterion;
 pub use error::ScriptError;
 pub use graph_node::{register_lua_dir, to_graph, to_script, GraphMode, LuaNodeType};
 pub use run::{clear_thread_states, CallContext, RefineDecision, BATCH};

@@ -93,7 +93,7 @@ local refine = function(f, n: number, t: number, p, P: buffer, V: buffer, S: buf
   for i = 0, n - 1 do
     local o = 12 * i
     local d = f(buffer.readf32(P, o), buffer.readf32(P, o + 4), buffer.readf32(P, o + 8),
-      buffer.readu8(L, i), buffer.readf32(S, 4 * i), p)
+      buffer.readu8(L, i), buffer.readf32(S, 4 * i), p, t)
     if d ~= -1 and d ~= 0 and d ~= 1 then
       error("refine kernel must return COARSEN (-1), KEEP (0) or REFINE (1), got " .. tostring(d), 0)
     end
@@ -396,7 +396,8 @@ impl LuaNode {
         })
     }
 
-    /// Applies a `refine` kernel per voxel: `out[i] = f(pos[i], level[i], sdf[i])`.
+    /// Applies a `refine` kernel per voxel: `out[i] = f(pos[i], level[i], sdf[i])`, at the
+    /// simulation time `ctx.time` (the kernel's optional last argument `t`).
     pub fn apply_refine(
         &self,
         ctx: &CallContext,
@@ -425,7 +426,7 @@ impl LuaNode {
                 &params,
                 b,
                 chunk.len(),
-                0.0,
+                ctx.time as f32,
                 KernelKind::Refine,
                 |scratch, bufs| {
                     write_vec3(scratch, &bufs[0], &pos[r.clone()]);
@@ -525,7 +526,7 @@ impl LuaNode {
             .expect("NodeState::new checked it against the declaration");
         arm_budget(budget);
         let f = if self.kernel_form == KernelForm::Factory {
-            match f.call::<Value>(p.clone()).map_err(conv)? {
+            match f.call::<Value>((p.clone(), t)).map_err(conv)? {
                 Value::Function(k) => k,
                 other => {
                     return Err(ScriptError::Runtime {
@@ -553,7 +554,7 @@ impl LuaNode {
             return match kind {
                 KernelKind::Force => f.call::<()>((n, bp, bv, bo, t, p)),
                 KernelKind::Velocity => f.call::<()>((n, bp, bo, t, p)),
-                KernelKind::Refine => f.call::<()>((n, bp, bl, bs, bo, p)),
+                KernelKind::Refine => f.call::<()>((n, bp, bl, bs, bo, p, t)),
             }
             .map_err(conv);
         }
@@ -583,16 +584,19 @@ impl LuaNode {
                                 "a refine kernel must return COARSEN, KEEP or REFINE"
                             }
                         };
-                        let detail = message
-                            .split_once(": ")
-                            .map(|(_, d)| d)
-                            .unwrap_or(&message)
-                            .to_string();
+                        let message = if message.starts_with("refine kernel must") {
+                            // The driver's own check says it all.
+                            format!("a {message}")
+                        } else {
+                            let detail =
+                                message.split_once(": ").map(|(_, d)| d).unwrap_or(&message);
+                            format!("{what}: {detail}")
+                        };
                         ScriptError::Runtime {
                             node,
                             file,
                             line: kernel_line,
-                            message: format!("{what}: {detail}"),
+                            message,
                         }
                     }
                     other => other,
@@ -639,7 +643,7 @@ impl LuaNode {
     }
 
     /// Checks given values against declared ports and fills in defaults.
-    fn resolve(
+    pub(super) fn resolve(
         &self,
         ctx: &CallContext,
         decl: &[PortSpec],

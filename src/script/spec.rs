@@ -34,7 +34,8 @@ pub enum KernelKind {
     Force,
     /// `fn(px, py, pz, t, params) -> vx, vy, vz`, per particle (emitters).
     Velocity,
-    /// `fn(px, py, pz, level, sdf, params) -> COARSEN | KEEP | REFINE`, per voxel.
+    /// `fn(px, py, pz, level, sdf, params, t) -> COARSEN | KEEP | REFINE`, per voxel (`t`,
+    /// the simulation time, came last so that kernels written without it still run).
     Refine,
 }
 
