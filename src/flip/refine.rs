@@ -248,7 +248,8 @@ pub fn refine_tree(
 pub trait VoxelVote: Sync {
     /// Votes for `pos.len()` leaf voxels at simulation time `time` (s): voxel `i` has its
     /// centre at `pos[i]` (m), is at `level[i]`, and the liquid level set at its own level is
-    /// `sdf[i]` (m, negative inside). Writes one action per voxel into `out` (same length).
+    /// `sdf[i]` (m, negative inside). Writes one action per voxel into `out` (same length,
+    /// filled with `Coarsen`, "no opinion", beforehand).
     /// An error is a message naming the vote's source; the step fails with it.
     fn vote(
         &self,
@@ -331,7 +332,11 @@ fn combine_vote(
     let mut pos = vec![Vec3::ZERO; total];
     let mut level = vec![0u8; total];
     let mut sdf = vec![0f32; total];
-    let mut out = vec![Action::Keep; total];
+    if total == 0 {
+        return Ok(());
+    }
+    // A vote that leaves an element unwritten has no opinion there.
+    let mut out = vec![Action::Coarsen; total];
     let (mut p_rest, mut l_rest, mut s_rest) = (&mut pos[..], &mut level[..], &mut sdf[..]);
     for (l, (masks, counts)) in masks.iter().zip(&counts).enumerate() {
         let l = l as u8;
