@@ -281,29 +281,50 @@ fn empty_domain_and_single_particle() {
 
 #[test]
 fn liquid_rests_on_a_collider_for_five_seconds() {
-    // A layer of water on a shelf (a box collider at rest) in a tank: it must stay still.
-    let bounds = Aabb::new(DVec3::ZERO, DVec3::new(0.5, 0.5, 0.5));
-    let shelf = block(DVec3::new(0.0, 0.0, 0.0), DVec3::new(0.5, 0.1, 0.5));
-    let mut s = liquid(
-        bounds,
-        1.0 / 16.0,
-        2,
-        false,
-        Some(block(DVec3::new(0.0, 0.1, 0.0), DVec3::new(0.5, 0.3, 0.5))),
-    );
-    let colliders = [shelf];
-    let effects = Effects {
-        colliders: &colliders,
-        ..Effects::default()
-    };
-    let v0 = s.volume().unwrap();
-    let vmax = run(&mut s, 50, 10.0, &effects);
-    let v = s.volume().unwrap();
-    println!("resting: max speed {vmax:.4} m/s over 5 s, volume {v0:.5} → {v:.5}");
-    // Bounded, and far below the 2 m/s of a free fall from the layer's height; the residual
-    // motion is the surface noise of jittered particles at 16 voxels per metre.
-    assert!(vmax < 0.25, "resting water reaches {vmax} m/s");
-    assert!((v / v0 - 1.0).abs() < 0.02, "volume {v0} → {v}");
+    // A layer of water on a shelf (a box collider at rest) in a tank: it must stay still. Two
+    // depths: the surface at 0.30 m and at 0.31 m (between voxel centres, where the
+    // grid-scale surface waves of one step per 0.1 s frame grow to 0.6 m/s unless the wave
+    // limit `LiquidParams::wave_cfl` splits the frames; it is off by default).
+    for top in [0.3, 0.31] {
+        let bounds = Aabb::new(DVec3::ZERO, DVec3::new(0.5, 0.5, 0.5));
+        let shelf = block(DVec3::new(0.0, 0.0, 0.0), DVec3::new(0.5, 0.1, 0.5));
+        let mut s = liquid(
+            bounds,
+            1.0 / 16.0,
+            2,
+            false,
+            Some(block(DVec3::new(0.0, 0.1, 0.0), DVec3::new(0.5, top, 0.5))),
+        );
+        s.params.wave_cfl = 0.3;
+        let colliders = [shelf];
+        let effects = Effects {
+            colliders: &colliders,
+            ..Effects::default()
+        };
+        let v0 = s.volume().unwrap();
+        let vmax = run(&mut s, 50, 10.0, &effects);
+        let v = s.volume().unwrap();
+        let vel = s.particles.velocities();
+        let rms = (vel.iter().map(|v| v.length_squared() as f64).sum::<f64>()
+            / vel.len().max(1) as f64)
+            .sqrt();
+        println!(
+            "resting (surface {top} m): max speed {vmax:.4} m/s over 5 s, final rms {rms:.4} \
+             m/s, {} steps in the last frame, volume {v0:.5} → {v:.5}",
+            s.last.steps
+        );
+        // Bounded, and far below the 2 m/s of a free fall from the layer's height; the residual
+        // motion is the surface noise of jittered particles at 16 voxels per metre.
+        assert!(
+            vmax < 0.25,
+            "resting water reaches {vmax} m/s (surface {top} m)"
+        );
+        assert!(
+            rms < 0.03,
+            "resting water's rms speed is {rms} m/s (surface {top} m)"
+        );
+        assert!((v / v0 - 1.0).abs() < 0.02, "volume {v0} → {v}");
+    }
 }
 
 #[test]

@@ -49,6 +49,15 @@ pub struct LiquidParams {
     /// A frame is split into steps of at most `step_cfl` finest voxels at the maximum grid
     /// speed; infinity (the default) is one step per frame, the seed's setting.
     pub step_cfl: f64,
+    /// A step is at most `wave_cfl · √(h / |g|)` seconds (h the finest voxel): the free
+    /// surface moves with the velocity the pressure computed from the previous surface, and
+    /// that explicit coupling amplifies the grid-scale gravity waves of a resting surface when
+    /// the step is longer (water on a shelf at 16 voxels per metre reaches 0.5–0.9 m/s in 5 s
+    /// at 10 steps per second, and stays below 0.2 m/s at 0.3, see docs/liquid-step.md).
+    /// Infinity (the default, the seed's one step per frame) turns the limit off: the extra
+    /// steps also double the volume an uncontrolled dam break gains, so the limit is opt-in
+    /// until the volume drift is fixed.
+    pub wave_cfl: f64,
     /// Upper bound on the steps of one frame.
     pub max_steps: u32,
     /// Particles per leaf voxel (the target of reseeding and deletion).
@@ -77,6 +86,7 @@ impl Default for LiquidParams {
             transfer: TransferKind::Flip { ratio: 0.97 },
             advect: AdvectOptions::default(),
             step_cfl: f64::INFINITY,
+            wave_cfl: f64::INFINITY,
             max_steps: 64,
             reseed: ReseedOptions::default(),
             pressure: PressureOptions::default(),
@@ -106,6 +116,9 @@ impl LiquidParams {
         }
         if self.step_cfl.is_nan() || self.step_cfl <= 0.0 {
             return bad("step_cfl", format!("must be > 0, got {}", self.step_cfl));
+        }
+        if self.wave_cfl.is_nan() || self.wave_cfl <= 0.0 {
+            return bad("wave_cfl", format!("must be > 0, got {}", self.wave_cfl));
         }
         if self.max_steps == 0 {
             return bad("max_steps", "must be at least 1".into());

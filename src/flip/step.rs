@@ -85,7 +85,8 @@ fn timed<T>(slot: &mut f64, f: impl FnOnce() -> T) -> T {
 
 impl LiquidState {
     /// Advances the liquid by `frame_dt` seconds in steps of at most `params.step_cfl` finest
-    /// voxels at the maximum grid speed (one step when it is infinite), applying `effects`.
+    /// voxels at the maximum grid speed and at most `params.wave_cfl · √(h/|g|)` seconds (one
+    /// step when both are infinite), applying `effects`.
     /// Returns what the frame did (also kept in `self.last`).
     pub fn advance(
         &mut self,
@@ -152,6 +153,12 @@ impl LiquidState {
                 .for_each(|(v, a)| *v += *a * s);
         }
         let h = self.finest_voxel();
+        let g = self.params.gravity.length();
+        let wave_dt = if g > 0.0 {
+            self.params.wave_cfl * (h / g).sqrt()
+        } else {
+            f64::INFINITY
+        };
         let t_end = self.time + frame_dt;
         let mut steps = 0u32;
         while self.time < t_end - 1e-9 * frame_dt {
@@ -160,15 +167,19 @@ impl LiquidState {
                 .map_err(|e| FlipError::stage("advect", e))?;
             report.max_speed = report.max_speed.max(speed);
             let dt = if steps + 1 >= self.params.max_steps {
-                report.capped = remaining * speed > self.params.step_cfl * h;
+                report.capped =
+                    remaining * speed > self.params.step_cfl * h || remaining > wave_dt * 1.000001;
                 remaining
-            } else if self.params.step_cfl.is_finite() && speed > 0.0 {
-                let n = (remaining * speed / (self.params.step_cfl * h))
-                    .ceil()
-                    .max(1.0);
-                remaining / n
             } else {
-                remaining
+                let cfl = if self.params.step_cfl.is_finite() && speed > 0.0 {
+                    remaining * speed / (self.params.step_cfl * h)
+                } else {
+                    0.0
+                };
+                // A tiny relative slack, so a frame that is a whole number of wave steps is not
+                // split once more by rounding.
+                let n = cfl.max(remaining / wave_dt * (1.0 - 1e-9)).ceil().max(1.0);
+                remaining / n
             };
             self.step(dt, effects, &mut report)?;
             steps += 1;

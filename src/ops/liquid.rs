@@ -220,7 +220,7 @@ fn step_op() -> Op {
         "Advances the liquid by one frame (1/fps s) of the adaptive FLIP step: advect → \
          re-block → refine → emit → surface → P2G → forces → colliders → pressure → viscosity → \
          G2P → reseed, in steps of at most `step_cfl` finest voxels at the largest grid speed \
-         (0: one step per frame). Effects are optional inputs; a scene pays only for those it \
+         and at most `wave_cfl`·√(h/|g|) s (both 0: one step per frame). Effects are optional inputs; a scene pays only for those it \
          connects (no viscosity solve without `viscosity`, no collider sampling without \
          `collider`).",
     )
@@ -311,6 +311,12 @@ fn step_op() -> Op {
             .range(0.0, 1e6)
             .doc("time (s) over which a drift of the liquid's volume is undone by a uniform divergence in the pressure solve (0: off, plain incompressible flow; for scenes without colliders: with cut-cell colliders it drives spurious currents)"),
     )
+    .param(
+        PortSpec::new("wave_cfl", PortType::Float)
+            .default_value(0.0)
+            .range(0.0, 1000.0)
+            .doc("split a frame into steps of at most wave_cfl·√(h/|g|) s, h the finest voxel: longer steps let the grid-scale waves of a resting surface grow; 0.3 keeps resting water calm (0: off, the default)"),
+    )
     .output(PortSpec::new("liquid", PortType::Engine(EngineKind::Liquid)).doc("the liquid one frame later"))
     .time_dependent();
     Op::new(spec, |ctx: &EvalContext<'_>, mut i| {
@@ -350,6 +356,10 @@ fn step_op() -> Op {
         let tol = i.param_float(8)?;
         let emit_velocity = i.param_vec3(9)?;
         let volume_control = i.param_float(10)?;
+        let wave_cfl = match i.param_float(11)? {
+            c if c > 0.0 => c,
+            _ => f64::INFINITY,
+        };
         let mut e = take_liquid(&mut i, 0)?;
         let state = e
             .make_mut::<LiquidState>()
@@ -361,6 +371,7 @@ fn step_op() -> Op {
         p.advect.cfl = cfl;
         p.step_cfl = step_cfl;
         p.max_steps = max_steps;
+        p.wave_cfl = wave_cfl;
         p.reseed = crate::particles::ReseedOptions {
             seed: p.reseed.seed,
             ..crate::particles::ReseedOptions::with_target(target)
