@@ -162,7 +162,9 @@ fn union_of_spheres(
     let h = spec.voxel_size(l) as f32;
     let band = 3.0 * h;
     let rmax = rad.iter().fold(0.0f32, |m, &x| m.max(x));
-    let reach = (2.0 * rmax + band).max(kernel);
+    // Averaged spheres read only the kernel; the union of spheres its band and count radius.
+    let reach_of = |r: f32| if kernel > 0.0 { kernel } else { 2.0 * r + band };
+    let reach = reach_of(rmax);
     // Bin by tile of this level, sorted (no allocation per particle).
     let mut bins: Vec<(I64Vec3, u32)> = pts
         .par_iter()
@@ -212,7 +214,7 @@ fn union_of_spheres(
                             let p = pts[i as usize];
                             let r = rad[i as usize];
                             // Only the voxels of this tile within reach of the particle.
-                            let reach_p = (2.0 * r + band).max(kernel);
+                            let reach_p = reach_of(r);
                             let a = ((p - lo_corner - Vec3::splat(reach_p)) / h).floor();
                             let c = ((p - lo_corner + Vec3::splat(reach_p)) / h).floor();
                             if a.max_element() > 4.0 || c.min_element() < 0.0 {

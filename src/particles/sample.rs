@@ -205,9 +205,25 @@ impl FaceSampler<'_> {
                 }
             }
             None => {
+                // The stencil straddles tiles: each corner from the (cached) tile that holds
+                // it, as `face_value` would find it, without its divisions; only corners with
+                // no tile at this level take the general path.
+                let field = self.field;
+                let blocks = field.faces.level(s);
                 for (n, v) in vals.iter_mut().enumerate() {
                     let o = I64Vec3::new(n as i64 & 1, (n as i64 >> 1) & 1, n as i64 >> 2);
-                    *v = self.face_value(s, axis, base + o);
+                    let mut c = local + o;
+                    let mut t = tc;
+                    for d in 0..3 {
+                        if c[d] == TILE {
+                            c[d] = 0;
+                            t[d] += 1;
+                        }
+                    }
+                    *v = match self.tile(s, t) {
+                        Some(i) => blocks[i as usize][face_index(axis, c.x, c.y, c.z)] as f64,
+                        None => self.face_value(s, axis, base + o),
+                    };
                 }
             }
         }
