@@ -5,6 +5,7 @@
 use super::{redistance, LevelSetError, RedistanceOptions};
 use crate::math::{floor_div3, voxel_local, I64Vec3, Vec3, TILE_VOXELS};
 use crate::tree::{Block, TileId, TileTree};
+use glam::IVec3;
 
 use rayon::prelude::*;
 
@@ -175,6 +176,11 @@ fn union_of_spheres(
         })
         .collect();
     bins.par_sort_unstable_by_key(|&(t, i)| (t.z, t.y, t.x, i));
+    // The spheres in bin order, contiguous: every tile streams through its neighbours' bins.
+    let sorted: Vec<(Vec3, f32)> = bins
+        .par_iter()
+        .map(|&(_, i)| (pts[i as usize], rad[i as usize]))
+        .collect();
     let k = (reach / (5.0 * h)).ceil() as i64;
     let topo = tree.topology();
     let ids: Vec<TileId> = topo.level_tiles(l).collect();
@@ -207,21 +213,22 @@ fn union_of_spheres(
                         let key = t + I64Vec3::new(dx, dy, dz);
                         let kk = (key.z, key.y, key.x);
                         let lo = bins.partition_point(|(b, _)| (b.z, b.y, b.x) < kk);
-                        for &(b, i) in &bins[lo..] {
+                        for (&(b, _), &(p, r)) in bins[lo..].iter().zip(&sorted[lo..]) {
                             if b != key {
                                 break;
                             }
-                            let p = pts[i as usize];
-                            let r = rad[i as usize];
-                            // Only the voxels of this tile within reach of the particle.
+                            // Only the voxels of this tile within reach of the particle: the
+                            // voxel range floor(lo)..=floor(hi) clamped to 0..=4, tested before
+                            // any rounding (floor > 4 ⇔ ≥ 5, floor < 0 ⇔ < 0) and rounded by
+                            // truncation of non-negative values (no floor call per visit).
                             let reach_p = reach_of(r);
-                            let a = ((p - lo_corner - Vec3::splat(reach_p)) / h).floor();
-                            let c = ((p - lo_corner + Vec3::splat(reach_p)) / h).floor();
-                            if a.max_element() > 4.0 || c.min_element() < 0.0 {
+                            let a = (p - lo_corner - Vec3::splat(reach_p)) / h;
+                            let c = (p - lo_corner + Vec3::splat(reach_p)) / h;
+                            if a.max_element() >= 5.0 || c.min_element() < 0.0 {
                                 continue;
                             }
                             let a = a.max(Vec3::ZERO).as_ivec3();
-                            let c = c.min(Vec3::splat(4.0)).as_ivec3();
+                            let c = c.as_ivec3().min(IVec3::splat(4));
                             for z in a.z..=c.z {
                                 for y in a.y..=c.y {
                                     for x in a.x..=c.x {

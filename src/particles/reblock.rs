@@ -11,6 +11,33 @@ use rayon::prelude::*;
 pub struct Locator<'a> {
     topo: &'a Topology,
     cache: [(I64Vec3, u32, u128); MAX_LEVELS],
+    /// Per level: finest voxels per voxel of the level, and its reciprocal (the divisions of
+    /// a lookup become multiplications, see [`div_pow5`]).
+    scale: [(i64, f64); MAX_LEVELS],
+}
+
+/// `a.div_euclid(s)` for `s = 5^k ≤ 5^7`: exact as `⌊(a + ½)·(1/s)⌋` for `0 ≤ a < 2⁴⁰` (the
+/// quotient's fractional part stays within [½/s, 1 − ½/s], far wider than the f64 rounding of
+/// the product), the integer division otherwise.
+#[inline]
+fn div_pow5(a: i64, s: i64, inv: f64) -> i64 {
+    if (0..1i64 << 40).contains(&a) {
+        ((a as f64 + 0.5) * inv) as i64
+    } else {
+        a.div_euclid(s)
+    }
+}
+
+/// `x.floor() as i64` without the libm call (baseline x86-64 has no rounding instruction),
+/// for finite `|x| ≤ 1e15`.
+#[inline]
+pub(crate) fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    if t as f64 > x {
+        t - 1
+    } else {
+        t
+    }
 }
 
 impl<'a> Locator<'a> {
@@ -18,6 +45,10 @@ impl<'a> Locator<'a> {
         Self {
             topo,
             cache: [(I64Vec3::MAX, NONE, 0); MAX_LEVELS],
+            scale: std::array::from_fn(|l| {
+                let s = pow5((MAX_LEVELS - 1 - l) as u32);
+                (s, 1.0 / s as f64)
+            }),
         }
     }
 
@@ -26,9 +57,19 @@ impl<'a> Locator<'a> {
     #[inline]
     pub fn locate(&mut self, p: DVec3) -> Option<(TileId, u8)> {
         let spec = self.topo.spec();
-        let f = spec.finest_coord(p)?;
+        // `TreeSpec::finest_coord`, with the floor inlined.
+        let x = (p - spec.origin) / spec.voxel_size(MAX_LEVELS as u8 - 1);
+        if !x.is_finite() || x.abs().max_element() > 1e15 {
+            return None;
+        }
+        let f = I64Vec3::new(floor_i64(x.x), floor_i64(x.y), floor_i64(x.z));
         for level in 0..self.topo.num_levels() {
-            let g = floor_div3(f, pow5((MAX_LEVELS - 1 - level as usize) as u32));
+            let (s, inv) = self.scale[level as usize];
+            let g = I64Vec3::new(
+                div_pow5(f.x, s, inv),
+                div_pow5(f.y, s, inv),
+                div_pow5(f.z, s, inv),
+            );
             let tc = floor_div3(g, TILE);
             let c = &mut self.cache[level as usize];
             if c.0 != tc {

@@ -11,7 +11,7 @@
 //! function, continuous across resolution jumps and exact for linear fields whose faces hold
 //! exact values (restriction by the mean of 25 fine faces is exact for them).
 
-use super::reblock::Locator;
+use super::reblock::{floor_i64, Locator};
 use super::ParticleError;
 use crate::math::{floor_div3, pow5, prolongation_weights, DVec3, I64Vec3, Interp, TILE};
 use crate::tree::face::{face_index, FaceChannel};
@@ -184,9 +184,9 @@ impl FaceSampler<'_> {
         let mut t = DVec3::ZERO;
         for d in 0..3 {
             let y = if d == axis { x[d] } else { x[d] - 0.5 };
-            let f = y.floor();
-            base[d] = f as i64;
-            t[d] = y - f;
+            let f = floor_i64(y);
+            base[d] = f;
+            t[d] = y - f as f64;
         }
         let mut val = 0.0;
         let mut g = DVec3::ZERO;
