@@ -229,12 +229,22 @@ fn union_of_spheres(
                             }
                             let a = a.max(Vec3::ZERO).as_ivec3();
                             let c = c.as_ivec3().min(IVec3::splat(4));
+                            // Squared offsets per axis (a centre coordinate depends on its own
+                            // axis only); summed in length_squared's order, x + y + z.
+                            let sq: [[f32; 5]; 3] = std::array::from_fn(|d| {
+                                std::array::from_fn(|i| {
+                                    let q = [i, i * 5, i * 25][d];
+                                    let e = centres[q][d] - p[d];
+                                    e * e
+                                })
+                            });
                             for z in a.z..=c.z {
                                 for y in a.y..=c.y {
                                     for x in a.x..=c.x {
                                         let v = ((z * 5 + y) * 5 + x) as usize;
-                                        let dv = centres[v] - p;
-                                        let d2 = dv.length_squared();
+                                        let d2 = sq[0][x as usize]
+                                            + sq[1][y as usize]
+                                            + sq[2][z as usize];
                                         if kernel > 0.0 {
                                             let s = 1.0 - d2 * inv_k2;
                                             if s > 0.0 {

@@ -1,6 +1,7 @@
 //! Particle → grid (P2G) as a lock-free gather per destination tile, and grid → particle
 //! (G2P) updates: PIC, FLIP with a blend ratio, APIC.
 
+use super::reblock::floor_i64;
 use super::sample::{check_faces, FaceField};
 use super::storage::{split_lengths, Blocking, Particles, AFFINE};
 use super::ParticleError;
@@ -177,8 +178,8 @@ fn gather_tile(
                     } else {
                         (x[d] - 0.5, 4)
                     };
-                    let f = y.floor();
-                    let (lo, t) = (f as i64, y - f);
+                    let lo = floor_i64(y);
+                    let t = y - lo as f64;
                     for (k, w) in [(lo, 1.0 - t), (lo + 1, t)] {
                         if (0..=top).contains(&k) && w != 0.0 {
                             nodes[d][count[d]] = (k, w);
