@@ -396,7 +396,10 @@ fn extrapolate_level(
                     for s in [-1i64, 1] {
                         let mut q = c;
                         q[d] += s;
-                        if owner(level, t as u32, axis, q).is_none() {
+                        // A face of the tile's own slots always has an owner (the tile, or its
+                        // +axis neighbour for slot 5): only steps out of the block can miss.
+                        let inside = (0..3).all(|e| (0..=4 + (e == axis) as i64).contains(&q[e]));
+                        if !inside && owner(level, t as u32, axis, q).is_none() {
                             if let Some(v) =
                                 coarse_value(cl, cv, ck, level.parent[t], axis, origin + q)
                             {
