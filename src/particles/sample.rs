@@ -11,7 +11,7 @@
 //! function, continuous across resolution jumps and exact for linear fields whose faces hold
 //! exact values (restriction by the mean of 25 fine faces is exact for them).
 
-use super::reblock::Locator;
+use super::reblock::{floor_i64, Locator};
 use super::ParticleError;
 use crate::math::{floor_div3, pow5, prolongation_weights, DVec3, I64Vec3, Interp, TILE};
 use crate::tree::face::{face_index, FaceChannel};
@@ -184,9 +184,9 @@ impl FaceSampler<'_> {
         let mut t = DVec3::ZERO;
         for d in 0..3 {
             let y = if d == axis { x[d] } else { x[d] - 0.5 };
-            let f = y.floor();
-            base[d] = f as i64;
-            t[d] = y - f;
+            let f = floor_i64(y);
+            base[d] = f;
+            t[d] = y - f as f64;
         }
         let mut val = 0.0;
         let mut g = DVec3::ZERO;
@@ -205,9 +205,25 @@ impl FaceSampler<'_> {
                 }
             }
             None => {
+                // The stencil straddles tiles: each corner from the (cached) tile that holds
+                // it, as `face_value` would find it, without its divisions; only corners with
+                // no tile at this level take the general path.
+                let field = self.field;
+                let blocks = field.faces.level(s);
                 for (n, v) in vals.iter_mut().enumerate() {
                     let o = I64Vec3::new(n as i64 & 1, (n as i64 >> 1) & 1, n as i64 >> 2);
-                    *v = self.face_value(s, axis, base + o);
+                    let mut c = local + o;
+                    let mut t = tc;
+                    for d in 0..3 {
+                        if c[d] == TILE {
+                            c[d] = 0;
+                            t[d] += 1;
+                        }
+                    }
+                    *v = match self.tile(s, t) {
+                        Some(i) => blocks[i as usize][face_index(axis, c.x, c.y, c.z)] as f64,
+                        None => self.face_value(s, axis, base + o),
+                    };
                 }
             }
         }
