@@ -291,8 +291,8 @@ fn empty_domain_and_single_particle() {
 fn liquid_rests_on_a_collider_for_five_seconds() {
     // A layer of water on a shelf (a box collider at rest) in a tank: it must stay still. Two
     // depths: the surface at 0.30 m and at 0.31 m (between voxel centres, where the
-    // grid-scale surface waves of one step per frame grew to 0.6 m/s before the wave limit
-    // `LiquidParams::wave_cfl` split the frames).
+    // grid-scale surface waves of one step per 0.1 s frame grow to 0.6 m/s unless the wave
+    // limit `LiquidParams::wave_cfl` splits the frames; it is off by default).
     for top in [0.3, 0.31] {
         let bounds = Aabb::new(DVec3::ZERO, DVec3::new(0.5, 0.5, 0.5));
         let shelf = block(DVec3::new(0.0, 0.0, 0.0), DVec3::new(0.5, 0.1, 0.5));
@@ -323,8 +323,14 @@ fn liquid_rests_on_a_collider_for_five_seconds() {
         );
         // Bounded, and far below the 2 m/s of a free fall from the layer's height; the residual
         // motion is the surface noise of jittered particles at 16 voxels per metre.
-        assert!(vmax < 0.25, "resting water reaches {vmax} m/s (surface {top} m)");
-        assert!(rms < 0.03, "resting water's rms speed is {rms} m/s (surface {top} m)");
+        assert!(
+            vmax < 0.25,
+            "resting water reaches {vmax} m/s (surface {top} m)"
+        );
+        assert!(
+            rms < 0.03,
+            "resting water's rms speed is {rms} m/s (surface {top} m)"
+        );
         assert!((v / v0 - 1.0).abs() < 0.02, "volume {v0} → {v}");
     }
 }

@@ -11,11 +11,12 @@
 use std::time::Instant;
 
 use super::extrapolate::{extrapolate_faces, known_faces, mark_spray_faces, ExtrapolateOptions};
+use super::refine::{refine_tree_with, VoxelVote};
 
-/// Faces reached by particles farther than this many voxels (of their level) from the liquid
-/// keep the particles' velocity: spray flies ballistically (see [`mark_spray_faces`]).
+/// Faces reached by particles away from the liquid and the solids keep the particles'
+/// velocity: spray flies ballistically (see [`mark_spray_faces`]); this is the distance to the
+/// solids in finest voxels.
 const SPRAY_DISTANCE: f32 = 1.0;
-use super::refine::refine_tree;
 use super::state::{
     ensure_collider_channel, surface, wall_distance, FrameReport, LiquidState, StageTimes,
     TransferKind, COLLIDER, FREE_SURFACE, LIQUID, SOLID,
@@ -56,6 +57,9 @@ pub struct Effects<'a> {
     /// An extra acceleration per particle (m/s², in the state's particle order, applied once
     /// per frame before the first step).
     pub accel: Option<&'a [Vec3]>,
+    /// A user refinement vote combined into the criterion at every step's refinement, asked
+    /// at the step's end time (see [`super::refine::refine_tree_with`]).
+    pub refine: Option<&'a dyn VoxelVote>,
 }
 
 /// The solids of a step at time `t`: the walls and the colliders, as one signed distance.
@@ -268,7 +272,8 @@ impl LiquidState {
                 .fill(|p| solids.colliders_only(p) as f32, COLLIDER)?;
         }
         let old_topo = self.tree.topology().clone();
-        let r = refine_tree(&mut self.tree, &self.criterion)
+        let vote = self.vote_at(effects.refine, t1);
+        let r = refine_tree_with(&mut self.tree, &self.criterion, vote)
             .map_err(|e| FlipError::stage("refine", e))?;
         self.criterion.liquid_slack = 0.0;
         times.refine += t0.elapsed().as_secs_f64();
@@ -278,7 +283,6 @@ impl LiquidState {
         } else {
             self.reseed(slack, &solid_sdf, FREE_SURFACE)?
         };
-if std::env::var("FLOE_DEBUG").is_ok() { eprintln!("DBG {}: vol {:.4} speed {:.4} particles {} leaves {:?}", "refit", self.volume().unwrap_or(-1.0), max_face_speed(self.tree.topology(), &self.velocity).unwrap_or(-1.0), self.particles.len(), self.tree.level_stats().iter().map(|s| s.leaf_voxels).collect::<Vec<_>>()); }
         drop(old_topo);
         report.added += rs.added;
         report.deleted += rs.deleted;
@@ -297,7 +301,6 @@ if std::env::var("FLOE_DEBUG").is_ok() { eprintln!("DBG {}: vol {:.4} speed {:.4
             surface(&mut self.tree, &self.particles, &params, &self.bounds)
         })?;
 
-if std::env::var("FLOE_DEBUG").is_ok() { eprintln!("DBG {}: vol {:.4} speed {:.4} particles {} leaves {:?}", "surface", self.volume().unwrap_or(-1.0), max_face_speed(self.tree.topology(), &self.velocity).unwrap_or(-1.0), self.particles.len(), self.tree.level_stats().iter().map(|s| s.leaf_voxels).collect::<Vec<_>>()); }
         let topo = self.tree.topology();
         let apic = params.transfer == TransferKind::Apic;
         let grid = timed(&mut times.p2g, || p2g(&self.particles, topo, apic))
@@ -335,7 +338,7 @@ if std::env::var("FLOE_DEBUG").is_ok() { eprintln!("DBG {}: vol {:.4} speed {:.4
         };
         let t0 = Instant::now();
         let mut known = known_faces(&self.tree, LIQUID)?;
-        if std::env::var("FLOE_NOSPRAY").is_err() { mark_spray_faces(&self.tree, SOLID, &grid.weight, &mut known, SPRAY_DISTANCE)?; }
+        mark_spray_faces(&self.tree, SOLID, &grid.weight, &mut known, SPRAY_DISTANCE)?;
         let old = if matches!(params.transfer, TransferKind::Flip { .. }) {
             let mut old = u.clone();
             for l in 0..topo.num_levels() {
@@ -378,26 +381,6 @@ if std::env::var("FLOE_DEBUG").is_ok() { eprintln!("DBG {}: vol {:.4} speed {:.4
         };
         let pr = project(&problem, &mut u, &params.pressure)
             .map_err(|e| FlipError::stage("pressure", e))?;
-        if std::env::var("FLOE_DEBUG").is_ok() {
-            eprintln!("DBG pressure: speed {:.4} its {} unknowns {}", max_face_speed(topo, &u).unwrap_or(-1.0), pr.iterations, pr.unknowns);
-            let mut best = Vec::new();
-            for l in 0..topo.num_levels() {
-                for (t, b) in u.level(l).iter().enumerate() {
-                    let o = topo.tile_origin_voxel(crate::tree::TileId::new(l, t as u32)).unwrap();
-                    for (f, x) in b.iter().enumerate() {
-                        if x.abs() > 0.04 {
-                            let (axis, c) = crate::tree::face::face_local(f);
-                            let mut pc = topo.spec().voxel_centre(l, o + c);
-                            pc[axis] -= 0.5 * topo.voxel_size(l);
-                            best.push((x.abs(), l, axis, pc));
-                        }
-                    }
-                }
-            }
-            best.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap());
-            for b in best.iter().take(12) { eprintln!("   {:.3} level {} axis {} at {:.3?}", b.0, b.1, b.2, b.3); }
-            eprintln!("   {} faces > 1 m/s", best.len());
-        }
         self.counters.pressure_solves += 1;
         report.pressure_iterations += pr.iterations;
         report.pressure_iterations_max = report.pressure_iterations_max.max(pr.iterations);
@@ -441,14 +424,13 @@ if std::env::var("FLOE_DEBUG").is_ok() { eprintln!("DBG {}: vol {:.4} speed {:.4
         // spray step after step.
         self.velocity = u;
         let t0 = Instant::now();
-        let rs = self.reseed(h_of(&self.tree), &solid_sdf, if std::env::var("FLOE_RL").is_ok() { LIQUID } else { FREE_SURFACE })?;
+        let rs = self.reseed(h_of(&self.tree), &solid_sdf, FREE_SURFACE)?;
         report.added += rs.added;
         report.deleted += rs.deleted;
         times.reseed += t0.elapsed().as_secs_f64();
         if changes_volume || self.target_volume <= 0.0 {
             self.target_volume = volume;
         }
-if std::env::var("FLOE_DEBUG").is_ok() { eprintln!("DBG {}: vol {:.4} speed {:.4} particles {} leaves {:?}", "end", self.volume().unwrap_or(-1.0), max_face_speed(self.tree.topology(), &self.velocity).unwrap_or(-1.0), self.particles.len(), self.tree.level_stats().iter().map(|s| s.leaf_voxels).collect::<Vec<_>>()); }
         self.time = t1;
         self.counters.steps += 1;
         report.times.add(&times);
