@@ -198,11 +198,14 @@ impl RefineCriterion {
                                     *a = if l > 0 { Action::Coarsen } else { Action::Keep };
                                     continue;
                                 }
-                                cut.0 = !inside(b, c, h);
+                                // Only voxels the wall itself cuts: the margin's voxels
+                                // outside the box follow the level set like any other.
+                                cut.0 = overlaps(b, c, h) && !inside(b, c, h);
                                 if l > 0 {
                                     let gp = crate::math::floor_div3(g, 5);
                                     let hp = topo.voxel_size(l - 1);
-                                    cut.1 = !inside(b, tree.spec().voxel_centre(l - 1, gp), hp);
+                                    let cp = tree.spec().voxel_centre(l - 1, gp);
+                                    cut.1 = overlaps(b, cp, hp) && !inside(b, cp, hp);
                                 }
                             }
                             let at = |ch: &crate::tree::Channel<f32>| -> Result<_, TreeError> {
