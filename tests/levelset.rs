@@ -748,7 +748,7 @@ fn sphere_volume_and_area() {
 
 #[test]
 fn particles_of_a_dense_sphere_give_its_radius() {
-    use floe::levelset::{particles_to_levelset, ParticleOptions};
+    use floe::levelset::{particles_to_levelset, CoarseSpheres, ParticleOptions};
     use floe::math::Vec3;
     let rs = 0.3;
     let h = 0.01;
@@ -786,39 +786,42 @@ fn particles_of_a_dense_sphere_give_its_radius() {
     }
     let lonely = Vec3::new(0.9, 0.9, 0.9);
     pts.push(lonely);
-    particles_to_levelset(
-        &mut tree,
-        "phi",
-        &pts,
-        None,
-        &ParticleOptions::with_radius(h as f32),
-    )
-    .unwrap();
-    let mut acc = tree.accessor::<f32>("phi").unwrap();
-    let (mut max, mut mean) = (0.0f64, 0.0f64);
-    for i in 0..300 {
-        let t = i as f64 * 0.61;
-        let d = DVec3::new(
-            t.sin() * (2.0 * t).cos(),
-            t.cos(),
-            (2.0 * t).sin() * t.sin(),
-        )
-        .normalize();
-        let s = acc.sample(d * rs, Interp::Linear) as f64;
-        max = max.max(s.abs());
-        mean += s / 300.0;
+    // Both ways of summing up a coarse voxel give the same sphere (the sphere's band is at the
+    // finest level); they differ for the isolated particle, alone in a level-0 voxel 25 radii
+    // wide: covering keeps it (negative at its centre), holding volume leaves that voxel air.
+    for coarse in [CoarseSpheres::Cover, CoarseSpheres::Volume] {
+        let mut opts = ParticleOptions::with_radius(h as f32);
+        opts.coarse = coarse;
+        particles_to_levelset(&mut tree, "phi", &pts, None, &opts).unwrap();
+        let mut acc = tree.accessor::<f32>("phi").unwrap();
+        let (mut max, mut mean) = (0.0f64, 0.0f64);
+        for i in 0..300 {
+            let t = i as f64 * 0.61;
+            let d = DVec3::new(
+                t.sin() * (2.0 * t).cos(),
+                t.cos(),
+                (2.0 * t).sin() * t.sin(),
+            )
+            .normalize();
+            let s = acc.sample(d * rs, Interp::Linear) as f64;
+            max = max.max(s.abs());
+            mean += s / 300.0;
+        }
+        println!(
+            "particles ({coarse:?}): {} particles, on the sphere max |φ| {:.3} h, mean φ {:+.3} h",
+            pts.len(),
+            max / h,
+            mean / h
+        );
+        assert!(max < h, "{coarse:?}: radius off by {max}");
+        // Without the erosion the union bulges by about half a spacing (mean φ ≈ −0.5 h).
+        assert!(mean.abs() < 0.3 * h, "{coarse:?}: mean offset {mean}");
+        let lone = acc.sample(lonely.as_dvec3(), Interp::Linear);
+        match coarse {
+            CoarseSpheres::Cover => assert!(lone < 0.0, "covered lone particle: φ {lone}"),
+            CoarseSpheres::Volume => assert!(lone > 0.0, "volume lone particle: φ {lone}"),
+        }
     }
-    println!(
-        "particles: {} particles, on the sphere max |φ| {:.3} h, mean φ {:+.3} h",
-        pts.len(),
-        max / h,
-        mean / h
-    );
-    assert!(max < h, "radius off by {max}");
-    // Without the erosion the union bulges by about half a spacing (mean φ ≈ −0.5 h).
-    assert!(mean.abs() < 0.3 * h, "mean offset {mean}");
-    // The isolated particle is kept: negative at its centre.
-    assert!(acc.sample(lonely.as_dvec3(), Interp::Linear) < 0.0);
     // Bad input: non-finite position, wrong radii count.
     let bad = [Vec3::new(f32::NAN, 0.0, 0.0)];
     assert!(particles_to_levelset(

@@ -6,7 +6,7 @@
 use super::extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions};
 use super::refine::{refine_tree, refine_tree_with, Adaptivity, RefineCriterion, VoxelVote};
 use super::FlipError;
-use crate::levelset::{particles_to_levelset, Collider, ParticleOptions};
+use crate::levelset::{particles_to_levelset, CoarseSpheres, Collider, ParticleOptions};
 use crate::math::{voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE};
 use crate::particles::{
     p2g, reseed, AdvectOptions, FaceField, Liquid, Particles, ReseedOptions, Sdf,
@@ -380,6 +380,7 @@ pub(super) fn surface(
     opts.redistance.max_passes = params.redistance_passes;
     opts.redistance.tolerance = 1e-3;
     opts.mirror = Some(*bounds);
+    opts.coarse = CoarseSpheres::Volume;
     // Mirror images of the particles within a kernel radius of a wall: the averaged spheres
     // then see liquid continue into the wall, as a wetted wall should, instead of pulling the
     // surface away from it.

@@ -32,7 +32,28 @@ pub struct ParticleOptions {
     /// them. Liquid touching a wall then has no surface there (a refinement band or an
     /// extrapolation that reads the level set sees only the free surface). `None`: no walls.
     pub mirror: Option<Aabb>,
+    /// How a level coarser than the finest sums up the particles in each of its voxels.
+    pub coarse: CoarseSpheres,
     pub redistance: RedistanceOptions,
+}
+
+/// The sphere that stands for the particles of one voxel at a level coarser than the finest
+/// (one sphere per occupied voxel, at the particles' mean: those levels only need the sign and
+/// a rough distance, and redistancing follows).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum CoarseSpheres {
+    /// Large enough to cover the voxel (radius `0.87 h`, or the largest particle radius if
+    /// larger): no particle is ever lost, even one alone in a coarse leaf voxel, at the price
+    /// of turning every voxel that holds a particle liquid.
+    #[default]
+    Cover,
+    /// Holding the particles' volume: particles sampled at a spacing of about their radius `r`
+    /// stand for `r³` each, so a full voxel gets radius `(3/4π)^⅓ h ≈ 0.62 h` and its centre
+    /// lies 0.62 h inside, while a voxel holding one stray particle of a finer level's radius
+    /// stays air. Never smaller than the largest particle's own sphere. The liquid step's
+    /// choice: there a covered stray voxel is liquid volume gained, and every voxel refined
+    /// from it starts liquid too.
+    Volume,
 }
 
 impl ParticleOptions {
@@ -45,6 +66,7 @@ impl ParticleOptions {
             full_count: 8,
             kernel: 0.0,
             mirror: None,
+            coarse: CoarseSpheres::Cover,
             redistance: RedistanceOptions::default(),
         }
     }
@@ -104,8 +126,8 @@ pub fn particles_to_levelset(
     let finest = levels - 1;
     for l in 0..levels {
         // Coarser levels only need the sign and a rough distance (redistancing follows), so
-        // their spheres are aggregated per occupied voxel of the level: one sphere at the
-        // particles' mean holding their volume. The finest level uses every particle.
+        // their spheres are aggregated per occupied voxel of the level (see
+        // [`CoarseSpheres`]). The finest level uses every particle.
         let (pts, rad): (Vec<Vec3>, Vec<f32>) = if l == finest {
             (
                 positions.to_vec(),
@@ -114,7 +136,7 @@ pub fn particles_to_levelset(
                     .collect(),
             )
         } else {
-            aggregate(positions, radii, opts.radius, &spec, l)
+            aggregate(positions, radii, opts.radius, opts.coarse, &spec, l)
         };
         let erosion = if l == finest { opts.erosion } else { 0.0 };
         let kernel = if l == finest { opts.kernel } else { 0.0 };
@@ -190,18 +212,16 @@ fn mirror_outside(tree: &mut TileTree, name: &str, b: &Aabb) -> Result<(), Level
 }
 
 /// One sphere per occupied voxel of `level`, at the mean of its particles (f64 sums in sorted
-/// order), holding their volume: particles sampled at a spacing of about their radius `r`
-/// stand for `r³` each, so a full voxel of size `h` gets radius `(3/4π)^⅓ h ≈ 0.62 h` and
-/// its centre lies 0.62 h inside, while a voxel holding one stray particle stays air (a
-/// sphere covering the whole voxel made it liquid, and every voxel refined from it too).
-/// Never smaller than the largest particle's own sphere.
+/// order), sized by `coarse`.
 fn aggregate(
     positions: &[Vec3],
     radii: Option<&[f32]>,
     radius: f32,
+    coarse: CoarseSpheres,
     spec: &crate::tree::TreeSpec,
     level: u8,
 ) -> (Vec<Vec3>, Vec<f32>) {
+    let h = spec.voxel_size(level) as f32;
     let mut keys: Vec<(I64Vec3, u32)> = positions
         .par_iter()
         .enumerate()
@@ -225,7 +245,12 @@ fn aggregate(
             end += 1;
         }
         pts.push((sum / (end - start) as f64).as_vec3());
-        rad.push(((0.75 / std::f64::consts::PI * volume).cbrt() as f32).max(largest));
+        rad.push(match coarse {
+            CoarseSpheres::Cover => (0.87 * h).max(largest),
+            CoarseSpheres::Volume => {
+                ((0.75 / std::f64::consts::PI * volume).cbrt() as f32).max(largest)
+            }
+        });
         start = end;
     }
     (pts, rad)
