@@ -518,3 +518,88 @@ fn extrapolate_level(
     known.level_mut(l).copy_from_slice(&cur_k);
     (filled, done)
 }
+
+/// Marks as known (1.0) the faces that particles reached (`weight > 0`) away from the liquid
+/// and from the solids: neither voxel beside the face has a known face (so it is not next to a
+/// liquid voxel), and `solid_phi` at both voxels is above `distance` finest voxels (a coarse
+/// voxel's own size would keep every coarse face of a small box from flying). Spray and lone particles then keep their own velocity (plus the body forces) and fly
+/// ballistically, instead of taking a velocity extrapolated from liquid that may be far away
+/// (or zero where there is none). Faces next to the liquid are still extrapolated from it,
+/// whose velocity is divergence free. The liquid's level set is not used: a lone particle's
+/// own sphere is too small to make a liquid voxel but would hide it from a distance test.
+/// Returns the faces marked.
+pub fn mark_spray_faces(
+    tree: &TileTree,
+    solid_phi: &str,
+    weight: &FaceChannel,
+    known: &mut FaceChannel,
+    distance: f32,
+) -> Result<usize, FlipError> {
+    let topo = tree.topology();
+    check_faces(topo, weight)?;
+    check_faces(topo, known)?;
+    let solid = tree.channel::<f32>(solid_phi)?;
+    let refined = |l: u8, g: I64Vec3| {
+        let tc = floor_div3(g, TILE);
+        topo.find_tile(l, tc).is_some_and(|t| {
+            let v = g - tc * TILE;
+            let i = (v.z * 25 + v.y * 5 + v.x) as u32;
+            topo.child_mask(t).unwrap_or(0) >> i & 1 == 1
+        })
+    };
+    let mut marked = 0;
+    let far = distance * topo.voxel_size(topo.num_levels() - 1) as f32;
+    for l in 0..topo.num_levels() {
+        // The flags before this level's marking: a face marked here must not make its
+        // neighbours look liquid-adjacent (and the result must not depend on the tile order).
+        let before: Vec<FaceBlock> = known.level(l).to_vec();
+        let near_liquid = |g: I64Vec3| {
+            let tc = floor_div3(g, TILE);
+            topo.find_tile(l, tc).is_some_and(|t| {
+                let c = g - tc * TILE;
+                let b = &before[t.index as usize];
+                (0..3).any(|a| {
+                    let e = c + unit(a);
+                    b[face_index(a, c.x, c.y, c.z)] >= 0.5 || b[face_index(a, e.x, e.y, e.z)] >= 0.5
+                })
+            })
+        };
+        marked += known
+            .level_mut(l)
+            .par_iter_mut()
+            .zip(weight.level(l).par_iter())
+            .zip(topo.tile_coords(l).par_iter())
+            .map_init(
+                || crate::tree::Accessor::new(topo, solid),
+                |sol, ((k, w), &tc)| {
+                    let o = tc * TILE;
+                    let mut n = 0;
+                    for (f, (k, &w)) in k.iter_mut().zip(w.iter()).enumerate() {
+                        if *k >= 0.5 || w <= 0.0 {
+                            continue;
+                        }
+                        let (axis, c) = face_local(f);
+                        let g = o + c;
+                        let below = g - unit(axis);
+                        // Only faces stored at their own level: a level-of-detail face of a
+                        // refined voxel is rebuilt from the finer faces (and read by the finer
+                        // level's extrapolation), so its unprojected velocity must not stay.
+                        if refined(l, g) || refined(l, below) {
+                            continue;
+                        }
+                        if !near_liquid(g)
+                            && !near_liquid(below)
+                            && sol.value_at(l, g, Interp::Linear) > far
+                            && sol.value_at(l, below, Interp::Linear) > far
+                        {
+                            *k = 1.0;
+                            n += 1;
+                        }
+                    }
+                    n
+                },
+            )
+            .sum::<usize>();
+    }
+    Ok(marked)
+}

@@ -18,6 +18,6 @@ pub use refine::{
 };
 pub use state::{
     wall_distance, Counters, FrameReport, LiquidParams, LiquidSetup, LiquidState, StageTimes,
-    TransferKind, COLLIDER, LIQUID, MAX_ROOTS, SOLID,
+    TransferKind, COLLIDER, FREE_SURFACE, LIQUID, MAX_ROOTS, SOLID,
 };
 pub use step::{Effects, Emitter};

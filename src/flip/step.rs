@@ -10,11 +10,16 @@
 
 use std::time::Instant;
 
-use super::extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions};
+use super::extrapolate::{extrapolate_faces, known_faces, mark_spray_faces, ExtrapolateOptions};
 use super::refine::{refine_tree_with, VoxelVote};
+
+/// Faces reached by particles away from the liquid and the solids keep the particles'
+/// velocity: spray flies ballistically (see [`mark_spray_faces`]); this is the distance to the
+/// solids in finest voxels.
+const SPRAY_DISTANCE: f32 = 1.0;
 use super::state::{
     ensure_collider_channel, surface, wall_distance, FrameReport, LiquidState, StageTimes,
-    TransferKind, COLLIDER, LIQUID, SOLID,
+    TransferKind, COLLIDER, FREE_SURFACE, LIQUID, SOLID,
 };
 use super::FlipError;
 use crate::levelset::Collider;
@@ -276,7 +281,7 @@ impl LiquidState {
         let rs = if r.refined + r.coarsened + r.graded > 0 {
             self.refit(&old_topo, slack, &solid_sdf)?
         } else {
-            self.reseed(slack, &solid_sdf)?
+            self.reseed(slack, &solid_sdf, FREE_SURFACE)?
         };
         drop(old_topo);
         report.added += rs.added;
@@ -332,7 +337,8 @@ impl LiquidState {
             layers: params.extrapolate_layers,
         };
         let t0 = Instant::now();
-        let known = known_faces(&self.tree, LIQUID)?;
+        let mut known = known_faces(&self.tree, LIQUID)?;
+        mark_spray_faces(&self.tree, SOLID, &grid.weight, &mut known, SPRAY_DISTANCE)?;
         let old = if matches!(params.transfer, TransferKind::Flip { .. }) {
             let mut old = u.clone();
             for l in 0..topo.num_levels() {
@@ -418,7 +424,7 @@ impl LiquidState {
         // spray step after step.
         self.velocity = u;
         let t0 = Instant::now();
-        let rs = self.reseed(h_of(&self.tree), &solid_sdf)?;
+        let rs = self.reseed(h_of(&self.tree), &solid_sdf, FREE_SURFACE)?;
         report.added += rs.added;
         report.deleted += rs.deleted;
         times.reseed += t0.elapsed().as_secs_f64();
