@@ -1,7 +1,8 @@
 //! Pressure projection on the tile tree (issue 7, pressure half): convergence against an
 //! analytic Poisson solution on a sphere (uniform and across jumps), symmetry and definiteness
 //! of the assembled matrices, divergence after projection with a moving collider, hydrostatic
-//! tanks (also across jumps), thread-count independence and bad input.
+//! tanks (also across jumps, and where jumps meet solid walls), thread-count independence and
+//! bad input.
 //! Run with `cargo test --release --test pressure -- --nocapture` to see the tables.
 
 use floe::math::{DVec3, I64Vec3, Interp};
@@ -602,6 +603,145 @@ fn hydrostatic_tanks_stay_still_also_across_jumps() {
         let speed = tank_max_speed(t, 100);
         println!("{name}: max speed after 100 steps {speed:.3e} m/s");
         assert!(speed < 1e-4, "{name}: {speed}");
+    }
+}
+
+/// The liquid level set of a walled tank: the still surface at height `surface`, either
+/// clipped to the box as the liquid step's `LIQUID` (positive inside the walls) or continued
+/// through the walls (the free surface's distance everywhere, like `FREE_SURFACE`).
+#[derive(Clone, Copy, Debug)]
+enum TankPhi {
+    Clipped,
+    Continued,
+}
+
+/// Tank walls inside the tree, as in the liquid step: the box [0, 0.3] × [0, 0.3] × [0, 1] in a
+/// tree over [−0.5, 1]³ (level-0 voxels of 0.1 m, so the walls lie on coarse voxel faces and the
+/// coarse voxels outside them are allocated), "solid" = the distance into the box (negative in
+/// the walls) and "phi" the still surface (see [`TankPhi`]). `refine` says which level-0 voxels
+/// (by centre) are refined 5×; the refined region should reach one coarse voxel beyond the
+/// walls, as the liquid step's does.
+fn walled_tank(refine: impl Fn(DVec3) -> bool + Sync, surface: f64, phi: TankPhi) -> TileTree {
+    let inside = |p: DVec3| {
+        let d = [p.x, 0.3 - p.x, p.y, 0.3 - p.y, p.z, 1.0 - p.z];
+        d.into_iter().fold(f64::INFINITY, f64::min)
+    };
+    tree(
+        DVec3::splat(-0.5),
+        0.1,
+        2,
+        [3, 3, 3],
+        move |v| v.level == 0 && refine(v.centre),
+        move |p| match phi {
+            TankPhi::Clipped => (p.z - surface).max(-inside(p)),
+            TankPhi::Continued => p.z - surface,
+        },
+        Some(&move |p: DVec3| inside(p)),
+    )
+}
+
+/// Which level-0 voxels (by centre) are refined.
+type Refinement = fn(DVec3) -> bool;
+
+/// The three ways a jump meets the walls of [`walled_tank`]: a horizontal jump plane below the
+/// surface (it meets the four walls; at the corner columns two of them), a vertical one through
+/// the surface (it meets the floor and two walls), and one refined corner column (jump planes
+/// of two normals meet each other, the floor and the walls).
+fn wall_jumps() -> [(&'static str, Refinement); 3] {
+    fn margin(p: DVec3) -> bool {
+        p.x > -0.1 && p.x < 0.4 && p.y > -0.1 && p.y < 0.4 && p.z > -0.1
+    }
+    [
+        ("horizontal jump", |p| margin(p) && p.z > 0.2 && p.z < 0.5),
+        ("vertical jump", |p| margin(p) && p.x > 0.2 && p.z < 0.6),
+        ("refined corner column", |p| {
+            margin(p) && p.x > 0.2 && p.y > 0.2 && p.z < 0.6
+        }),
+    ]
+}
+
+/// Runs `steps` of gravity + projection in a walled tank: the largest speed on the open faces
+/// that touch liquid after the first projection and after the last, and the largest
+/// |divergence| (1/s) after any projection.
+fn walled_tank_speeds(t: &TileTree, steps: usize) -> (f32, f32, f64) {
+    let topo = t.topology();
+    let mut u = FaceChannel::new("u", topo, 0.0);
+    let prob = problem(t, true, None);
+    let opts = PressureOptions {
+        rel_tol: 1e-9,
+        ..PressureOptions::default()
+    };
+    let sys = PressureSystem::assemble(&prob, &opts).unwrap();
+    let max_speed = |u: &FaceChannel| {
+        sys.faces()
+            .iter()
+            .filter(|f| f.kind != FaceKind::Closed)
+            .map(|f| u.block(f.tile).unwrap()[f.slot as usize].abs())
+            .fold(0.0, f32::max)
+    };
+    let dt = prob.dt as f32;
+    let (mut first, mut div) = (0.0, 0.0f64);
+    for step in 0..steps {
+        for l in 0..topo.num_levels() {
+            for b in u.level_mut(l) {
+                for v in &mut b[300..450] {
+                    *v -= 9.81 * dt;
+                }
+            }
+        }
+        let r = project(&prob, &mut u, &opts).unwrap();
+        div = div.max(r.max_divergence_after);
+        if step == 0 {
+            first = max_speed(&u);
+        }
+    }
+    (first, max_speed(&u), div)
+}
+
+/// Where a resolution jump meets two walls (the corner columns of a tank), the coarse side's
+/// interpolated level set must not read the liquid level set inside the walls: clipped to the
+/// box, as the liquid step's, it is positive there, and at the fine faces next to the corner the
+/// interpolated point then reads "air" although it lies deep in the liquid. One projection of
+/// still water (the first step of `graphs/deep_pool_drop.json` gave 11.7 m/s there).
+#[test]
+fn still_water_stays_still_where_a_jump_meets_two_walls() {
+    // Surface heights at which the clipped level set is exact for the ghost fluid (at a fine
+    // centre for the horizontal jump; the vertical jump's coarse surface voxels have their
+    // liquid centre within half a coarse voxel of the surface), so only the corners matter.
+    for ((name, refine), surface) in wall_jumps().into_iter().zip([0.33, 0.273, 0.273]) {
+        let t = walled_tank(refine, surface, TankPhi::Clipped);
+        let (speed, _, div) = walled_tank_speeds(&t, 1);
+        println!(
+            "walled tank, clipped level set, {name}: max speed after one projection \
+             {speed:.3e} m/s, max |div| {div:.3e} 1/s"
+        );
+        assert!(speed < 1e-6, "{name}: {speed} m/s after one projection");
+        assert!(div < 1e-5, "{name}: divergence {div} 1/s");
+    }
+}
+
+/// Issue 7's hydrostatic criterion where the jumps meet the solid walls: 100 steps of still
+/// water, the level set continued through the walls, surfaces at a fine voxel centre and
+/// between two.
+#[test]
+fn hydrostatic_tanks_stay_still_where_jumps_meet_the_walls() {
+    for (name, refine) in wall_jumps() {
+        for surface in [0.33, 0.325] {
+            let t = walled_tank(refine, surface, TankPhi::Continued);
+            let (first, last, div) = walled_tank_speeds(&t, 100);
+            println!(
+                "walled tank, {name}, surface {surface} m: max speed after 1 step {first:.3e} \
+                 m/s, after 100 steps {last:.3e} m/s, max |div| {div:.3e} 1/s"
+            );
+            assert!(
+                last < 1e-4,
+                "{name}, surface {surface}: {last} m/s after 100 steps"
+            );
+            assert!(
+                div < 1e-5,
+                "{name}, surface {surface}: divergence {div} 1/s"
+            );
+        }
     }
 }
 

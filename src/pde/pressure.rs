@@ -300,7 +300,11 @@ impl Ctx<'_> {
             voxel_near(self.topo, ct, q)
         };
         // The liquid level set means nothing inside a solid (a liquid clipped to its walls is
-        // even positive there): a solid lateral neighbour is replaced like a missing one.
+        // even positive there): a solid lateral neighbour is replaced like a missing one, for φ̃
+        // as for the stencil. Reading it put the interpolated point of the fine faces next to a
+        // corner (two solid laterals, weights 0.4 each) in "air" 1.5 coarse voxels deep, and
+        // p = 0 there drove 11.7 m/s in the first step of still water (tests/pressure.rs,
+        // `still_water_stays_still_where_a_jump_meets_two_walls`).
         let fluid = |n: Option<(TileId, u8)>| n.filter(|&(t, v)| !self.in_solid(t, v));
         let mut phi = phi_c;
         for &(b, w, sg) in &laterals[..nl] {
