@@ -30,10 +30,15 @@ fn decl_err(src: &str) -> ScriptError {
 
 /// A node whose evaluate runs `body` and returns its string result as output `out`.
 fn eval_body(body: &str) -> Result<String, ScriptError> {
+    eval_body_with(body, small_limits())
+}
+
+/// [`eval_body`] with other limits.
+fn eval_body_with(body: &str, limits: Limits) -> Result<String, ScriptError> {
     let src = format!(
         "return {{\n  name = \"t\",\n  outputs = {{ {{ name = \"out\", type = \"string\" }} }},\n  evaluate = function(i, p, c)\n{body}\n  end,\n}}\n"
     );
-    let n = node(&src);
+    let n = LuaNode::from_source("test.lua", &src, limits).unwrap_or_else(|e| panic!("{e}"));
     let out = n.evaluate(
         &CallContext::new("node7", 0, 0.0),
         &BTreeMap::new(),
@@ -204,11 +209,24 @@ fn recursion_bomb_fails_cleanly() {
     );
 }
 
+/// The table bomb must stop at the memory limit, not at the instruction budget. The ticks it
+/// uses before the limit are not fixed: the budget charges every garbage-collector step, and
+/// Luau paces its collector by the measured allocation rate (wall clock), so a loaded machine
+/// runs more steps. Measured for 16 MiB: 1.6–2.0 million ticks, and under load 2 million
+/// tripped the budget in 4 of 12 runs (the test failed so once for a helper). The call therefore gets ten times
+/// the small budget: still a bound (a state without a memory limit would stop at the budget
+/// after ~200 MB and fail here), far from the measured spread.
 #[test]
 fn allocation_bomb_is_stopped_at_the_limit() {
-    let err =
-        eval_body("    local t = {}\n    while true do t[#t + 1] = { 1, 2, 3, 4, 5, 6, 7, 8 } end")
-            .unwrap_err();
+    let limits = Limits {
+        call_budget: 20_000_000,
+        ..small_limits()
+    };
+    let err = eval_body_with(
+        "    local t = {}\n    while true do t[#t + 1] = { 1, 2, 3, 4, 5, 6, 7, 8 } end",
+        limits,
+    )
+    .unwrap_err();
     match &err {
         ScriptError::Memory { node, limit, .. } => {
             assert_eq!(node, "node7");
