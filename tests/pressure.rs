@@ -660,9 +660,9 @@ fn wall_jumps() -> [(&'static str, Refinement); 3] {
     ]
 }
 
-/// Runs `steps` of gravity + projection in a walled tank: the largest speed on the open faces
-/// that touch liquid after the first projection and after the last, and the largest
-/// |divergence| (1/s) after any projection.
+/// Runs `steps` of gravity + projection in a walled tank (after checking that its matrix is
+/// symmetric): the largest speed on the open faces that touch liquid after the first
+/// projection and after the last, and the largest |divergence| (1/s) after any projection.
 fn walled_tank_speeds(t: &TileTree, steps: usize) -> (f32, f32, f64) {
     let topo = t.topology();
     let mut u = FaceChannel::new("u", topo, 0.0);
@@ -672,6 +672,10 @@ fn walled_tank_speeds(t: &TileTree, steps: usize) -> (f32, f32, f64) {
         ..PressureOptions::default()
     };
     let sys = PressureSystem::assemble(&prob, &opts).unwrap();
+    assert!(
+        sys.matrix().is_symmetric(1e-12),
+        "walled tank: A is not symmetric"
+    );
     let max_speed = |u: &FaceChannel| {
         sys.faces()
             .iter()
