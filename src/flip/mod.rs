@@ -13,11 +13,11 @@ mod step;
 pub use error::FlipError;
 pub use extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions, ExtrapolateStats};
 pub use refine::{
-    refine_tree, refine_tree_with, Adaptivity, ColliderBand, RefineCriterion, VoxelVote,
-    COARSEN_MARGIN,
+    refine_tree, refine_tree_with, Adaptivity, ColliderBand, ColliderRefine, RefineCriterion,
+    VoxelVote, COARSEN_MARGIN,
 };
 pub use state::{
-    wall_distance, Counters, FrameReport, LiquidParams, LiquidSetup, LiquidState, StageTimes,
-    TransferKind, COLLIDER, FREE_SURFACE, LIQUID, MAX_ROOTS, SOLID,
+    collider_channel, wall_distance, Counters, FrameReport, LiquidParams, LiquidSetup, LiquidState,
+    StageTimes, TransferKind, COLLIDER, FREE_SURFACE, LIQUID, MAX_ROOTS, SOLID,
 };
 pub use step::{Effects, Emitter};

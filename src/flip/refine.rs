@@ -22,6 +22,23 @@ pub struct ColliderBand {
     pub finest_level: u8,
 }
 
+/// How one collider of a step ([`super::Effects::colliders`]) attracts resolution: each
+/// collider that does gets its own signed-distance channel on the tree (`collider` for the
+/// first, `collider.<i>` for the i-th, see [`super::collider_channel`]) and its own band, so
+/// overlapping colliders and colliders with different settings each refine around their own
+/// surface.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub enum ColliderRefine {
+    /// The criterion's own collider bands (those on the [`super::COLLIDER`] channel: the
+    /// `collider_band` and `collider_level` of `liquid.source` / `liquid.refine`).
+    #[default]
+    Default,
+    /// The collider does not attract resolution (it is still a solid).
+    Off,
+    /// Its own band (voxels of each level's own size) and finest level.
+    Band { band: f64, finest_level: u8 },
+}
+
 /// Adaptive (the criterion) or uniform (adaptivity off: every leaf at one level).
 #[derive(Clone, Debug, PartialEq)]
 pub enum Adaptivity {

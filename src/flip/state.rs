@@ -4,7 +4,10 @@
 //! of what the steps did.
 
 use super::extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions};
-use super::refine::{refine_tree, refine_tree_with, Adaptivity, RefineCriterion, VoxelVote};
+use super::refine::{
+    refine_tree, refine_tree_with, Adaptivity, ColliderBand, ColliderRefine, RefineCriterion,
+    VoxelVote,
+};
 use super::FlipError;
 use crate::levelset::{particles_to_levelset, CoarseSpheres, Collider, ParticleOptions};
 use crate::math::{voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE};
@@ -24,8 +27,29 @@ pub const LIQUID: &str = "liquid";
 pub const FREE_SURFACE: &str = "free_surface";
 /// The f32 channel of the solid level set: the box walls and the colliders (negative inside).
 pub const SOLID: &str = "solid";
-/// The f32 channel of the colliders alone (no walls), for collider-driven refinement.
+/// The f32 channel of the first collider's signed distance, for collider-driven refinement;
+/// a criterion's [`super::ColliderBand`]s on this channel are the default bands of every
+/// collider of a step (see [`ColliderRefine::Default`]).
 pub const COLLIDER: &str = "collider";
+
+/// The f32 channel holding the distance of collider `i` of a step ([`COLLIDER`] for the
+/// first, `collider.<i>` for the others), present while the collider attracts resolution.
+pub fn collider_channel(i: usize) -> String {
+    if i == 0 {
+        COLLIDER.to_string()
+    } else {
+        format!("{COLLIDER}.{i}")
+    }
+}
+
+/// Whether `name` is a channel of [`collider_channel`].
+fn is_collider_channel(name: &str) -> bool {
+    name == COLLIDER
+        || name
+            .strip_prefix(COLLIDER)
+            .and_then(|r| r.strip_prefix('.'))
+            .is_some_and(|i| !i.is_empty() && i.bytes().all(|b| b.is_ascii_digit()))
+}
 
 /// Most level-0 tiles a simulation box may need (keeps a typo in the box from allocating the
 /// machine away).
@@ -303,6 +327,11 @@ pub struct LiquidState {
     pub target_volume: f64,
     pub counters: Counters,
     pub last: FrameReport,
+    /// How each collider of the last step attracted resolution (one entry per collider, in
+    /// `Effects::colliders` order; empty before the first step or without colliders). The
+    /// refinement of `set_adaptivity` and `adapt_with` between steps uses these, with the
+    /// distances the step left in the collider channels.
+    pub collider_refine: Vec<ColliderRefine>,
 }
 
 /// The level-0 tiles of a tree whose level-0 voxels are `h0` and whose origin is one level-0
@@ -559,6 +588,7 @@ impl LiquidState {
             target_volume: 0.0,
             counters: Counters::default(),
             last,
+            collider_refine: Vec::new(),
         };
         // The shape's exact distance treats faces on the walls as surfaces; the particles'
         // surface does not (the walls are wet), so adapt once more to it.
@@ -719,7 +749,8 @@ impl LiquidState {
     /// surface and grid velocity. Returns the passes that changed the tree.
     pub fn adapt_with(&mut self, vote: Option<&dyn VoxelVote>) -> Result<usize, FlipError> {
         self.criterion.liquid_slack = 0.0;
-        ensure_collider_channel(&mut self.tree, &self.criterion)?;
+        let criterion = with_colliders(&self.criterion, &self.collider_refine);
+        ensure_collider_channel(&mut self.tree, &criterion)?;
         let b = self.bounds;
         let walls = move |p: DVec3| wall_distance(&b, p);
         let solids: [Sdf<'_>; 1] = [&walls];
@@ -727,7 +758,7 @@ impl LiquidState {
         for _ in 0..self.tree.spec().levels {
             let old = self.tree.topology().clone();
             let asked = self.vote_at(vote, self.time);
-            let r = refine_tree_with(&mut self.tree, &self.criterion, asked)
+            let r = refine_tree_with(&mut self.tree, &criterion, asked)
                 .map_err(|e| FlipError::stage("refine", e))?;
             if r.refined + r.coarsened + r.graded == 0 {
                 break;
@@ -757,22 +788,64 @@ impl LiquidState {
     }
 }
 
-/// The collider channel exists when the criterion refines around colliders.
+/// Every collider channel ([`collider_channel`]) that the criterion's bands read exists
+/// (background 1e30: far from every collider).
 pub(super) fn ensure_collider_channel(
     tree: &mut TileTree,
     criterion: &RefineCriterion,
 ) -> Result<(), FlipError> {
-    let wants = matches!(&criterion.adaptivity, Adaptivity::Adaptive { colliders, .. }
-        if colliders.iter().any(|c| c.channel == COLLIDER));
-    if wants && !tree.channel_names().contains(&COLLIDER) {
-        tree.add_channel(ChannelSpec::new(
-            COLLIDER,
-            1e30f32,
-            Restriction::Mean,
-            Interp::Linear,
-        ))?;
+    let Adaptivity::Adaptive { colliders, .. } = &criterion.adaptivity else {
+        return Ok(());
+    };
+    for c in colliders {
+        if is_collider_channel(&c.channel) && !tree.channel_names().contains(&c.channel.as_str()) {
+            tree.add_channel(ChannelSpec::new(
+                &c.channel,
+                1e30f32,
+                Restriction::Mean,
+                Interp::Linear,
+            ))?;
+        }
     }
     Ok(())
+}
+
+/// The criterion a step with colliders refined as `refine` uses: its bands on [`COLLIDER`]
+/// (the defaults) are replaced by one band per collider on the collider's own channel
+/// ([`collider_channel`]): the defaults for [`ColliderRefine::Default`], none for
+/// [`ColliderRefine::Off`], its own for [`ColliderRefine::Band`]; bands on other channels stay.
+/// Without colliders (`refine` empty) the criterion is used as it is. Votes combine
+/// commutatively (refine > keep > coarsen), so the order of the bands does not matter.
+pub(super) fn with_colliders(
+    criterion: &RefineCriterion,
+    refine: &[ColliderRefine],
+) -> RefineCriterion {
+    let mut out = criterion.clone();
+    let Adaptivity::Adaptive { colliders, .. } = &mut out.adaptivity else {
+        return out;
+    };
+    if refine.is_empty() {
+        return out;
+    }
+    let (defaults, mut bands): (Vec<ColliderBand>, Vec<ColliderBand>) = std::mem::take(colliders)
+        .into_iter()
+        .partition(|c| c.channel == COLLIDER);
+    for (i, r) in refine.iter().enumerate() {
+        match *r {
+            ColliderRefine::Default => bands.extend(defaults.iter().map(|d| ColliderBand {
+                channel: collider_channel(i),
+                ..d.clone()
+            })),
+            ColliderRefine::Off => {}
+            ColliderRefine::Band { band, finest_level } => bands.push(ColliderBand {
+                channel: collider_channel(i),
+                band,
+                finest_level,
+            }),
+        }
+    }
+    *colliders = bands;
+    out
 }
 
 /// P2G of the particles' velocities, extrapolated into air (the velocity the next advection

@@ -11,15 +11,15 @@
 use std::time::Instant;
 
 use super::extrapolate::{extrapolate_faces, known_faces, mark_spray_faces, ExtrapolateOptions};
-use super::refine::{refine_tree_with, VoxelVote};
+use super::refine::{refine_tree_with, ColliderRefine, VoxelVote};
 
 /// Faces reached by particles away from the liquid and the solids keep the particles'
 /// velocity: spray flies ballistically (see [`mark_spray_faces`]); this is the distance to the
 /// solids in finest voxels.
 const SPRAY_DISTANCE: f32 = 1.0;
 use super::state::{
-    ensure_collider_channel, surface, wall_distance, FrameReport, LiquidState, StageTimes,
-    TransferKind, COLLIDER, FREE_SURFACE, LIQUID, SOLID,
+    collider_channel, ensure_collider_channel, surface, wall_distance, with_colliders, FrameReport,
+    LiquidState, StageTimes, TransferKind, COLLIDER, FREE_SURFACE, LIQUID, SOLID,
 };
 use super::FlipError;
 use crate::levelset::Collider;
@@ -47,8 +47,12 @@ pub struct Emitter {
 /// The optional effects of a step: each costs only when given.
 #[derive(Clone, Copy, Default)]
 pub struct Effects<'a> {
-    /// Solids besides the box walls (moving ones impose their velocity).
+    /// Solids besides the box walls (moving ones impose their velocity on the faces they
+    /// cover, the nearest one where several are near).
     pub colliders: &'a [Collider],
+    /// How each collider attracts resolution, in `colliders` order; empty: every collider
+    /// [`ColliderRefine::Default`] (the criterion's collider bands).
+    pub collider_refine: &'a [ColliderRefine],
     /// Dynamic viscosity (Pa·s); `None` or 0: the viscosity solve never runs.
     pub viscosity: Option<f64>,
     pub emitters: &'a [Emitter],
@@ -76,11 +80,6 @@ impl Solids<'_> {
             .fold(wall_distance(&self.bounds, p), |d, c| {
                 d.min(c.distance(p, self.t))
             })
-    }
-    fn colliders_only(&self, p: DVec3) -> f64 {
-        self.colliders
-            .iter()
-            .fold(1e30, |d, c| d.min(c.distance(p, self.t)))
     }
 }
 
@@ -121,6 +120,39 @@ impl LiquidState {
                 c.validate(self.time).map_err(|e| {
                     FlipError::stage(if what == "kill" { "kill" } else { "colliders" }, e)
                 })?;
+            }
+        }
+        let n = effects.colliders.len();
+        if !effects.collider_refine.is_empty() && effects.collider_refine.len() != n {
+            return Err(FlipError::BadParameter {
+                name: "collider_refine",
+                why: format!(
+                    "{} refinement settings for {n} colliders (give one per collider, or none)",
+                    effects.collider_refine.len()
+                ),
+            });
+        }
+        let levels = self.tree.spec().levels;
+        for (i, r) in effects.collider_refine.iter().enumerate() {
+            if let ColliderRefine::Band { band, finest_level } = *r {
+                if !(band.is_finite() && band > 0.0) {
+                    return Err(FlipError::BadParameter {
+                        name: "collider_refine",
+                        why: format!(
+                            "collider {i}: the band must be finite and > 0 voxels, got {band}"
+                        ),
+                    });
+                }
+                if finest_level >= levels {
+                    return Err(FlipError::BadParameter {
+                        name: "collider_refine",
+                        why: format!(
+                            "collider {i}: finest level {finest_level} is past the tree's \
+                             finest level {}",
+                            levels - 1
+                        ),
+                    });
+                }
             }
         }
         for e in effects.emitters {
@@ -266,14 +298,16 @@ impl LiquidState {
         let t0 = Instant::now();
         let slack = speed * dt + h_of(&self.tree);
         self.criterion.liquid_slack = slack;
-        ensure_collider_channel(&mut self.tree, &self.criterion)?;
-        if self.tree.channel_names().contains(&COLLIDER) {
-            self.tree
-                .fill(|p| solids.colliders_only(p) as f32, COLLIDER)?;
-        }
+        self.collider_refine = match effects.collider_refine {
+            [] => vec![ColliderRefine::Default; effects.colliders.len()],
+            given => given.to_vec(),
+        };
+        let criterion = with_colliders(&self.criterion, &self.collider_refine);
+        ensure_collider_channel(&mut self.tree, &criterion)?;
+        self.fill_collider_channels(&criterion, effects.colliders, t1)?;
         let old_topo = self.tree.topology().clone();
         let vote = self.vote_at(effects.refine, t1);
-        let r = refine_tree_with(&mut self.tree, &self.criterion, vote)
+        let r = refine_tree_with(&mut self.tree, &criterion, vote)
             .map_err(|e| FlipError::stage("refine", e))?;
         self.criterion.liquid_slack = 0.0;
         times.refine += t0.elapsed().as_secs_f64();
@@ -434,6 +468,36 @@ impl LiquidState {
         self.time = t1;
         self.counters.steps += 1;
         report.times.add(&times);
+        Ok(())
+    }
+
+    /// The distance of every collider that `criterion` refines around into its channel (each
+    /// collider's own, see [`collider_channel`]) at time `t`; without colliders a default
+    /// collider channel holds "far" (1e30).
+    fn fill_collider_channels(
+        &mut self,
+        criterion: &super::RefineCriterion,
+        colliders: &[Collider],
+        t: f64,
+    ) -> Result<(), FlipError> {
+        if colliders.is_empty() {
+            if self.tree.channel_names().contains(&COLLIDER) {
+                self.tree.fill(|_| 1e30f32, COLLIDER)?;
+            }
+            return Ok(());
+        }
+        let super::Adaptivity::Adaptive {
+            colliders: bands, ..
+        } = &criterion.adaptivity
+        else {
+            return Ok(());
+        };
+        for (i, c) in colliders.iter().enumerate() {
+            let name = collider_channel(i);
+            if bands.iter().any(|b| b.channel == name) {
+                self.tree.fill(|p| c.distance(p, t) as f32, &name)?;
+            }
+        }
         Ok(())
     }
 

@@ -1,7 +1,15 @@
 //! Collider SDF operators: analytic primitives and triangle meshes read from OBJ/PLY with an
-//! animated rigid motion (the `collider` engine value), their distance and velocity at points,
-//! their band tree, and level-set measures. Adapters over `crate::levelset`; no geometry is
-//! computed here.
+//! animated rigid motion (the `collider` engine value), groups of several colliders with their
+//! own refinement settings (`collider.group`, `collider.refine`), their distance and velocity
+//! at points, their band tree, and level-set measures. Adapters over `crate::levelset`; no
+//! geometry is computed here.
+//!
+//! A `collider` engine value holds either one [`Collider`] or a [`ColliderGroup`] (entries in
+//! order, each a collider with how it attracts the liquid's resolution). Inputs that take
+//! several solids (`liquid.step`'s `collider`, `emitter` and `kill`, `preview.slice`,
+//! `collider.distance`) read both through [`colliders_input`]; inputs that need one shape
+//! (`liquid.source`'s `shape`, `collider.to_tree`) read [`single_collider`], which names a
+//! group as the wrong thing.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -26,8 +34,202 @@ fn err(e: impl std::fmt::Display) -> NodeError {
     NodeError::new(e.to_string())
 }
 
+/// How a group entry attracts the liquid's resolution (resolved against the liquid's levels by
+/// `liquid.step`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(super) enum EntryRefine {
+    /// `liquid.refine`'s `collider_band` and `collider_level` (the liquid's criterion).
+    Default,
+    /// No refinement around it.
+    Off,
+    /// Its own band (voxels of each level) and finest level (-1: the tree's finest).
+    Band { band: f64, level: i64 },
+}
+
+/// One collider of a group, with where it came from (for messages).
+#[derive(Clone, Debug, PartialEq)]
+pub(super) struct GroupEntry {
+    pub collider: Collider,
+    pub refine: EntryRefine,
+    /// Who set the entry up, e.g. `collider.refine "paddle_res"` or `collider.group "solids"
+    /// input b`.
+    pub label: String,
+}
+
+/// Several colliders as one `collider` engine value (`collider.group`, `collider.refine`).
+#[derive(Clone, Debug, PartialEq)]
+pub(super) struct ColliderGroup {
+    pub entries: Vec<GroupEntry>,
+}
+
+/// Optional input `idx` (port `port`) as a list of colliders: none when unconnected, one
+/// entry (default refinement, labelled `label`) for a plain collider, a group's entries in
+/// order.
+pub(super) fn colliders_input(
+    i: &Inputs<'_>,
+    idx: usize,
+    port: &str,
+    label: &str,
+) -> Result<Vec<GroupEntry>, NodeError> {
+    match i.get(idx)? {
+        Value::Engine(e) if e.is_absent() => Ok(Vec::new()),
+        Value::Engine(e) => {
+            if let Some(c) = e.get::<Collider>() {
+                Ok(vec![GroupEntry {
+                    collider: c.clone(),
+                    refine: EntryRefine::Default,
+                    label: label.to_string(),
+                }])
+            } else if let Some(g) = e.get::<ColliderGroup>() {
+                Ok(g.entries.clone())
+            } else {
+                Err(NodeError::new(format!(
+                    "input {port}: expected a collider or a collider group, got a {} value",
+                    e.kind().name()
+                )))
+            }
+        }
+        other => Err(NodeError::new(format!(
+            "input {port}: expected a collider, got {}",
+            other.port_type()
+        ))),
+    }
+}
+
+/// Optional input `idx` (port `port`) as one collider: a group is refused by name (this input
+/// takes one shape).
+pub(super) fn single_collider<'a>(
+    i: &'a Inputs<'_>,
+    idx: usize,
+    port: &str,
+) -> Result<Option<&'a Collider>, NodeError> {
+    match i.get(idx)? {
+        Value::Engine(e) if e.is_absent() => Ok(None),
+        Value::Engine(e) => match (e.get::<Collider>(), e.get::<ColliderGroup>()) {
+            (Some(c), _) => Ok(Some(c)),
+            (None, Some(g)) => Err(NodeError::new(format!(
+                "input {port}: expected one collider, got a group of {} (groups are for \
+                 liquid.step, preview.slice and collider.distance)",
+                g.entries.len()
+            ))),
+            (None, None) => engine_input::<Collider>(i, idx, "a collider").map(Some),
+        },
+        _ => engine_input::<Collider>(i, idx, "a collider").map(Some),
+    }
+}
+
 fn collider_input<'a>(i: &'a Inputs<'_>, idx: usize) -> Result<&'a Collider, NodeError> {
-    engine_input::<Collider>(i, idx, "a collider")
+    single_collider(i, idx, "collider")?
+        .ok_or_else(|| NodeError::new("input collider: expected a collider, got none"))
+}
+
+/// The group inputs of `collider.group`.
+const GROUP_INPUTS: [&str; 8] = ["a", "b", "c", "d", "e", "f", "g", "h"];
+
+fn group_ops(out: &mut Vec<Op>) {
+    let mut spec = NodeSpec::new(
+        "collider.group",
+        "collider",
+        "Several colliders as one: connect up to eight colliders (or groups, which are \
+         flattened) to a..h; the output is a collider group for liquid.step's collider, \
+         emitter and kill inputs, preview.slice and collider.distance (their union: the \
+         smallest distance, the nearest one's velocity). In liquid.step every entry is a solid \
+         that imposes its own velocity and, by default, attracts resolution with \
+         liquid.refine's collider_band and collider_level; wrap a collider in collider.refine \
+         first to give it its own band and level or none. Entries keep the order a..h.",
+    );
+    for name in GROUP_INPUTS {
+        spec = spec.input(
+            PortSpec::new(name, PortType::Engine(EngineKind::Collider))
+                .doc("a collider or a collider group (optional; at least one of a..h)"),
+        );
+    }
+    let spec = spec.output(
+        PortSpec::new("collider", PortType::Engine(EngineKind::Collider))
+            .doc("the group: the connected entries in the order a..h"),
+    );
+    out.push(Op::new(spec, |ctx: &EvalContext<'_>, i| {
+        let mut entries = Vec::new();
+        for (idx, name) in GROUP_INPUTS.iter().enumerate() {
+            let label = format!("collider.group \"{}\" input {name}", ctx.node_id);
+            entries.extend(colliders_input(&i, idx, name, &label)?);
+        }
+        if entries.is_empty() {
+            return Err(NodeError::new(
+                "inputs a..h: no collider connected (expected at least one)",
+            ));
+        }
+        Ok(vec![Value::Engine(EngineValue::new(
+            EngineKind::Collider,
+            ColliderGroup { entries },
+        ))])
+    }));
+
+    let spec = NodeSpec::new(
+        "collider.refine",
+        "collider",
+        "Gives a collider (or every entry of a group) its own refinement in liquid.step: the \
+         liquid's tile tree is refined to `level` within `band` voxels (of each level's own \
+         size) of its surface, in place of liquid.refine's collider_band and collider_level; \
+         band 0: it does not attract resolution at all (it is still a solid). The output is a \
+         collider group of one entry (or of the group's entries); connect it to liquid.step's \
+         collider input directly or through collider.group.",
+    )
+    .input(
+        PortSpec::new("collider", PortType::Engine(EngineKind::Collider))
+            .required()
+            .doc("the collider (or group) whose refinement this sets"),
+    )
+    .param(
+        PortSpec::new("band", PortType::Float)
+            .default_value(2.0)
+            .range(0.0, 50.0)
+            .doc("band around the collider's surface refined to `level`, in voxels of each level (0: no refinement around it)"),
+    )
+    .param(
+        PortSpec::new("level", PortType::Int)
+            .default_value(-1i64)
+            .range(-1.0, 6.0)
+            .doc("finest level near the collider (-1: the liquid's finest level; checked against the liquid's levels in liquid.step)"),
+    )
+    .output(
+        PortSpec::new("collider", PortType::Engine(EngineKind::Collider))
+            .doc("the collider with its refinement, as a collider group"),
+    );
+    out.push(Op::new(spec, |ctx: &EvalContext<'_>, i| {
+        let band = i.param_float(0)?;
+        let level = i.param_int(1)?;
+        if !(band.is_finite() && band >= 0.0) {
+            return Err(NodeError::new(format!(
+                "parameter band: expected a finite band ≥ 0 voxels, got {band}"
+            )));
+        }
+        if level < -1 {
+            return Err(NodeError::new(format!(
+                "parameter level: expected -1 (the finest) or a level ≥ 0, got {level}"
+            )));
+        }
+        let label = format!("collider.refine \"{}\"", ctx.node_id);
+        let mut entries = colliders_input(&i, 0, "collider", &label)?;
+        if entries.is_empty() {
+            return Err(NodeError::new(
+                "input collider: expected a collider, got none",
+            ));
+        }
+        let refine = if band > 0.0 {
+            EntryRefine::Band { band, level }
+        } else {
+            EntryRefine::Off
+        };
+        for e in &mut entries {
+            e.refine = refine;
+            e.label = label.clone();
+        }
+        Ok(vec![Value::Engine(EngineValue::new(
+            EngineKind::Collider,
+            ColliderGroup { entries },
+        ))])
+    }));
 }
 
 fn points_input(i: &Inputs<'_>, idx: usize) -> Result<Arc<Vec<DVec3>>, NodeError> {
@@ -301,27 +503,47 @@ pub(super) fn ops(out: &mut Vec<Op>) {
         "collider.distance",
         "collider",
         "The collider's signed distance (negative inside) and material velocity at points, at \
-         the current time.",
+         the current time; of a collider group, the union's: the smallest distance and the \
+         velocity of the entry it belongs to.",
     )
     .input(
         PortSpec::new("collider", PortType::Engine(EngineKind::Collider))
             .required()
-            .doc("the collider"),
+            .doc("the collider or collider group"),
     )
     .input(
         PortSpec::new("points", PortType::Vec3Array)
             .required()
             .doc("query positions (m)"),
     )
-    .output(PortSpec::new("distance", PortType::FloatArray).doc("signed distance per point (m)"))
+    .output(
+        PortSpec::new("distance", PortType::FloatArray)
+            .doc("signed distance per point (m; of a group: the smallest)"),
+    )
     .output(PortSpec::new("velocity", PortType::Vec3Array).doc("velocity per point (m/s)"))
     .time_dependent();
     out.push(Op::new(distance, |ctx, i| {
-        let c = collider_input(&i, 0)?;
+        let entries = colliders_input(&i, 0, "collider", "input collider")?;
         let points = points_input(&i, 1)?;
-        c.validate(ctx.time).map_err(err)?;
-        let d = points.iter().map(|&p| c.distance(p, ctx.time)).collect();
-        let v = points.iter().map(|&p| c.velocity(p, ctx.time)).collect();
+        for e in &entries {
+            e.collider.validate(ctx.time).map_err(err)?;
+        }
+        // A group's union: the smallest distance, and the velocity of the collider it is to.
+        let (d, v): (Vec<f64>, Vec<DVec3>) = points
+            .iter()
+            .map(|&p| {
+                entries
+                    .iter()
+                    .map(|e| (e.collider.distance(p, ctx.time), &e.collider))
+                    .fold(None, |best: Option<(f64, &Collider)>, (d, c)| match best {
+                        Some((bd, _)) if bd <= d => best,
+                        _ => Some((d, c)),
+                    })
+                    .map_or((f64::INFINITY, DVec3::ZERO), |(d, c)| {
+                        (d, c.velocity(p, ctx.time))
+                    })
+            })
+            .unzip();
         Ok(vec![
             Value::FloatArray(Arc::new(d)),
             Value::Vec3Array(Arc::new(v)),
@@ -386,4 +608,5 @@ pub(super) fn ops(out: &mut Vec<Op>) {
             .map_err(|e| NodeError::new(format!("parameter channel \"{channel}\": {e}")))?;
         Ok(vec![Value::Float(m.volume), Value::Float(m.area)])
     }));
+    group_ops(out);
 }

@@ -7,10 +7,11 @@
 
 use std::sync::Arc;
 
+use super::collider::{colliders_input, single_collider, EntryRefine, GroupEntry};
 use super::{engine_input, engine_opt, Op};
 use crate::flip::{
-    Adaptivity, ColliderBand, Effects, Emitter, LiquidParams, LiquidSetup, LiquidState,
-    TransferKind, VoxelVote, COLLIDER,
+    Adaptivity, ColliderBand, ColliderRefine, Effects, Emitter, LiquidParams, LiquidSetup,
+    LiquidState, TransferKind, VoxelVote, COLLIDER,
 };
 use crate::graph::{
     EngineKind, EngineValue, EvalContext, Inputs, NodeError, NodeSpec, PortSpec, PortType, Value,
@@ -59,13 +60,13 @@ fn criterion_ports(spec: NodeSpec) -> NodeSpec {
         PortSpec::new("collider_band", PortType::Float)
             .default_value(0.0)
             .range(0.0, 50.0)
-            .doc("band around the collider refined to `collider_level`, in voxels of each level (0: colliders do not attract resolution)"),
+            .doc("band around every collider of liquid.step refined to `collider_level`, in voxels of each level (0: colliders do not attract resolution); collider.refine gives a collider its own"),
     )
     .param(
         PortSpec::new("collider_level", PortType::Int)
             .default_value(-1i64)
             .range(-1.0, 6.0)
-            .doc("finest level near the collider (-1: the finest level)"),
+            .doc("finest level near the colliders (-1: the finest level)"),
     )
 }
 
@@ -203,7 +204,7 @@ fn source_op() -> Op {
         PortSpec::new("liquid", PortType::Engine(EngineKind::Liquid)).doc("the liquid at time 0"),
     );
     Op::new(spec, |ctx: &EvalContext<'_>, i| {
-        let shape: Option<&Collider> = engine_opt(&i, 0, "a collider")?;
+        let shape: Option<&Collider> = single_collider(&i, 0, "shape")?;
         let (lo, hi) = (i.param_vec3(0)?, i.param_vec3(1)?);
         if !lo.cmplt(hi).all() {
             return Err(NodeError::new(format!(
@@ -280,20 +281,24 @@ fn step_op() -> Op {
          G2P → reseed, in steps of at most `step_cfl` finest voxels at the largest grid speed \
          and at most `wave_cfl`·√(h/|g|) s (both 0: one step per frame). Effects are optional inputs; a scene pays only for those it \
          connects (no viscosity solve without `viscosity`, no collider sampling without \
-         `collider`).",
+         `collider`). Several colliders: connect a collider.group; each of its entries is a \
+         solid that keeps particles out, imposes its own velocity on the faces it covers (the \
+         nearest entry's where several are near) and refines the tree around itself with \
+         liquid.refine's collider_band and collider_level, or with its own band and level from \
+         collider.refine.",
     )
     .input(liquid_port("the liquid (feed it back from this node's output)"))
     .input(
         PortSpec::new("collider", PortType::Engine(EngineKind::Collider))
-            .doc("a solid obstacle, moving or not (optional; the box walls are always solid)"),
+            .doc("a solid obstacle, moving or not, or a collider group of several (optional; the box walls are always solid)"),
     )
     .input(
         PortSpec::new("emitter", PortType::Engine(EngineKind::Collider))
-            .doc("a continuous source: its inside is kept full of liquid moving at `emit_velocity` (optional)"),
+            .doc("a continuous source: its inside is kept full of liquid moving at `emit_velocity` (optional; a group: every entry emits)"),
     )
     .input(
         PortSpec::new("kill", PortType::Engine(EngineKind::Collider))
-            .doc("particles inside this shape are deleted (optional)"),
+            .doc("particles inside this shape are deleted (optional; a group: inside any entry)"),
     )
     .input(
         PortSpec::new("viscosity", PortType::Float)
@@ -379,9 +384,9 @@ fn step_op() -> Op {
     .output(PortSpec::new("liquid", PortType::Engine(EngineKind::Liquid)).doc("the liquid one frame later"))
     .time_dependent();
     Op::new(spec, |ctx: &EvalContext<'_>, mut i| {
-        let collider: Option<Collider> = engine_opt::<Collider>(&i, 1, "a collider")?.cloned();
-        let emitter: Option<Collider> = engine_opt::<Collider>(&i, 2, "a collider")?.cloned();
-        let kill: Option<Collider> = engine_opt::<Collider>(&i, 3, "a collider")?.cloned();
+        let collider = colliders_input(&i, 1, "collider", "input collider")?;
+        let emitter = colliders_input(&i, 2, "emitter", "input emitter")?;
+        let kill = colliders_input(&i, 3, "kill", "input kill")?;
         let viscosity = i.float(4)?;
         let accel: Vec<Vec3> = match i.get(5)? {
             Value::Vec3Array(a) => a.iter().map(|v| v.as_vec3()).collect(),
@@ -441,17 +446,19 @@ fn step_op() -> Op {
         };
         p.pressure.rel_tol = tol;
         p.volume_control = (volume_control > 0.0).then_some(volume_control);
-        let colliders: Vec<Collider> = collider.into_iter().collect();
+        let collider_refine = entry_refinement(&collider, state.tree.spec().levels)?;
+        let colliders: Vec<Collider> = collider.into_iter().map(|e| e.collider).collect();
         let emitters: Vec<Emitter> = emitter
             .into_iter()
-            .map(|shape| Emitter {
-                shape,
+            .map(|e| Emitter {
+                shape: e.collider,
                 velocity: emit_velocity,
             })
             .collect();
-        let kills: Vec<Collider> = kill.into_iter().collect();
+        let kills: Vec<Collider> = kill.into_iter().map(|e| e.collider).collect();
         let effects = Effects {
             colliders: &colliders,
+            collider_refine: &collider_refine,
             viscosity: (viscosity > 0.0).then_some(viscosity),
             emitters: &emitters,
             kill: &kills,
@@ -467,6 +474,33 @@ fn step_op() -> Op {
         state.advance(1.0 / ctx.fps, &effects).map_err(err)?;
         Ok(vec![Value::Engine(e)])
     })
+}
+
+/// The refinement of each collider entry of `liquid.step` on a tree of `levels` levels; the
+/// error names the entry (and the node that set it).
+fn entry_refinement(entries: &[GroupEntry], levels: u8) -> Result<Vec<ColliderRefine>, NodeError> {
+    let finest = levels - 1;
+    entries
+        .iter()
+        .enumerate()
+        .map(|(k, e)| match e.refine {
+            EntryRefine::Default => Ok(ColliderRefine::Default),
+            EntryRefine::Off => Ok(ColliderRefine::Off),
+            EntryRefine::Band { band, level } => {
+                if level > finest as i64 {
+                    return Err(NodeError::new(format!(
+                        "input collider: entry {k} ({}) asks for level {level}, but the \
+                         liquid's tree has levels 0..={finest}",
+                        e.label
+                    )));
+                }
+                Ok(ColliderRefine::Band {
+                    band,
+                    finest_level: if level < 0 { finest } else { level as u8 },
+                })
+            }
+        })
+        .collect()
 }
 
 fn stats_op() -> Op {

@@ -1,12 +1,12 @@
 //! The preview node: a PNG per frame of a slice through a tile tree, voxels shaded by level,
 //! liquid and solids drawn (`io::preview` renders; this adapts graph values to it).
 
+use super::collider::colliders_input;
 use super::write::frame_path;
-use super::{engine_opt, tree::tree_input, Op};
+use super::{tree::tree_input, Op};
 use crate::graph::{EngineKind, NodeError, NodeSpec, PortSpec, PortType, Value};
 use crate::io::preview::{render_slice, SliceView, SolidSdf};
 use crate::io::{png_to_bytes, write_atomic};
-use crate::levelset::Collider;
 
 pub(super) fn ops(out: &mut Vec<Op>) {
     let spec = NodeSpec::new(
@@ -15,7 +15,8 @@ pub(super) fn ops(out: &mut Vec<Op>) {
         "Writes a PNG of an axis-aligned slice through a tile tree: every leaf voxel shaded by \
          its level (coarse = blue, fine = warm, a checker of each voxel's own size), voxel \
          borders where they are at least 4 pixels apart, an optional liquid level set tinted \
-         blue with its surface in white, and an optional collider in grey with a black outline. \
+         blue with its surface in white, and optional colliders (one or a collider group) in grey \
+         with a black outline. \
          The slice spans the tree's level-0 tiles.",
     )
     .input(
@@ -25,7 +26,7 @@ pub(super) fn ops(out: &mut Vec<Op>) {
     )
     .input(
         PortSpec::new("collider", PortType::Engine(EngineKind::Collider))
-            .doc("a collider to draw at the current time (optional)"),
+            .doc("a collider or collider group to draw at the current time (optional)"),
     )
     .param(
         PortSpec::new("channel", PortType::String)
@@ -58,7 +59,7 @@ pub(super) fn ops(out: &mut Vec<Op>) {
     .time_dependent();
     out.push(Op::new(spec, |ctx, i| {
         let tree = tree_input(&i, 0)?;
-        let collider: Option<&Collider> = engine_opt(&i, 1, "a collider")?;
+        let colliders = colliders_input(&i, 1, "collider", "input collider")?;
         let channel = i.param_string(0)?;
         let axis = match &*i.param_string(1)? {
             "x" => 0,
@@ -75,12 +76,11 @@ pub(super) fn ops(out: &mut Vec<Op>) {
             .map_err(|e| NodeError::new(format!("input tree: {e}")))?;
         let path = frame_path(ctx, &i.param_string(4)?, "png")?;
         let time = ctx.time;
-        let sdf = collider.map(|c| move |p| c.distance(p, time));
-        let solids: Vec<SolidSdf<'_>> = sdf
-            .as_ref()
-            .map(|f| f as SolidSdf<'_>)
-            .into_iter()
+        let sdfs: Vec<_> = colliders
+            .iter()
+            .map(|e| move |p| e.collider.distance(p, time))
             .collect();
+        let solids: Vec<SolidSdf<'_>> = sdfs.iter().map(|f| f as SolidSdf<'_>).collect();
         let liquid = (!channel.is_empty()).then_some(&*channel);
         let img = render_slice(tree, &view, liquid, &solids).map_err(|e| {
             NodeError::new(if liquid.is_some() && e.contains(&*channel) {
