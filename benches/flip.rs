@@ -9,9 +9,17 @@
 //! ```text
 //! FLOE_BENCH_SIZE=64 cargo bench --bench flip -- --warm-up-time 1 --measurement-time 10
 //! ```
+//!
+//! `flip/colliders`: one frame of an adaptive pool (1 × 0.5 × 0.5 m, 2 levels, finest 1/32 m)
+//! with 0, 1 and 8 balls in it, every ball refining with its own channel (band 2), and 8 balls
+//! that do not refine: what each collider costs the step (its refinement channel, the solid
+//! distance and the face velocities).
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use floe::flip::{Adaptivity, Effects, LiquidParams, LiquidSetup, LiquidState};
+use floe::flip::{
+    Adaptivity, ColliderBand, ColliderRefine, Effects, LiquidParams, LiquidSetup, LiquidState,
+    COLLIDER,
+};
 use floe::levelset::{Collider, Motion, Primitive, Transform};
 use floe::math::{Aabb, DVec3};
 
@@ -90,5 +98,97 @@ fn bench(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, bench);
+/// The pool of `flip/colliders` and its balls (in the water and above it, at rest).
+fn pool() -> (LiquidState, Vec<Collider>) {
+    let water = Collider {
+        shape: Primitive::Box {
+            half: DVec3::new(0.5, 0.1, 0.25),
+        },
+        motion: Motion::fixed(Transform {
+            translation: DVec3::new(0.5, 0.1, 0.25),
+            ..Transform::default()
+        }),
+    };
+    let setup = LiquidSetup {
+        bounds: Aabb::new(DVec3::ZERO, DVec3::new(1.0, 0.5, 0.5)),
+        finest_voxel: 1.0 / 32.0,
+        levels: 2,
+        adaptivity: Adaptivity::Adaptive {
+            surface_band: 3.0,
+            finest_level: 1,
+            min_liquid_level: 0,
+            colliders: vec![ColliderBand {
+                channel: COLLIDER.into(),
+                band: 2.0,
+                finest_level: 1,
+            }],
+        },
+        fill: Some(water),
+        fill_velocity: DVec3::ZERO,
+    };
+    let params = LiquidParams {
+        step_cfl: 5.0,
+        ..LiquidParams::default()
+    };
+    let state = LiquidState::new(&setup, params).expect("the pool is valid");
+    let balls = (0..8)
+        .map(|i| Collider {
+            shape: Primitive::Sphere { radius: 0.05 },
+            motion: Motion::fixed(Transform {
+                translation: DVec3::new(0.1 + 0.115 * i as f64, 0.15 + 0.1 * (i % 3) as f64, 0.25),
+                ..Transform::default()
+            }),
+        })
+        .collect();
+    (state, balls)
+}
+
+fn bench_colliders(c: &mut Criterion) {
+    let (base, balls) = pool();
+    let off = [ColliderRefine::Off; 8];
+    let mut g = c.benchmark_group("flip/colliders");
+    g.sample_size(10);
+    let cases: [(&str, &[Collider], &[ColliderRefine]); 4] = [
+        ("none", &[], &[]),
+        ("one", &balls[..1], &[]),
+        ("eight", &balls[..], &[]),
+        ("eight_off", &balls[..], &off),
+    ];
+    for (name, colliders, refine) in cases {
+        let effects = Effects {
+            colliders,
+            collider_refine: refine,
+            ..Effects::default()
+        };
+        // The tree settles around the balls first (refinement moves one level per step).
+        let mut start = base.clone();
+        for _ in 0..2 {
+            start.advance(1.0 / 30.0, &effects).expect("the pool steps");
+        }
+        let mut last = None;
+        g.bench_function(name, |b| {
+            b.iter_batched(
+                || start.clone(),
+                |mut s| {
+                    s.advance(1.0 / 30.0, &effects).expect("the pool steps");
+                    last = Some(s.last.clone());
+                },
+                criterion::BatchSize::LargeInput,
+            )
+        });
+        if let Some(r) = last {
+            eprintln!(
+                "flip/colliders/{name}: {} leaf voxels, refine {:.2} ms, colliders {:.2} ms, \
+                 total {:.2} ms",
+                r.leaf_voxels.iter().sum::<usize>(),
+                r.times.refine * 1e3,
+                r.times.colliders * 1e3,
+                r.times.total() * 1e3
+            );
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench, bench_colliders);
 criterion_main!(benches);

@@ -360,7 +360,7 @@ impl LiquidState {
         let solid_velocity = if effects.colliders.is_empty() {
             None
         } else {
-            Some(collider_velocity(&self.tree, effects.colliders, t1))
+            Some(collider_velocity(&self.tree, effects.colliders, t1)?)
         };
         times.colliders += t0.elapsed().as_secs_f64();
         let topo = self.tree.topology();
@@ -555,17 +555,30 @@ fn h_of(tree: &TileTree) -> f64 {
 }
 
 /// The colliders' material velocity on every face near them (the nearest collider's), zero
-/// elsewhere.
-fn collider_velocity(tree: &TileTree, colliders: &[Collider], t: f64) -> FaceChannel {
+/// elsewhere. `solid` (the [`SOLID`] channel, filled at the same time) skips the tiles that
+/// every collider is far from: each face of a tile lies within half a voxel of one of the
+/// tile's voxel centres and distances are 1-Lipschitz, so a tile whose smallest solid distance
+/// is at least 3 voxels has no face within the 2 voxels that take a collider's velocity.
+fn collider_velocity(
+    tree: &TileTree,
+    colliders: &[Collider],
+    t: f64,
+) -> Result<FaceChannel, FlipError> {
     let topo = tree.topology();
     let spec = *topo.spec();
+    let solid = tree.channel::<f32>(SOLID)?;
     let mut u = FaceChannel::new("collider_velocity", topo, 0.0);
     for l in 0..topo.num_levels() {
         let h = spec.voxel_size(l);
+        let far = (3.0 * h) as f32;
         u.level_mut(l)
             .par_iter_mut()
             .zip(topo.tile_coords(l).par_iter())
-            .for_each(|(b, &tc)| {
+            .zip(solid.level(l).par_iter())
+            .for_each(|((b, &tc), d)| {
+                if d.iter().all(|&d| d >= far) {
+                    return;
+                }
                 let o = tc * TILE;
                 for (f, x) in b.iter_mut().enumerate() {
                     let (axis, c) = face_local(f);
@@ -581,5 +594,5 @@ fn collider_velocity(tree: &TileTree, colliders: &[Collider], t: f64) -> FaceCha
                 }
             });
     }
-    u
+    Ok(u)
 }
