@@ -223,6 +223,39 @@ impl<T: Scalar> SegmentedMatrix<T> {
         i: usize,
         s: &mut Scratch,
     ) -> RowPlan {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("popcnt") {
+            // SAFETY: the CPU has the POPCNT instruction (checked just above).
+            return unsafe { self.spgemm_plan_popcnt(b, ma, merged, i, s) };
+        }
+        self.spgemm_plan_any(b, ma, merged, i, s)
+    }
+
+    /// [`Self::spgemm_plan_any`] compiled with the POPCNT instruction: the x86-64 baseline
+    /// lacks it, and counting the entries of every output row's masks is a software popcount
+    /// of about a dozen instructions per 64-bit word without it.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "popcnt")]
+    unsafe fn spgemm_plan_popcnt(
+        &self,
+        b: &SegmentedMatrix<T>,
+        ma: &MergedRows<T>,
+        merged: &[MergedRows<T>],
+        i: usize,
+        s: &mut Scratch,
+    ) -> RowPlan {
+        self.spgemm_plan_any(b, ma, merged, i, s)
+    }
+
+    #[inline(always)]
+    fn spgemm_plan_any(
+        &self,
+        b: &SegmentedMatrix<T>,
+        ma: &MergedRows<T>,
+        merged: &[MergedRows<T>],
+        i: usize,
+        s: &mut Scratch,
+    ) -> RowPlan {
         let nr = self.rows.size(i);
         let a_cols = &self.block_col[self.block_row_ptr[i]..self.block_row_ptr[i + 1]];
         let mut cand = Vec::new();
