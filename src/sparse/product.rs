@@ -338,6 +338,40 @@ impl<T: Scalar> SegmentedMatrix<T> {
         o: OutRows<'_, T>,
         s: &mut Scratch,
     ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("bmi1") && std::is_x86_feature_detected!("bmi2") {
+            // SAFETY: the CPU has BMI1 and BMI2 (checked just above).
+            return unsafe { self.spgemm_numeric_bmi(ma, merged, plan, i, o, s) };
+        }
+        self.spgemm_numeric_any(ma, merged, plan, i, o, s)
+    }
+
+    /// [`Self::spgemm_numeric_any`] compiled with BMI1 and BMI2 (flag-free shifts for the
+    /// accumulator index, `tzcnt`/`blsr` for the read-out's set-bit walk).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "bmi1,bmi2")]
+    unsafe fn spgemm_numeric_bmi(
+        &self,
+        ma: &MergedRows<T>,
+        merged: &[MergedRows<T>],
+        plan: &RowPlan,
+        i: usize,
+        o: OutRows<'_, T>,
+        s: &mut Scratch,
+    ) {
+        self.spgemm_numeric_any(ma, merged, plan, i, o, s)
+    }
+
+    #[inline(always)]
+    fn spgemm_numeric_any(
+        &self,
+        ma: &MergedRows<T>,
+        merged: &[MergedRows<T>],
+        plan: &RowPlan,
+        i: usize,
+        o: OutRows<'_, T>,
+        s: &mut Scratch,
+    ) {
         let nr = self.rows.size(i);
         let a_cols = &self.block_col[self.block_row_ptr[i]..self.block_row_ptr[i + 1]];
         let m = plan.cand.len();
