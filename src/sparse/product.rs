@@ -223,6 +223,39 @@ impl<T: Scalar> SegmentedMatrix<T> {
         i: usize,
         s: &mut Scratch,
     ) -> RowPlan {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("popcnt") {
+            // SAFETY: the CPU has the POPCNT instruction (checked just above).
+            return unsafe { self.spgemm_plan_popcnt(b, ma, merged, i, s) };
+        }
+        self.spgemm_plan_any(b, ma, merged, i, s)
+    }
+
+    /// [`Self::spgemm_plan_any`] compiled with the POPCNT instruction: the x86-64 baseline
+    /// lacks it, and counting the entries of every output row's masks is a software popcount
+    /// of about a dozen instructions per 64-bit word without it.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "popcnt")]
+    unsafe fn spgemm_plan_popcnt(
+        &self,
+        b: &SegmentedMatrix<T>,
+        ma: &MergedRows<T>,
+        merged: &[MergedRows<T>],
+        i: usize,
+        s: &mut Scratch,
+    ) -> RowPlan {
+        self.spgemm_plan_any(b, ma, merged, i, s)
+    }
+
+    #[inline(always)]
+    fn spgemm_plan_any(
+        &self,
+        b: &SegmentedMatrix<T>,
+        ma: &MergedRows<T>,
+        merged: &[MergedRows<T>],
+        i: usize,
+        s: &mut Scratch,
+    ) -> RowPlan {
         let nr = self.rows.size(i);
         let a_cols = &self.block_col[self.block_row_ptr[i]..self.block_row_ptr[i + 1]];
         let mut cand = Vec::new();
@@ -297,6 +330,40 @@ impl<T: Scalar> SegmentedMatrix<T> {
 
     /// Numeric pass of block row `i`, written in place into its output slices.
     fn spgemm_numeric(
+        &self,
+        ma: &MergedRows<T>,
+        merged: &[MergedRows<T>],
+        plan: &RowPlan,
+        i: usize,
+        o: OutRows<'_, T>,
+        s: &mut Scratch,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("bmi1") && std::is_x86_feature_detected!("bmi2") {
+            // SAFETY: the CPU has BMI1 and BMI2 (checked just above).
+            return unsafe { self.spgemm_numeric_bmi(ma, merged, plan, i, o, s) };
+        }
+        self.spgemm_numeric_any(ma, merged, plan, i, o, s)
+    }
+
+    /// [`Self::spgemm_numeric_any`] compiled with BMI1 and BMI2 (flag-free shifts for the
+    /// accumulator index, `tzcnt`/`blsr` for the read-out's set-bit walk).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "bmi1,bmi2")]
+    unsafe fn spgemm_numeric_bmi(
+        &self,
+        ma: &MergedRows<T>,
+        merged: &[MergedRows<T>],
+        plan: &RowPlan,
+        i: usize,
+        o: OutRows<'_, T>,
+        s: &mut Scratch,
+    ) {
+        self.spgemm_numeric_any(ma, merged, plan, i, o, s)
+    }
+
+    #[inline(always)]
+    fn spgemm_numeric_any(
         &self,
         ma: &MergedRows<T>,
         merged: &[MergedRows<T>],
