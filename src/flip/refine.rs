@@ -59,24 +59,35 @@ pub struct RefineCriterion {
     pub liquid_slack: f64,
 }
 
+/// How far from its centre a voxel of size `h` reaches towards a surface in any direction (half
+/// its diagonal): a voxel whose centre lies within `band · h_child + VOXEL_REACH · h` of the
+/// surface holds points of its children's band.
+const VOXEL_REACH: f64 = 0.866_025_403_784_438_6;
+
 /// Whether a voxel of size `h` at `level`, whose centre distance is `d` (its parent's distance
 /// `dp`, parent size `hp`), should be at least one level finer, may go one level coarser, or
-/// neither, for one band criterion.
+/// neither, for one band criterion. A band of `band` voxels means: the leaves of level `l` are
+/// the ones within `band` voxels of level `l` of the surface, so a voxel refines when part of
+/// it lies within its children's band (`band · h / 5` plus its own reach), and coarsens only
+/// when its parent is well past the band that made the parent refine (hysteresis).
 fn band_vote(d: f64, dp: Option<(f64, f64)>, level: u8, finest: u8, band: f64, h: f64) -> Action {
-    if level < finest && d.abs() < band * h {
+    if level < finest && d.abs() < band * h / 5.0 + VOXEL_REACH * h {
         return Action::Refine;
     }
     match dp {
-        Some((dp, hp)) if level > finest || dp.abs() >= COARSEN_MARGIN * band * hp => {
+        Some((dp, hp))
+            if level > finest || dp.abs() >= COARSEN_MARGIN * (band * h + VOXEL_REACH * hp) =>
+        {
             Action::Coarsen
         }
         _ => Action::Keep,
     }
 }
 
-/// Whether the voxel of size `h` centred at `c` overlaps the box.
+/// Whether the voxel of size `h` centred at `c` overlaps the box (by more than a millionth of
+/// `h`, so voxels that only touch a wall from outside do not, whatever the rounding of `c`).
 fn overlaps(b: &Aabb, c: DVec3, h: f64) -> bool {
-    let r = DVec3::splat(0.5 * h);
+    let r = DVec3::splat((0.5 - 1e-6) * h);
     (c + r).cmpgt(b.min).all() && (c - r).cmplt(b.max).all()
 }
 
@@ -513,8 +524,15 @@ mod tests {
         tree.topology().check_grading().unwrap();
         assert_eq!(tree.topology().tiles_at(0), 4, "the domain must not grow");
         // Bands of 2 voxels: level 2 (4 cm) within 8 cm of the surface, level 1 (20 cm)
-        // within 40 cm, level 0 beyond 2 m.
+        // within 40 cm, level 0 beyond 2 m; a voxel refines when part of it lies within its
+        // children's band, so the finest leaves are the level-1 voxels centred within
+        // 8 + 17.3 cm: y in 4.4..4.8 (a band of 2 voxels of the coarser level would reach
+        // 4.2..5.0).
         assert_eq!(leaf_level_at(&tree, DVec3::new(3.3, 4.61, 2.1)), 2);
+        assert_eq!(leaf_level_at(&tree, DVec3::new(3.3, 4.41, 2.1)), 2);
+        assert_eq!(leaf_level_at(&tree, DVec3::new(3.3, 4.79, 2.1)), 2);
+        assert_eq!(leaf_level_at(&tree, DVec3::new(3.3, 4.3, 2.1)), 1);
+        assert_eq!(leaf_level_at(&tree, DVec3::new(3.3, 4.9, 2.1)), 1);
         assert_eq!(leaf_level_at(&tree, DVec3::new(3.3, 4.6 + 0.5, 2.1)), 1);
         assert_eq!(leaf_level_at(&tree, DVec3::new(3.3, 1.5, 2.1)), 0);
         // Every finest tile lies within the band (plus a tile of grading) of the surface.
@@ -523,7 +541,7 @@ mod tests {
         for id in tree.topology().level_tiles(2) {
             let o = tree.topology().tile_origin_voxel(id).unwrap();
             let y = tree.spec().voxel_centre(2, o).y;
-            assert!((y - 4.6).abs() < 12.0 * h2, "fine tile at y {y}");
+            assert!((y - 4.6).abs() < 6.0 * h2, "fine tile at y {y}");
         }
     }
 

@@ -6,7 +6,10 @@
 use super::extrapolate::{extrapolate_faces, known_faces, ExtrapolateOptions};
 use super::refine::{refine_tree, refine_tree_with, Adaptivity, RefineCriterion, VoxelVote};
 use super::FlipError;
-use crate::levelset::{particles_to_levelset, CoarseSpheres, Collider, ParticleOptions};
+use crate::levelset::{
+    mirror_through_walls, particles_to_levelset, redistance, CoarseSpheres, Collider,
+    ParticleOptions, RedistanceOptions,
+};
 use crate::math::{voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE};
 use crate::particles::{
     p2g, reseed, AdvectOptions, FaceField, Liquid, Particles, ReseedOptions, Sdf,
@@ -501,13 +504,26 @@ impl LiquidState {
                 None => 1e30,
             }
         };
-        // Refine around the shape's exact distance, one level per pass.
-        tree.fill(|p| shape(p) as f32, FREE_SURFACE)?;
+        // Refine around the shape's free surface, one level per pass: its exact distance
+        // continued through the walls by reflection and redistanced, so that where the shape
+        // meets a wall there is no surface to refine (as in the step's level set).
+        let free_surface = |tree: &mut TileTree| -> Result<(), FlipError> {
+            tree.fill(|p| shape(p) as f32, FREE_SURFACE)?;
+            if fill.is_some() {
+                mirror_through_walls(tree, FREE_SURFACE, &b)
+                    .and_then(|()| {
+                        redistance(tree, FREE_SURFACE, &RedistanceOptions::default()).map(|_| ())
+                    })
+                    .map_err(|e| FlipError::stage("source", e))?;
+            }
+            Ok(())
+        };
+        free_surface(&mut tree)?;
         ensure_collider_channel(&mut tree, &criterion)?;
         for _ in 0..setup.levels {
             let s =
                 refine_tree(&mut tree, &criterion).map_err(|e| FlipError::stage("refine", e))?;
-            tree.fill(|p| shape(p) as f32, FREE_SURFACE)?;
+            free_surface(&mut tree)?;
             if s.refined == 0 && s.coarsened == 0 {
                 break;
             }

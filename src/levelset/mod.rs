@@ -38,7 +38,7 @@ pub use collider::{collider_tree, sample_collider, Collider, DQuat, Motion, Prim
 pub use extend::{extend, ExtendOptions, Side};
 pub use mesh_sdf::{sample_mesh_sdf, MeshSdf, EXACT_VOXELS, FAR_FIELD_BETA, FAR_RELATIVE};
 pub use ops::{csg, measure, offset, smooth, CsgOp, Measures};
-pub use particles::{particles_to_levelset, CoarseSpheres, ParticleOptions};
+pub use particles::{mirror_through_walls, particles_to_levelset, CoarseSpheres, ParticleOptions};
 pub use redistance::{redistance, LevelReport, RedistanceOptions};
 
 use crate::tree::TreeError;

@@ -146,17 +146,30 @@ pub fn particles_to_levelset(
             .copy_from_slice(&blocks);
     }
     if let Some(b) = &opts.mirror {
-        mirror_outside(tree, name, b)?;
+        mirror_through_walls(tree, name, b)?;
     }
     redistance(tree, name, &opts.redistance)?;
     Ok(())
 }
 
-/// Every voxel of `name` centred outside `b` takes the value at its mirror image across the
-/// nearest walls (clamped into the box), read at the voxel's own level (prolonged from coarser
-/// levels where that level has no tile). Only outside values change, and they are read only
-/// from inside, so the result does not depend on the order of the tiles.
-fn mirror_outside(tree: &mut TileTree, name: &str, b: &Aabb) -> Result<(), LevelSetError> {
+/// Continues the `f32` level set `name` through the walls of the closed box `b` by reflection:
+/// every voxel centred outside `b` takes the value at its mirror image across the nearest
+/// walls (clamped into the box), read at the voxel's own level (prolonged from coarser levels
+/// where that level has no tile). Only outside values change, and they are read only from
+/// inside, so the result does not depend on the order of the tiles. A shape touching a wall
+/// then has no zero crossing there, and a [`redistance`] afterwards gives every voxel its
+/// distance to the shape's surface inside the box alone (its free surface).
+pub fn mirror_through_walls(
+    tree: &mut TileTree,
+    name: &str,
+    b: &Aabb,
+) -> Result<(), LevelSetError> {
+    if !(b.min.is_finite() && b.max.is_finite() && b.min.cmplt(b.max).all()) {
+        return Err(LevelSetError::BadParameter {
+            name: "mirror",
+            why: format!("the mirror box {}..{} is empty or not finite", b.min, b.max),
+        });
+    }
     let spec = *tree.spec();
     let levels = tree.topology().num_levels();
     for l in 0..levels {
