@@ -198,7 +198,10 @@ fn a_criterion_without_opinion_or_none_changes_nothing() {
             .collect()
     };
     assert_eq!(bits(&none), bits(&silent));
-    assert!(none.particles.len() > 1000);
+    // The column's fill (0.2 m, 6.4 finest voxels wide, against three walls) keeps the finest
+    // level only near its free surface.
+    let n = none.particles.len();
+    assert!(n > 500, "{n} particles");
 }
 
 const BAD_VALUE: &str = r#"return { name = "bad_value", kernel = { kind = "refine",

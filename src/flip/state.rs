@@ -536,14 +536,31 @@ impl LiquidState {
         // Refine around the shape's free surface, one level per pass: its exact distance
         // continued through the walls by reflection and redistanced, so that where the shape
         // meets a wall there is no surface to refine (as in the step's level set).
+        // Where a level has no zero crossing at all (a shape smaller than its voxels),
+        // redistancing leaves the far value: the shape's own distance stands there
+        // (`LIQUID` holds it meanwhile; `surface` fills it from the particles below).
         let free_surface = |tree: &mut TileTree| -> Result<(), FlipError> {
             tree.fill(|p| shape(p) as f32, FREE_SURFACE)?;
             if fill.is_some() {
+                tree.fill(|p| shape(p) as f32, LIQUID)?;
                 mirror_through_walls(tree, FREE_SURFACE, &b)
                     .and_then(|()| {
                         redistance(tree, FREE_SURFACE, &RedistanceOptions::default()).map(|_| ())
                     })
                     .map_err(|e| FlipError::stage("source", e))?;
+                let (topo, raw, free) = tree.split_pair::<f32, f32>(LIQUID, FREE_SURFACE)?;
+                for l in 0..topo.num_levels() {
+                    free.level_mut(l)
+                        .par_iter_mut()
+                        .zip(raw.level(l).par_iter())
+                        .for_each(|(f, r)| {
+                            for (x, &y) in f.iter_mut().zip(r.iter()) {
+                                if x.abs() >= 1e29 {
+                                    *x = y;
+                                }
+                            }
+                        });
+                }
             }
             Ok(())
         };
