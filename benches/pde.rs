@@ -74,6 +74,7 @@ fn bench_pressure(c: &mut Criterion) {
             density: 1000.0,
             dt: 0.01,
             expansion: 0.0,
+            expansion_channel: None,
         };
         let opts = PressureOptions::default();
         let u0 = velocity(&t);

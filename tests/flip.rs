@@ -110,6 +110,61 @@ fn run(s: &mut LiquidState, frames: usize, fps: f64, effects: &Effects<'_>) -> f
     vmax
 }
 
+/// The density control spreads particles packed closer than the target: a weightless block
+/// whose particles are packed at 15 per voxel grows with it (and its packing falls towards the
+/// tolerated 10), and keeps its volume without it.
+#[test]
+fn density_control_spreads_packed_particles() {
+    let mut grown = Vec::new();
+    for control in [None, Some(0.1)] {
+        let setup = LiquidSetup {
+            bounds: Aabb::new(DVec3::ZERO, DVec3::new(0.5, 0.5, 0.25)),
+            finest_voxel: 1.0 / 32.0,
+            levels: 2,
+            adaptivity: adaptivity(2, false),
+            fill: Some(block(DVec3::ZERO, DVec3::new(0.5, 0.25, 0.25))),
+            fill_velocity: DVec3::ZERO,
+        };
+        let params = LiquidParams {
+            gravity: DVec3::ZERO,
+            step_cfl: 5.0,
+            density_control: control,
+            ..LiquidParams::default()
+        };
+        let mut s = LiquidState::new(&setup, params).unwrap();
+        let v0 = s.volume().unwrap();
+        let n0 = s.particles.len();
+        // Seven more particles beside seven of every eight: 15 per voxel.
+        let h = 1.0 / 32.0f32;
+        let extra: Vec<Vec3> = s
+            .particles
+            .positions()
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| i % 8 != 0)
+            .map(|(i, p)| {
+                let d = Vec3::new(0.13, -0.07, 0.11) * h * if i % 2 == 0 { 1.0 } else { -1.0 };
+                (*p + d).clamp(Vec3::splat(0.01 * h), Vec3::new(0.5, 0.25, 0.25) - 0.01 * h)
+            })
+            .collect();
+        let zero = vec![Vec3::ZERO; extra.len()];
+        s.particles.extend(&extra, &zero).unwrap();
+        let topo = s.tree.topology().clone();
+        s.particles.reblock(&topo).unwrap();
+        assert!(s.particles.len() > n0 * 15 / 8 - 10);
+        run(&mut s, 10, 30.0, &Effects::default());
+        let v = s.volume().unwrap();
+        println!(
+            "density control {control:?}: volume {v0:.5} -> {v:.5} m³, particles {} -> {}",
+            n0 * 15 / 8,
+            s.particles.len()
+        );
+        grown.push(v / v0);
+    }
+    assert!((grown[0] - 1.0).abs() < 0.05, "without: {}", grown[0]);
+    assert!(grown[1] > 1.15 && grown[1] < 1.8, "with: {}", grown[1]);
+}
+
 /// Volume over 2 s of a dam break, adaptive and uniform: within 2% with the volume control on
 /// (τ = 0.5 s), and the drift without it is reported.
 #[test]

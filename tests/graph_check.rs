@@ -352,8 +352,14 @@ fn mutated_documents_never_panic() {
     let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
     let out = std::env::temp_dir().join(format!("floe_fuzz_{}", std::process::id()));
     let mut compiled = 0;
+    // Every compiling mutation compiles; the first few of each scene also run two frames
+    // (running all of them took over 17 minutes of CI on the liquid scenes, and most are
+    // numbers changed in the same places).
+    const RUNS_PER_SCENE: usize = 2;
+    let mut runs = vec![0usize; seeds.len()];
     for round in 0..3000 {
-        let mut text: Vec<char> = seeds[round % seeds.len()].chars().collect();
+        let scene = round % seeds.len();
+        let mut text: Vec<char> = seeds[scene].chars().collect();
         for _ in 0..1 + rng.below(4) {
             let at = rng.below(text.len());
             match rng.below(4) {
@@ -380,6 +386,10 @@ fn mutated_documents_never_panic() {
         let s: String = text.into_iter().collect();
         if let Ok(plan) = compile_str(&s, None, &reg) {
             compiled += 1;
+            if runs[scene] == RUNS_PER_SCENE {
+                continue;
+            }
+            runs[scene] += 1;
             // What compiles must also run without panicking (errors are fine).
             let opts = floe::graph::ExecOptions {
                 out_dir: out.clone(),
@@ -395,7 +405,10 @@ fn mutated_documents_never_panic() {
         }
     }
     let _ = std::fs::remove_dir_all(&out);
-    eprintln!("{compiled} of 3000 mutated documents compiled and ran");
+    eprintln!(
+        "{compiled} of 3000 mutated documents compiled, {} ran",
+        runs.iter().sum::<usize>()
+    );
     // Some mutations keep the graph valid (changed numbers); most are rejected.
     assert!(compiled < 3000);
 }

@@ -69,6 +69,7 @@ fn problem<'a>(t: &'a TileTree, solid: bool, us: Option<&'a FaceChannel>) -> Pre
         density: 1000.0,
         dt: 0.01,
         expansion: 0.0,
+        expansion_channel: None,
     }
 }
 
@@ -539,6 +540,94 @@ fn projection_is_divergence_free_at_every_level_with_a_moving_collider() {
         moving > 0.05,
         "liquid pushed by the rising sphere: {moving}"
     );
+}
+
+/// A per-voxel target divergence (`expansion_channel`, added to the uniform `expansion`) is
+/// what every liquid voxel's divergence equals after the projection, at every level; a NaN in
+/// it is named.
+#[test]
+fn per_voxel_expansion_is_met_at_every_level() {
+    let (mut t, mut u, us) = pool_with_collider(DVec3::new(0.3, 0.0, 0.2));
+    t.add_channel(ChannelSpec::new(
+        "grow",
+        0.0f32,
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    let grow = |p: DVec3| if p.x < 0.5 { 2.0 } else { 0.0 };
+    t.fill(|p| grow(p) as f32, "grow").unwrap();
+    let opts = PressureOptions {
+        rel_tol: 1e-10,
+        ..PressureOptions::default()
+    };
+    let mut prob = problem(&t, true, Some(&us));
+    prob.expansion = 0.5;
+    prob.expansion_channel = Some("grow");
+    let report = project(&prob, &mut u, &opts).unwrap();
+    let sys = PressureSystem::assemble(&prob, &opts).unwrap();
+    let div = sys.divergence(&u, Some(&us)).unwrap();
+    let part = sys.partition();
+    let spec = *t.topology().spec();
+    let (mut worst, mut grown, mut plain) = (0.0f64, 0, 0);
+    for (i, d) in div.iter().enumerate() {
+        let (tile, v) = part.voxel(i).unwrap();
+        let g = t.topology().tile_origin_voxel(tile).unwrap() + floe::math::voxel_local(v as usize);
+        let c = spec.voxel_centre(tile.level, g);
+        let want = 0.5 + grow(c);
+        worst = worst.max((d - want).abs());
+        if want > 1.0 {
+            grown += 1;
+        } else {
+            plain += 1;
+        }
+    }
+    println!(
+        "per-voxel expansion: {grown} + {plain} voxels, worst |div − target| {worst:.3e} 1/s, report {:.3e}",
+        report.max_divergence_after
+    );
+    assert!(grown > 100 && plain > 100);
+    // The solver's tolerance is relative to the right-hand side (targets of 0.5-2.5 1/s).
+    assert!(worst < 1e-4, "{worst}");
+    assert!(report.max_divergence_after < 1e-4);
+    // Without the channel the same voxels get the uniform target only: the channel matters.
+    let mut u2 = pool_with_collider(DVec3::new(0.3, 0.0, 0.2)).1;
+    prob.expansion_channel = None;
+    project(&prob, &mut u2, &opts).unwrap();
+    let d2 = sys.divergence(&u2, Some(&us)).unwrap();
+    assert!(d2.iter().all(|d| (d - 0.5).abs() < 1e-4));
+    // A NaN in the channel is named with its tile and voxel.
+    let tile = floe::tree::TileId::new(0, 0);
+    let leaf = (0..125u8)
+        .find(|&v| {
+            t.topology().child_mask(tile).unwrap() >> v & 1 == 0 && part.unknown(tile, v).is_some()
+        })
+        .unwrap();
+    t.channel_mut::<f32>("grow")
+        .unwrap()
+        .block_mut(tile)
+        .unwrap()[leaf as usize] = f32::NAN;
+    let mut prob = problem(&t, true, Some(&us));
+    prob.expansion_channel = Some("grow");
+    match project(&prob, &mut u2, &opts).unwrap_err() {
+        PdeError::NonFinite {
+            channel,
+            tile: bad,
+            index,
+            ..
+        } => assert_eq!(
+            (channel.as_str(), bad, index),
+            ("grow", tile, leaf as usize)
+        ),
+        e => panic!("{e}"),
+    }
+    prob.expansion_channel = Some("missing");
+    assert!(matches!(
+        project(&prob, &mut u2, &opts).unwrap_err(),
+        PdeError::Assembly(SparseError::Tree(
+            floe::tree::TreeError::NoSuchChannel { .. }
+        ))
+    ));
 }
 
 /// Runs `steps` of gravity + projection on a still tank and returns the largest speed on the

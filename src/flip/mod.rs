@@ -18,6 +18,7 @@ pub use refine::{
 };
 pub use state::{
     collider_channel, wall_distance, Counters, FrameReport, LiquidParams, LiquidSetup, LiquidState,
-    StageTimes, TransferKind, COLLIDER, FREE_SURFACE, LIQUID, MAX_ROOTS, SOLID,
+    StageTimes, TransferKind, COLLIDER, DENSITY_SLACK, EXPANSION, FREE_SURFACE, LIQUID, MAX_ROOTS,
+    SOLID,
 };
 pub use step::{Effects, Emitter};

@@ -13,7 +13,7 @@ use crate::levelset::{
     mirror_through_walls, particles_to_levelset, redistance, CoarseSpheres, Collider,
     ParticleOptions, RedistanceOptions,
 };
-use crate::math::{voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE};
+use crate::math::{voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE, TILE_VOXELS};
 use crate::particles::{
     p2g, reseed, AdvectOptions, FaceField, Liquid, Particles, ReseedOptions, Sdf,
 };
@@ -24,6 +24,14 @@ use rayon::prelude::*;
 
 /// The f32 channel of the liquid level set (negative in the liquid).
 pub const LIQUID: &str = "liquid";
+/// Packing above the reseeding target the density control tolerates (a fraction of it): the
+/// counts of a well-mixed liquid scatter around the target, and spreading every voxel above it
+/// would grow the liquid (measured: the main dam break ends within 0.3% of its volume with
+/// 0.25; 0.5 leaves it at −15%).
+pub const DENSITY_SLACK: f64 = 0.25;
+/// The f32 channel of the density control's target divergence (1/s) per leaf voxel (see
+/// [`LiquidParams::density_control`]); made on the first step that uses it.
+pub const EXPANSION: &str = "expansion";
 /// The f32 channel of the particles' level set continued through the box walls by reflection
 /// (negative in the liquid): its zero set is the free surface alone, so the refinement band
 /// follows the free surface and not the wetted walls. [`LIQUID`] is this clipped to the box.
@@ -107,6 +115,16 @@ pub struct LiquidParams {
     /// over `τ` seconds (Kim et al. 2007, proportional term). `None`: incompressible, no
     /// control.
     pub volume_control: Option<f64>,
+    /// Density control: a liquid leaf voxel holding `n` particles, more than
+    /// `(1 + DENSITY_SLACK) · n₀` (`n₀ = reseed.target` times the voxel's open fraction next
+    /// to solids), asks the pressure solve for the divergence `(n / n₀ − 1 − DENSITY_SLACK) / τ`
+    /// (at most 1/τ) that spreads them over `τ` seconds. FLIP lets particles drift closer after impacts, and
+    /// the level set of packed particles holds less volume than they carry (the main dam
+    /// break lost half its volume that way). Expansion only: surface voxels are legitimately
+    /// part full. `None`: off (the default): it also feeds reseeding, which fills the voxels
+    /// the spread particles leave, so a scene that does not pack gains volume with it (see
+    /// docs/liquid-step.md, "Density control").
+    pub density_control: Option<f64>,
 }
 
 impl Default for LiquidParams {
@@ -126,6 +144,7 @@ impl Default for LiquidParams {
             kernel: 2.0,
             redistance_passes: 4,
             volume_control: None,
+            density_control: None,
         }
     }
 }
@@ -185,6 +204,11 @@ impl LiquidParams {
         if let Some(tau) = self.volume_control {
             if !(tau.is_finite() && tau > 0.0) {
                 return bad("volume_control", format!("τ must be > 0 s, got {tau}"));
+            }
+        }
+        if let Some(tau) = self.density_control {
+            if !(tau.is_finite() && tau > 0.0) {
+                return bad("density_control", format!("τ must be > 0 s, got {tau}"));
             }
         }
         if self.redistance_passes == 0 {
@@ -734,6 +758,62 @@ impl LiquidState {
 
     /// Reseeds and thins the liquid voxels (free-surface level set below `-inset`) from the
     /// grid velocity.
+    /// Fills [`EXPANSION`] with the density control's divergence (see
+    /// [`LiquidParams::density_control`]) for the particles as they are blocked now.
+    pub(super) fn density_expansion(&mut self, tau: f64) -> Result<(), FlipError> {
+        if self.tree.channel::<f32>(EXPANSION).is_err() {
+            self.tree.add_channel(ChannelSpec::new(
+                EXPANSION,
+                0.0f32,
+                Restriction::Mean,
+                Interp::Linear,
+            ))?;
+        }
+        let target = self.params.reseed.target as f64;
+        let limit = 1.0 / tau;
+        let tree = &self.tree;
+        let topo = tree.topology();
+        let free = tree.channel::<f32>(FREE_SURFACE)?;
+        let solid = tree.channel::<f32>(SOLID)?;
+        let particles = &self.particles;
+        let mut levels = Vec::with_capacity(topo.num_levels() as usize);
+        for l in 0..topo.num_levels() {
+            let h = topo.voxel_size(l);
+            let tiles: Vec<TileId> = topo.level_tiles(l).collect();
+            let blocks: Result<Vec<[f32; TILE_VOXELS]>, FlipError> = tiles
+                .par_iter()
+                .map(|&id| {
+                    let mut out = [0.0f32; TILE_VOXELS];
+                    let mask = topo.child_mask(id)?;
+                    let (f, s) = (free.block(id)?, solid.block(id)?);
+                    for (v, o) in out.iter_mut().enumerate() {
+                        if mask >> v & 1 == 1 || f[v] >= 0.0 {
+                            continue;
+                        }
+                        // A voxel cut by a solid holds its open part's share.
+                        let open = (s[v] as f64 / h + 0.5).min(1.0);
+                        if open < 0.5 {
+                            continue;
+                        }
+                        let n = particles
+                            .voxel_range(topo, id, v as u8)
+                            .map_err(|e| FlipError::stage("density", e))?
+                            .len() as f64;
+                        *o = ((n / (target * open) - 1.0 - DENSITY_SLACK) / tau).clamp(0.0, limit)
+                            as f32;
+                    }
+                    Ok(out)
+                })
+                .collect();
+            levels.push(blocks?);
+        }
+        let ch = self.tree.channel_mut::<f32>(EXPANSION)?;
+        for (l, blocks) in levels.into_iter().enumerate() {
+            ch.level_mut(l as u8).copy_from_slice(&blocks);
+        }
+        Ok(())
+    }
+
     pub(super) fn reseed(
         &mut self,
         inset: f64,

@@ -19,7 +19,7 @@ use super::refine::{refine_tree_with, ColliderRefine, VoxelVote};
 const SPRAY_DISTANCE: f32 = 1.0;
 use super::state::{
     collider_channel, ensure_collider_channel, surface, wall_distance, with_colliders, FrameReport,
-    LiquidState, StageTimes, TransferKind, COLLIDER, FREE_SURFACE, LIQUID, SOLID,
+    LiquidState, StageTimes, TransferKind, COLLIDER, EXPANSION, FREE_SURFACE, LIQUID, SOLID,
 };
 use super::FlipError;
 use crate::levelset::Collider;
@@ -362,6 +362,14 @@ impl LiquidState {
         } else {
             Some(collider_velocity(&self.tree, effects.colliders, t1)?)
         };
+        // The density control reads the particles as P2G saw them.
+        let density_channel = match params.density_control {
+            Some(tau) => {
+                self.density_expansion(tau.max(dt))?;
+                Some(EXPANSION)
+            }
+            None => None,
+        };
         times.colliders += t0.elapsed().as_secs_f64();
         let topo = self.tree.topology();
 
@@ -412,6 +420,7 @@ impl LiquidState {
             density: params.density,
             dt,
             expansion,
+            expansion_channel: density_channel,
         };
         let pr = project(&problem, &mut u, &params.pressure)
             .map_err(|e| FlipError::stage("pressure", e))?;

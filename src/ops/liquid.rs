@@ -381,6 +381,12 @@ fn step_op() -> Op {
             .range(0.0, 1000.0)
             .doc("split a frame into steps of at most wave_cfl·√(h/|g|) s, h the finest voxel: longer steps let the grid-scale waves of a resting surface grow; 0.3 keeps resting water calm (0: off, the default)"),
     )
+    .param(
+        PortSpec::new("density_control", PortType::Float)
+            .default_value(0.0)
+            .range(0.0, 1e6)
+            .doc("time (s) over which liquid voxels whose particles pack more than 25% above particles_per_voxel are spread by a divergence in the pressure solve (0: off, the default; the main dam break keeps its volume with 0.1, but a scene whose particles do not pack gains volume with it: reseeding fills the voxels it spreads)"),
+    )
     .output(PortSpec::new("liquid", PortType::Engine(EngineKind::Liquid)).doc("the liquid one frame later"))
     .time_dependent();
     Op::new(spec, |ctx: &EvalContext<'_>, mut i| {
@@ -424,6 +430,7 @@ fn step_op() -> Op {
             c if c > 0.0 => c,
             _ => f64::INFINITY,
         };
+        let density_control = i.param_float(12)?;
         let mut e = take_liquid(&mut i, 0)?;
         let vote = engine_opt::<LuaCriterion>(&i, 6, "a criterion")?.map(|criterion| LuaVote {
             criterion,
@@ -446,6 +453,7 @@ fn step_op() -> Op {
         };
         p.pressure.rel_tol = tol;
         p.volume_control = (volume_control > 0.0).then_some(volume_control);
+        p.density_control = (density_control > 0.0).then_some(density_control);
         let collider_refine = entry_refinement(&collider, state.tree.spec().levels)?;
         let colliders: Vec<Collider> = collider.into_iter().map(|e| e.collider).collect();
         let emitters: Vec<Emitter> = emitter

@@ -24,7 +24,7 @@
 //! u.fill(tree.topology(), |axis, _| if axis == 2 { -9.81 * 0.01 } else { 0.0 });
 //! let problem = PressureProblem {
 //!     tree: &tree, liquid_phi: "phi", solid_phi: None, solid_velocity: None,
-//!     density: 1000.0, dt: 0.01, expansion: 0.0,
+//!     density: 1000.0, dt: 0.01, expansion: 0.0, expansion_channel: None,
 //! };
 //! let report = project(&problem, &mut u, &PressureOptions::default()).unwrap();
 //! assert!(report.max_divergence_after <= 1e-5 * report.max_divergence_before);

@@ -45,6 +45,10 @@ pub struct PressureProblem<'a> {
     /// incompressible flow. The liquid step's volume control sets it to undo volume drift
     /// (`−(V − V₀) / (V₀ τ)`: the liquid expands or contracts uniformly).
     pub expansion: f64,
+    /// Optional f32 channel of a per-voxel target divergence (1/s), added to `expansion` in
+    /// every liquid voxel: the liquid step's density control asks voxels whose particles are
+    /// packed closer than the target for the divergence that spreads them.
+    pub expansion_channel: Option<&'a str>,
 }
 
 /// Which preconditioner the conjugate gradients use.
@@ -880,7 +884,7 @@ impl PressureSystem {
 /// u.fill(tree.topology(), |axis, p| if axis == 0 { p.y as f32 } else { 0.1 });
 /// let problem = PressureProblem {
 ///     tree: &tree, liquid_phi: "phi", solid_phi: None, solid_velocity: None,
-///     density: 1000.0, dt: 0.01, expansion: 0.0,
+///     density: 1000.0, dt: 0.01, expansion: 0.0, expansion_channel: None,
 /// };
 /// let report = project(&problem, &mut u, &PressureOptions::default()).unwrap();
 /// assert!(report.max_divergence_after <= 1e-5 * report.max_divergence_before);
@@ -917,18 +921,36 @@ pub fn project(
     let system = PressureSystem::assemble(problem, options)?;
     let outflow = system.net_outflow(u, problem.solid_velocity)?;
     let assembly_seconds = t0.elapsed().as_secs_f64();
-    let target = problem.expansion;
+    let mut target = vec![0.0f64; system.partition.len()];
+    if let Some(name) = problem.expansion_channel {
+        system
+            .partition
+            .gather_from(problem.tree, name, &mut target)
+            .map_err(PdeError::Assembly)?;
+        if let Some(i) = target.iter().position(|x| !x.is_finite()) {
+            let (tile, voxel) = system.partition.voxel(i).unwrap_or((TileId::new(0, 0), 0));
+            return Err(PdeError::NonFinite {
+                channel: name.to_string(),
+                tile,
+                index: voxel as usize,
+                value: target[i] as f32,
+            });
+        }
+    }
+    target.iter_mut().for_each(|t| *t += problem.expansion);
     let max_div = |d: &[f64]| {
         d.iter()
             .zip(&system.volume)
-            .fold(0.0f64, |m, (d, v)| m.max((d / v - target).abs()))
+            .zip(&target)
+            .fold(0.0f64, |m, ((d, v), t)| m.max((d / v - t).abs()))
     };
     let max_divergence_before = max_div(&outflow);
     let t1 = Instant::now();
     let rhs: Vec<f64> = outflow
         .iter()
         .zip(&system.volume)
-        .map(|(d, v)| target * v - d)
+        .zip(&target)
+        .map(|((d, v), t)| t * v - d)
         .collect();
     let (p, report) = system.solve(&rhs, options)?;
     let g = system.face_gradient(&p)?;
