@@ -408,7 +408,7 @@ fn concat<T: Scalar>(
         local_row.extend_from_slice(&p.local_row);
         values.extend_from_slice(&p.values);
     }
-    SegmentedMatrix {
+    SegmentedMatrix::from_raw(
         rows,
         cols,
         block_row_ptr,
@@ -419,7 +419,7 @@ fn concat<T: Scalar>(
         local_col,
         local_row,
         values,
-    }
+    )
 }
 
 #[cfg(test)]

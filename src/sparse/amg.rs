@@ -203,9 +203,10 @@ impl<T: Scalar> Preconditioner for AmgPreconditioner<T> {
 /// `x_new = x + ω D⁻¹ (b - A x)`.
 fn jacobi_sweep<T: Scalar>(lv: &Level<T>, b: &[f64], x: &[f64], x_new: &mut [f64]) {
     let part = lv.a.row_partition();
+    let bands = lv.a.bands();
     for_each_block_mut(part.offsets(), x_new, &|i, out: &mut [f64]| {
         let mut acc = [0.0f64; 256];
-        lv.a.block_row_times(i, x, &mut acc);
+        lv.a.block_row_times(bands, i, x, &mut acc);
         let o = part.offset(i);
         for (k, (y, s)) in out.iter_mut().zip(acc.iter()).enumerate() {
             *y = x[o + k] + lv.omega * lv.inv_diag[o + k] * (b[o + k] - s);

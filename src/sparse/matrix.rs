@@ -4,6 +4,7 @@
 use super::vector::for_each_block_mut;
 use super::{BlockPartition, Scalar, SparseError};
 use rayon::prelude::*;
+use std::sync::OnceLock;
 
 /// A sparse matrix whose rows and columns are cut into blocks (one block per tile, at most 125
 /// unknowns), storing only the non-zero blocks.
@@ -15,7 +16,11 @@ use rayon::prelude::*;
 ///   `local_ptr[block_lptr[b]..][..rows.size(I) + 1]` (u16, relative to the block's first
 ///   entry `block_entry[b]`), its entries are `local_col` (u8, sorted within a row) and
 ///   `values`.
-#[derive(Clone, Debug)]
+///
+/// The first SpMV also builds a band form of the blocks whose entries lie on a few diagonals
+/// (the diagonal block of a stencil; see [`Bands`]), which later SpMVs and smoother sweeps
+/// use instead of those blocks' payloads.
+#[derive(Debug)]
 pub struct SegmentedMatrix<T: Scalar> {
     pub(crate) rows: BlockPartition,
     pub(crate) cols: BlockPartition,
@@ -29,6 +34,180 @@ pub struct SegmentedMatrix<T: Scalar> {
     /// a block without visiting its empty rows).
     pub(crate) local_row: Vec<u8>,
     pub(crate) values: Vec<T>,
+    /// Built from the payload on first use; code that changes `values` in place must do so
+    /// on a matrix whose bands were not built yet (a clone starts without them).
+    pub(crate) bands: OnceLock<Bands<T>>,
+}
+
+impl<T: Scalar> Clone for SegmentedMatrix<T> {
+    /// The clone starts without the band form (it is rebuilt on its first SpMV), so a clone
+    /// whose values are then changed in place never runs on stale bands.
+    fn clone(&self) -> Self {
+        Self::from_raw(
+            self.rows.clone(),
+            self.cols.clone(),
+            self.block_row_ptr.clone(),
+            self.block_col.clone(),
+            self.block_entry.clone(),
+            self.block_lptr.clone(),
+            self.local_ptr.clone(),
+            self.local_col.clone(),
+            self.local_row.clone(),
+            self.values.clone(),
+        )
+    }
+}
+
+/// The SpMV form of the stored blocks whose entries lie on a few diagonals (`local column -
+/// local row` constant), such as the diagonal block of a 7-point stencil (7 diagonals, 725
+/// entries in 813 band slots for an interior 5³ tile). Each band is a dense run of values
+/// over consecutive local rows, holes stored as zeros, so the SpMV of such a block is a few
+/// contiguous multiply-add loops (vectorised, no index loads) instead of 125 short rows of
+/// indexed loads whose variable lengths mispredict.
+///
+/// Bit-identical to the payload's row-by-row sums: the bands of a block run in increasing
+/// diagonal, i.e. every row adds its terms in increasing column order as the payload does,
+/// starting from +0.0, and a hole adds `0 · x = ±0`, which leaves a sum that started at +0.0
+/// unchanged. That holds for finite `x` only (`0 · ∞` is NaN), so a block whose x block holds
+/// a non-finite value runs from its payload.
+#[derive(Debug)]
+pub(crate) struct Bands<T> {
+    /// Bands of stored block `b`: `ptr[b]..ptr[b + 1]` (empty: the block runs from its payload).
+    ptr: Vec<usize>,
+    band: Vec<Band>,
+    vals: Vec<T>,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Band {
+    /// First local row and number of rows.
+    r0: u16,
+    len: u16,
+    /// Local column minus local row.
+    d: i16,
+    /// First value in `vals`.
+    v0: usize,
+}
+
+/// Diagonals are indexed by `local column - local row + DIAG0` (local indices are below 128).
+const DIAG0: i32 = 128;
+/// A block gets bands when they hold at most 1.5 slots per entry and 8 rows per band on
+/// average (the 7-point diagonal block: 1.12 slots per entry, 116 rows per band).
+const BAND_SLOTS_PER_ENTRY: (usize, usize) = (3, 2);
+const BAND_MIN_ROWS: usize = 8;
+
+impl<T: Scalar> Bands<T> {
+    fn build(m: &SegmentedMatrix<T>) -> Self {
+        let nbr = m.rows.num_blocks();
+        // Band descriptors per block row (small), then the values in parallel into place.
+        let per_row: Vec<(Vec<usize>, Vec<Band>)> = (0..nbr)
+            .into_par_iter()
+            .map(|i| {
+                let nr = m.rows.size(i);
+                let mut counts = Vec::new();
+                let mut bands = Vec::new();
+                let mut v0 = 0usize;
+                for b in m.block_row_ptr[i]..m.block_row_ptr[i + 1] {
+                    let n0 = bands.len();
+                    block_bands(m.block(b, nr), nr, &mut bands, &mut v0);
+                    counts.push(bands.len() - n0);
+                }
+                (counts, bands)
+            })
+            .collect();
+        let nnzb = m.block_col.len();
+        let mut ptr = Vec::with_capacity(nnzb + 1);
+        ptr.push(0);
+        let mut band = Vec::new();
+        let mut val_row = Vec::with_capacity(nbr + 1);
+        val_row.push(0usize);
+        for (counts, bands) in &per_row {
+            let base = *val_row.last().unwrap_or(&0);
+            for &c in counts {
+                ptr.push(ptr.last().unwrap_or(&0) + c);
+            }
+            band.extend(bands.iter().map(|bd| Band {
+                v0: bd.v0 + base,
+                ..*bd
+            }));
+            let n = bands.last().map_or(0, |bd| bd.v0 + bd.len as usize);
+            val_row.push(base + n);
+        }
+        let mut vals = vec![T::default(); *val_row.last().unwrap_or(&0)];
+        for_each_block_mut(&val_row, &mut vals, &|i, out: &mut [T]| {
+            let nr = m.rows.size(i);
+            let base = val_row[i];
+            for b in m.block_row_ptr[i]..m.block_row_ptr[i + 1] {
+                let bands = &band[ptr[b]..ptr[b + 1]];
+                if bands.is_empty() {
+                    continue;
+                }
+                let mut which = [0u8; 256];
+                for (k, bd) in bands.iter().enumerate() {
+                    which[(bd.d as i32 + DIAG0) as usize] = k as u8;
+                }
+                let blk = m.block(b, nr);
+                for r in 0..nr {
+                    let (cs, vs) = blk.row(r);
+                    for (&c, &v) in cs.iter().zip(vs) {
+                        let bd = &bands[which[(c as i32 - r as i32 + DIAG0) as usize] as usize];
+                        out[bd.v0 - base + r - bd.r0 as usize] = v;
+                    }
+                }
+            }
+        });
+        Bands { ptr, band, vals }
+    }
+
+    fn memory_bytes(&self) -> usize {
+        self.ptr.len() * std::mem::size_of::<usize>()
+            + self.band.len() * std::mem::size_of::<Band>()
+            + self.vals.len() * std::mem::size_of::<T>()
+    }
+}
+
+/// Appends the bands of one block when it qualifies (see [`BAND_SLOTS_PER_ENTRY`]); `v0` is
+/// the running value offset within the block row.
+fn block_bands<T>(blk: BlockRef<'_, T>, nr: usize, out: &mut Vec<Band>, v0: &mut usize) {
+    let nnz = blk.local_col.len();
+    if nnz <= nr {
+        return;
+    }
+    let mut first = [u16::MAX; 256];
+    let mut last = [0u16; 256];
+    for r in 0..nr {
+        let (cs, _) = blk.row(r);
+        for &c in cs {
+            let d = (c as i32 - r as i32 + DIAG0) as usize;
+            if first[d] == u16::MAX {
+                first[d] = r as u16;
+            }
+            last[d] = r as u16;
+        }
+    }
+    let (mut slots, mut m) = (0usize, 0usize);
+    for (f, l) in first.iter().zip(&last) {
+        if *f != u16::MAX {
+            slots += (l - f) as usize + 1;
+            m += 1;
+        }
+    }
+    let (num, den) = BAND_SLOTS_PER_ENTRY;
+    if slots * den > nnz * num || slots < BAND_MIN_ROWS * m || m > 255 {
+        return;
+    }
+    for (d, (f, l)) in first.iter().zip(&last).enumerate() {
+        if *f != u16::MAX {
+            let len = l - f + 1;
+            out.push(Band {
+                r0: *f,
+                len,
+                d: (d as i32 - DIAG0) as i16,
+                v0: *v0,
+            });
+            *v0 += len as usize;
+        }
+    }
 }
 
 /// One stored block, borrowed.
@@ -291,7 +470,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
         for_each_block_mut(&entry_row, &mut values, &|i, s: &mut [T]| {
             s.copy_from_slice(&parts[i].values)
         });
-        let mut m = Self {
+        let mut m = Self::from_raw(
             rows,
             cols,
             block_row_ptr,
@@ -300,11 +479,47 @@ impl<T: Scalar> SegmentedMatrix<T> {
             block_lptr,
             local_ptr,
             local_col,
-            local_row: Vec::new(),
+            Vec::new(),
             values,
-        };
+        );
         m.local_row = m.compute_local_rows();
         m
+    }
+
+    /// A matrix from its raw arrays (see the field docs of [`SegmentedMatrix`]); the band
+    /// form is built on the first SpMV.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn from_raw(
+        rows: BlockPartition,
+        cols: BlockPartition,
+        block_row_ptr: Vec<usize>,
+        block_col: Vec<u32>,
+        block_entry: Vec<usize>,
+        block_lptr: Vec<usize>,
+        local_ptr: Vec<u16>,
+        local_col: Vec<u8>,
+        local_row: Vec<u8>,
+        values: Vec<T>,
+    ) -> Self {
+        Self {
+            rows,
+            cols,
+            block_row_ptr,
+            block_col,
+            block_entry,
+            block_lptr,
+            local_ptr,
+            local_col,
+            local_row,
+            values,
+            bands: OnceLock::new(),
+        }
+    }
+
+    /// The band form of the blocks that lie on a few diagonals, built on first use.
+    #[inline]
+    pub(crate) fn bands(&self) -> &Bands<T> {
+        self.bands.get_or_init(|| Bands::build(self))
     }
 
     /// The local row of every entry, from the local row pointers, in parallel.
@@ -367,6 +582,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
             + self.local_col.len()
             + self.local_row.len()
             + self.values.len() * size_of::<T>()
+            + self.bands.get().map_or(0, Bands::memory_bytes)
     }
 
     /// The stored blocks of block row `i`.
@@ -391,22 +607,21 @@ impl<T: Scalar> SegmentedMatrix<T> {
 
     /// The matrix with values converted to another scalar type.
     pub fn convert<U: Scalar>(&self) -> SegmentedMatrix<U> {
-        SegmentedMatrix {
-            rows: self.rows.clone(),
-            cols: self.cols.clone(),
-            block_row_ptr: self.block_row_ptr.clone(),
-            block_col: self.block_col.clone(),
-            block_entry: self.block_entry.clone(),
-            block_lptr: self.block_lptr.clone(),
-            local_ptr: self.local_ptr.clone(),
-            local_col: self.local_col.clone(),
-            local_row: self.local_row.clone(),
-            values: self
-                .values
+        SegmentedMatrix::from_raw(
+            self.rows.clone(),
+            self.cols.clone(),
+            self.block_row_ptr.clone(),
+            self.block_col.clone(),
+            self.block_entry.clone(),
+            self.block_lptr.clone(),
+            self.local_ptr.clone(),
+            self.local_col.clone(),
+            self.local_row.clone(),
+            self.values
                 .par_iter()
                 .map(|v| U::from_f64(v.to_f64()))
                 .collect(),
-        }
+        )
     }
 
     fn check_vectors(&self, x: usize, y: usize) -> Result<(), SparseError> {
@@ -441,9 +656,10 @@ impl<T: Scalar> SegmentedMatrix<T> {
         y: &mut [Y],
     ) -> Result<(), SparseError> {
         self.check_vectors(x.len(), y.len())?;
+        let bands = self.bands();
         for_each_block_mut(self.rows.offsets(), y, &|i, yb: &mut [Y]| {
             let mut acc = [0.0f64; 256];
-            self.block_row_times(i, x, &mut acc);
+            self.block_row_times(bands, i, x, &mut acc);
             if b == 0.0 {
                 for (y, &s) in yb.iter_mut().zip(acc.iter()) {
                     *y = Y::from_f64(a * s);
@@ -457,10 +673,17 @@ impl<T: Scalar> SegmentedMatrix<T> {
         Ok(())
     }
 
-    /// `acc[r] += sum_j A(row r of block row i, j) x_j`. The accumulator has 256 entries so
-    /// that indexing it by a u8 local row needs no bounds check.
+    /// `acc[r] += sum_j A(row r of block row i, j) x_j`, with `bands` = [`Self::bands`]. The
+    /// accumulator has 256 entries so that indexing it by a u8 local row needs no bounds
+    /// check.
     #[inline]
-    pub(crate) fn block_row_times<X: Scalar>(&self, i: usize, x: &[X], acc: &mut [f64; 256]) {
+    pub(crate) fn block_row_times<X: Scalar>(
+        &self,
+        bands: &Bands<T>,
+        i: usize,
+        x: &[X],
+        acc: &mut [f64; 256],
+    ) {
         let nr = self.rows.size(i);
         for b in self.block_row_ptr[i]..self.block_row_ptr[i + 1] {
             let xb = &x[self.cols.range(self.block_col[b] as usize)];
@@ -470,15 +693,41 @@ impl<T: Scalar> SegmentedMatrix<T> {
             let lr = &self.local_row[e0..e1];
             let vs = &self.values[e0..e1];
             if lc.len() > nr {
-                // Dense enough (the diagonal block of a stencil): row by row, the row sum in a
-                // register.
+                // Dense enough (the diagonal block of a stencil).
                 // The x block is copied to a 256-entry array so that u8 indices need no
                 // bounds checks in the inner loop.
-                let lp = &self.local_ptr[self.block_lptr[b]..self.block_lptr[b] + nr + 1];
                 let mut xl = [0.0f64; 256];
+                let mut finite = true;
                 for (d, s) in xl.iter_mut().zip(xb) {
                     *d = s.to_f64();
+                    finite &= d.is_finite();
                 }
+                let bs = &bands.band[bands.ptr[b]..bands.ptr[b + 1]];
+                if finite && !bs.is_empty() {
+                    // Band by band in increasing diagonal (see `Bands` for why this is the
+                    // payload's sum bit for bit).
+                    let mut s = [0.0f64; 128];
+                    for bd in bs {
+                        let (r0, n) = (bd.r0 as usize, bd.len as usize);
+                        let c0 = (r0 as isize + bd.d as isize) as usize;
+                        let (Some(ss), Some(vv), Some(xx)) = (
+                            s.get_mut(r0..r0 + n),
+                            bands.vals.get(bd.v0..bd.v0 + n),
+                            xl.get(c0..c0 + n),
+                        ) else {
+                            continue;
+                        };
+                        for ((s, &v), &x) in ss.iter_mut().zip(vv).zip(xx) {
+                            *s += v.to_f64() * x;
+                        }
+                    }
+                    for (a, &s) in acc[..nr].iter_mut().zip(&s) {
+                        *a += s;
+                    }
+                    continue;
+                }
+                // Row by row, the row sum in a register.
+                let lp = &self.local_ptr[self.block_lptr[b]..self.block_lptr[b] + nr + 1];
                 let mut rest_c = lc;
                 let mut rest_v = vs;
                 for (a, w) in acc[..nr].iter_mut().zip(lp.windows(2)) {
@@ -609,5 +858,174 @@ impl<T: Scalar> SegmentedMatrix<T> {
             }
         }
         d
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sparse::TiledGrid;
+
+    /// Pseudo-random value in [0, 1) from an index.
+    fn hash(i: usize) -> f64 {
+        let h = (i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        ((h >> 40) as f64) / (1u64 << 24) as f64
+    }
+
+    /// A 7-point pattern on the tiled grid with random values and random missing couplings
+    /// (holes inside the bands), so that band ends and holes vary from tile to tile.
+    fn holey_stencil(n: usize, keep: f64) -> SegmentedMatrix<f64> {
+        let grid = TiledGrid::new(n).unwrap();
+        let p = grid.partition().clone();
+        let n = n as isize;
+        SegmentedMatrix::assemble(&p, &p, |t, asm| {
+            for l in 0..p.size(t) {
+                let (x, y, z) = grid.cell(t, l);
+                let row = grid.index(x, y, z);
+                asm.add(l, row, 6.0 + hash(row))?;
+                for (k, (dx, dy, dz)) in [
+                    (-1, 0, 0),
+                    (1, 0, 0),
+                    (0, -1, 0),
+                    (0, 1, 0),
+                    (0, 0, -1),
+                    (0, 0, 1),
+                ]
+                .into_iter()
+                .enumerate()
+                {
+                    let (u, v, w) = (x as isize + dx, y as isize + dy, z as isize + dz);
+                    if !(0..n).contains(&u) || !(0..n).contains(&v) || !(0..n).contains(&w) {
+                        continue;
+                    }
+                    if hash(row * 7 + k + 1) >= keep {
+                        continue;
+                    }
+                    let col = grid.index(u as usize, v as usize, w as usize);
+                    asm.add(l, col, hash(row * 13 + k) - 0.7)?;
+                }
+            }
+            Ok(())
+        })
+        .unwrap()
+    }
+
+    /// `A x` row block by row block with the given bands (an empty band set runs every block
+    /// from its payload).
+    fn times<T: Scalar>(a: &SegmentedMatrix<T>, bands: &Bands<T>, x: &[f64]) -> Vec<f64> {
+        let mut y = Vec::with_capacity(a.num_rows());
+        for i in 0..a.rows.num_blocks() {
+            let mut acc = [0.0f64; 256];
+            a.block_row_times(bands, i, x, &mut acc);
+            y.extend_from_slice(&acc[..a.rows.size(i)]);
+        }
+        y
+    }
+
+    fn no_bands<T: Scalar>(a: &SegmentedMatrix<T>) -> Bands<T> {
+        Bands {
+            ptr: vec![0; a.block_col.len() + 1],
+            band: Vec::new(),
+            vals: Vec::new(),
+        }
+    }
+
+    fn bits(v: &[f64]) -> Vec<u64> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    #[test]
+    fn the_stencil_diagonal_block_gets_seven_bands_and_faces_none() {
+        let a = TiledGrid::new(15)
+            .unwrap()
+            .poisson_dirichlet::<f32>()
+            .unwrap();
+        let bands = a.bands();
+        // Tile 13 is the interior tile of the 3³ tiles.
+        let i = 13;
+        for b in a.block_row_ptr[i]..a.block_row_ptr[i + 1] {
+            let bs = &bands.band[bands.ptr[b]..bands.ptr[b + 1]];
+            if a.block_col[b] as usize == i {
+                let d: Vec<i16> = bs.iter().map(|b| b.d).collect();
+                assert_eq!(d, [-25, -5, -1, 0, 1, 5, 25]);
+                let len: Vec<u16> = bs.iter().map(|b| b.len).collect();
+                assert_eq!(len, [100, 120, 124, 125, 124, 120, 100]);
+            } else {
+                assert!(bs.is_empty(), "face block {b} got bands");
+            }
+        }
+        // Every value of the band form is an entry of the payload or a hole (zero).
+        let nonzero = bands.vals.iter().filter(|v| **v != 0.0).count();
+        assert!(nonzero <= a.nnz() && nonzero > 0);
+        assert!(a.memory_bytes() > bands.memory_bytes());
+    }
+
+    #[test]
+    fn band_spmv_is_bit_identical_to_the_payload() {
+        // At keep 0.4 the diagonal blocks hold about 2 band slots per entry: no bands.
+        for (n, keep) in [(15, 1.0), (23, 0.8), (17, 0.75), (16, 0.4)] {
+            let a = holey_stencil(n, keep);
+            let x: Vec<f64> = (0..a.num_cols()).map(|i| hash(3 * i) * 4.0 - 2.0).collect();
+            let bands = a.bands();
+            assert_eq!(
+                bands.band.is_empty(),
+                keep < 0.5,
+                "{n}³, keep {keep}: bands"
+            );
+            let want = times(&a, &no_bands(&a), &x);
+            assert_eq!(
+                bits(&times(&a, bands, &x)),
+                bits(&want),
+                "{n}³, keep {keep}"
+            );
+            let mut y = vec![0.0; a.num_rows()];
+            a.spmv(&x, &mut y).unwrap();
+            assert_eq!(bits(&y), bits(&want), "{n}³, keep {keep}: spmv");
+            // The same through f32 values and f32 vectors.
+            let a32 = a.convert::<f32>();
+            let x32: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+            let x32_64: Vec<f64> = x32.iter().map(|&v| v as f64).collect();
+            let want32 = times(&a32, &no_bands(&a32), &x32_64);
+            let mut y32 = vec![0.0f64; a.num_rows()];
+            a32.spmv(&x32, &mut y32).unwrap();
+            assert_eq!(bits(&y32), bits(&want32), "{n}³, keep {keep}: f32");
+        }
+    }
+
+    #[test]
+    fn band_spmv_keeps_non_finite_inputs_out_of_other_rows() {
+        let a = holey_stencil(15, 0.8);
+        let mut x: Vec<f64> = (0..a.num_cols()).map(|i| hash(5 * i) - 0.5).collect();
+        // An infinity and a NaN inside the interior tile: only the rows coupled to them may
+        // become non-finite, as with the payload (a band hole must not multiply them).
+        let o = a.rows.offset(13);
+        x[o + 62] = f64::INFINITY;
+        x[o + 7] = f64::NAN;
+        let want = times(&a, &no_bands(&a), &x);
+        let got = times(&a, a.bands(), &x);
+        assert_eq!(bits(&got), bits(&want));
+        let finite = want.iter().filter(|v| v.is_finite()).count();
+        assert!(
+            finite + 14 >= want.len(),
+            "only neighbours of the two cells are non-finite"
+        );
+    }
+
+    #[test]
+    fn clones_and_conversions_rebuild_their_bands() {
+        let a = holey_stencil(15, 0.9);
+        let x: Vec<f64> = (0..a.num_cols()).map(|i| hash(i) - 0.25).collect();
+        let mut y = vec![0.0; a.num_rows()];
+        a.spmv(&x, &mut y).unwrap();
+        let mut c = a.clone();
+        assert!(c.bands.get().is_none());
+        for v in c.values.iter_mut() {
+            *v *= 2.0;
+        }
+        let mut yc = vec![0.0; a.num_rows()];
+        c.spmv(&x, &mut yc).unwrap();
+        for (p, q) in y.iter().zip(&yc) {
+            assert_eq!(2.0 * p, *q);
+        }
     }
 }

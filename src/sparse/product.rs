@@ -89,18 +89,18 @@ impl<T: Scalar> SegmentedMatrix<T> {
                     base += n;
                 }
             });
-        SegmentedMatrix {
-            rows: rows_t,
-            cols: cols_t,
-            block_row_ptr: start,
+        SegmentedMatrix::from_raw(
+            rows_t,
+            cols_t,
+            start,
             block_col,
             block_entry,
             block_lptr,
-            local_ptr: out.local_ptr,
-            local_col: out.local_col,
-            local_row: out.local_row,
-            values: out.values,
-        }
+            out.local_ptr,
+            out.local_col,
+            out.local_row,
+            out.values,
+        )
     }
 
     /// `C = A B` (Gustavson's row-by-row product, in parallel over block rows of `A`, f64
@@ -199,18 +199,18 @@ impl<T: Scalar> SegmentedMatrix<T> {
                     self.spgemm_numeric(&merged_a[i], &merged, &plans[i], i, o, &mut s.borrow_mut())
                 })
             });
-        Ok(SegmentedMatrix {
-            rows: self.rows.clone(),
-            cols: b.cols.clone(),
+        Ok(SegmentedMatrix::from_raw(
+            self.rows.clone(),
+            b.cols.clone(),
             block_row_ptr,
             block_col,
             block_entry,
             block_lptr,
-            local_ptr: out.local_ptr,
-            local_col: out.local_col,
-            local_row: out.local_row,
-            values: out.values,
-        })
+            out.local_ptr,
+            out.local_col,
+            out.local_row,
+            out.values,
+        ))
     }
 
     /// Symbolic pass of block row `i`: the candidate output block columns, the slot of every
