@@ -60,15 +60,18 @@ impl<T: Scalar> Clone for SegmentedMatrix<T> {
 
 /// The SpMV form of the stored blocks whose entries lie on a few diagonals (`local column -
 /// local row` constant), such as the diagonal block of a 7-point stencil (7 diagonals, 725
-/// entries in 813 band slots for an interior 5³ tile). Each band is a dense run of values
+/// entries in 813 band slots for an interior 5³ tile) and its two z-face blocks (one band of
+/// 25 rows each; the x and y faces, 25 entries spread over 121 and 101 rows, keep their
+/// payload). Each band is a dense run of values
 /// over consecutive local rows, holes stored as zeros, so the SpMV of such a block is a few
 /// contiguous multiply-add loops (vectorised, no index loads) instead of 125 short rows of
 /// indexed loads whose variable lengths mispredict.
 ///
-/// Bit-identical to the payload's row-by-row sums: the bands of a block run in increasing
-/// diagonal, i.e. every row adds its terms in increasing column order as the payload does,
-/// starting from +0.0, and a hole adds `0 · x = ±0`, which leaves a sum that started at +0.0
-/// unchanged. That holds for finite `x` only (`0 · ∞` is NaN), so a block whose x block holds
+/// Bit-identical to the payload: the bands of a block run in increasing diagonal, i.e. every
+/// row adds its terms in increasing column order as the payload does (into the row sum for a
+/// dense block, straight into the accumulator for a sparse one), and a hole adds
+/// `0 · x = ±0`, which leaves a sum that started at +0.0 unchanged (such a sum is never -0.0
+/// in round-to-nearest). That holds for finite `x` only (`0 · ∞` is NaN), so a block whose x block holds
 /// a non-finite value runs from its payload.
 #[derive(Debug)]
 pub(crate) struct Bands<T> {
@@ -166,13 +169,20 @@ impl<T: Scalar> Bands<T> {
     }
 }
 
+/// True when every x value that the bands multiply (holes included) is finite.
+#[inline(always)]
+fn bands_see_finite_x<X: Scalar>(bands: &[Band], xb: &[X]) -> bool {
+    bands.iter().all(|bd| {
+        let c0 = (bd.r0 as isize + bd.d as isize) as usize;
+        xb.get(c0..c0 + bd.len as usize)
+            .is_some_and(|xs| xs.iter().fold(true, |ok, x| ok & x.to_f64().is_finite()))
+    })
+}
+
 /// Appends the bands of one block when it qualifies (see [`BAND_SLOTS_PER_ENTRY`]); `v0` is
 /// the running value offset within the block row.
 fn block_bands<T>(blk: BlockRef<'_, T>, nr: usize, out: &mut Vec<Band>, v0: &mut usize) {
     let nnz = blk.local_col.len();
-    if nnz <= nr {
-        return;
-    }
     let mut first = [u16::MAX; 256];
     let mut last = [0u16; 256];
     for r in 0..nr {
@@ -684,6 +694,37 @@ impl<T: Scalar> SegmentedMatrix<T> {
         x: &[X],
         acc: &mut [f64; 256],
     ) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { self.block_row_times_avx2(bands, i, x, acc) };
+        }
+        self.block_row_times_any(bands, i, x, acc)
+    }
+
+    /// [`Self::block_row_times_any`] compiled with AVX2: the band loops convert, multiply and
+    /// add four values per instruction instead of two (separate multiply and add, no FMA, so
+    /// the result is the same bit for bit).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn block_row_times_avx2<X: Scalar>(
+        &self,
+        bands: &Bands<T>,
+        i: usize,
+        x: &[X],
+        acc: &mut [f64; 256],
+    ) {
+        self.block_row_times_any(bands, i, x, acc)
+    }
+
+    #[inline(always)]
+    fn block_row_times_any<X: Scalar>(
+        &self,
+        bands: &Bands<T>,
+        i: usize,
+        x: &[X],
+        acc: &mut [f64; 256],
+    ) {
         let nr = self.rows.size(i);
         for b in self.block_row_ptr[i]..self.block_row_ptr[i + 1] {
             let xb = &x[self.cols.range(self.block_col[b] as usize)];
@@ -743,6 +784,27 @@ impl<T: Scalar> SegmentedMatrix<T> {
                     rest_v = tv;
                 }
             } else {
+                let bs = &bands.band[bands.ptr[b]..bands.ptr[b + 1]];
+                if !bs.is_empty() && bands_see_finite_x(bs, xb) {
+                    // A sparse block on a few diagonals (a z face of a stencil: one band of
+                    // 25 rows): each band adds straight into the accumulator, in increasing
+                    // diagonal, as the scatter below adds the entries of a row.
+                    for bd in bs {
+                        let (r0, n) = (bd.r0 as usize, bd.len as usize);
+                        let c0 = (r0 as isize + bd.d as isize) as usize;
+                        let (Some(aa), Some(vv), Some(xx)) = (
+                            acc.get_mut(r0..r0 + n),
+                            bands.vals.get(bd.v0..bd.v0 + n),
+                            xb.get(c0..c0 + n),
+                        ) else {
+                            continue;
+                        };
+                        for ((a, &v), &x) in aa.iter_mut().zip(vv).zip(xx) {
+                            *a += v.to_f64() * x.to_f64();
+                        }
+                    }
+                    continue;
+                }
                 // Sparse (a face block: about one entry per touched row): stream the entries
                 // and scatter, so empty rows cost nothing.
                 for ((&r, &c), &v) in lr.iter().zip(lc).zip(vs) {
@@ -935,7 +997,7 @@ mod tests {
     }
 
     #[test]
-    fn the_stencil_diagonal_block_gets_seven_bands_and_faces_none() {
+    fn the_stencil_gets_bands_for_its_diagonal_block_and_z_faces() {
         let a = TiledGrid::new(15)
             .unwrap()
             .poisson_dirichlet::<f32>()
@@ -945,13 +1007,28 @@ mod tests {
         let i = 13;
         for b in a.block_row_ptr[i]..a.block_row_ptr[i + 1] {
             let bs = &bands.band[bands.ptr[b]..bands.ptr[b + 1]];
-            if a.block_col[b] as usize == i {
-                let d: Vec<i16> = bs.iter().map(|b| b.d).collect();
-                assert_eq!(d, [-25, -5, -1, 0, 1, 5, 25]);
-                let len: Vec<u16> = bs.iter().map(|b| b.len).collect();
-                assert_eq!(len, [100, 120, 124, 125, 124, 120, 100]);
+            let j = a.block_col[b] as usize;
+            let got: Vec<(i16, u16, u16)> = bs.iter().map(|b| (b.d, b.r0, b.len)).collect();
+            if j == i {
+                assert_eq!(
+                    got,
+                    [
+                        (-25, 25, 100),
+                        (-5, 5, 120),
+                        (-1, 1, 124),
+                        (0, 0, 125),
+                        (1, 0, 124),
+                        (5, 0, 120),
+                        (25, 0, 100)
+                    ]
+                );
+            } else if j + 9 == i {
+                // The -z face: rows z = 0 couple to the neighbour's z = 4.
+                assert_eq!(got, [(100, 0, 25)]);
+            } else if j == i + 9 {
+                assert_eq!(got, [(-100, 100, 25)]);
             } else {
-                assert!(bs.is_empty(), "face block {b} got bands");
+                assert!(bs.is_empty(), "x or y face block {b} got bands");
             }
         }
         // Every value of the band form is an entry of the payload or a hole (zero).
@@ -967,8 +1044,12 @@ mod tests {
             let a = holey_stencil(n, keep);
             let x: Vec<f64> = (0..a.num_cols()).map(|i| hash(3 * i) * 4.0 - 2.0).collect();
             let bands = a.bands();
+            let dense_with_bands = (0..a.rows.num_blocks())
+                .flat_map(|i| (a.block_row_ptr[i]..a.block_row_ptr[i + 1]).map(move |b| (i, b)))
+                .filter(|&(i, b)| a.block_col[b] as usize == i && bands.ptr[b + 1] > bands.ptr[b])
+                .count();
             assert_eq!(
-                bands.band.is_empty(),
+                dense_with_bands == 0,
                 keep < 0.5,
                 "{n}³, keep {keep}: bands"
             );
@@ -996,8 +1077,9 @@ mod tests {
     fn band_spmv_keeps_non_finite_inputs_out_of_other_rows() {
         let a = holey_stencil(15, 0.8);
         let mut x: Vec<f64> = (0..a.num_cols()).map(|i| hash(5 * i) - 0.5).collect();
-        // An infinity and a NaN inside the interior tile: only the rows coupled to them may
-        // become non-finite, as with the payload (a band hole must not multiply them).
+        // An infinity and a NaN inside the interior tile (the NaN on its z = 0 layer, which
+        // the z face of the tile below reads): only the rows coupled to them may become
+        // non-finite, as with the payload (a band hole must not multiply them).
         let o = a.rows.offset(13);
         x[o + 62] = f64::INFINITY;
         x[o + 7] = f64::NAN;
