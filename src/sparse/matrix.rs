@@ -174,9 +174,14 @@ impl<T: Scalar> Bands<T> {
 fn bands_see_finite_x<X: Scalar>(bands: &[Band], xb: &[X]) -> bool {
     bands.iter().all(|bd| {
         let c0 = (bd.r0 as isize + bd.d as isize) as usize;
-        xb.get(c0..c0 + bd.len as usize)
-            .is_some_and(|xs| xs.iter().fold(true, |ok, x| ok & x.to_f64().is_finite()))
+        xb.get(c0..c0 + bd.len as usize).is_some_and(all_finite)
     })
+}
+
+/// True when every value is finite (no early exit, so the loop vectorises).
+#[inline(always)]
+fn all_finite<X: Scalar>(xs: &[X]) -> bool {
+    xs.iter().fold(true, |ok, x| ok & x.to_f64().is_finite())
 }
 
 /// Appends the bands of one block when it qualifies (see [`BAND_SLOTS_PER_ENTRY`]); `v0` is
@@ -735,18 +740,10 @@ impl<T: Scalar> SegmentedMatrix<T> {
             let vs = &self.values[e0..e1];
             if lc.len() > nr {
                 // Dense enough (the diagonal block of a stencil).
-                // The x block is copied to a 256-entry array so that u8 indices need no
-                // bounds checks in the inner loop.
-                let mut xl = [0.0f64; 256];
-                let mut finite = true;
-                for (d, s) in xl.iter_mut().zip(xb) {
-                    *d = s.to_f64();
-                    finite &= d.is_finite();
-                }
                 let bs = &bands.band[bands.ptr[b]..bands.ptr[b + 1]];
-                if finite && !bs.is_empty() {
+                if !bs.is_empty() && all_finite(xb) {
                     // Band by band in increasing diagonal (see `Bands` for why this is the
-                    // payload's sum bit for bit).
+                    // payload's sum bit for bit), reading x in place.
                     let mut s = [0.0f64; 128];
                     for bd in bs {
                         let (r0, n) = (bd.r0 as usize, bd.len as usize);
@@ -754,18 +751,24 @@ impl<T: Scalar> SegmentedMatrix<T> {
                         let (Some(ss), Some(vv), Some(xx)) = (
                             s.get_mut(r0..r0 + n),
                             bands.vals.get(bd.v0..bd.v0 + n),
-                            xl.get(c0..c0 + n),
+                            xb.get(c0..c0 + n),
                         ) else {
                             continue;
                         };
                         for ((s, &v), &x) in ss.iter_mut().zip(vv).zip(xx) {
-                            *s += v.to_f64() * x;
+                            *s += v.to_f64() * x.to_f64();
                         }
                     }
                     for (a, &s) in acc[..nr].iter_mut().zip(&s) {
                         *a += s;
                     }
                     continue;
+                }
+                // The x block is copied to a 256-entry array so that u8 indices need no
+                // bounds checks in the inner loop.
+                let mut xl = [0.0f64; 256];
+                for (d, s) in xl.iter_mut().zip(xb) {
+                    *d = s.to_f64();
                 }
                 // Row by row, the row sum in a register.
                 let lp = &self.local_ptr[self.block_lptr[b]..self.block_lptr[b] + nr + 1];
