@@ -1,5 +1,6 @@
 //! The segmented block-sparse matrix: generalised CSR over blocks with per-block CSR payloads,
-//! parallel lock-free assembly, SpMV, diagonal extraction and the symmetry check.
+//! parallel lock-free assembly, SpMV (with a band form of the blocks that lie on a few
+//! diagonals, built on first use), diagonal extraction and the symmetry check.
 
 use super::vector::for_each_block_mut;
 use super::{BlockPartition, Scalar, SparseError};
