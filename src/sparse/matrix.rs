@@ -533,9 +533,18 @@ impl<T: Scalar> SegmentedMatrix<T> {
     }
 
     /// The band form of the blocks that lie on a few diagonals, built on first use.
+    ///
+    /// Built outside the `OnceLock` (in parallel), which then only stores it: a rayon worker
+    /// waiting inside `get_or_init` for a parallel build could otherwise be the one that the
+    /// build's own tasks wait for, when SpMVs of one matrix run in concurrent tasks. Two
+    /// concurrent first calls may both build; one result is kept (they are equal).
     #[inline]
     pub(crate) fn bands(&self) -> &Bands<T> {
-        self.bands.get_or_init(|| Bands::build(self))
+        if let Some(b) = self.bands.get() {
+            return b;
+        }
+        let built = Bands::build(self);
+        self.bands.get_or_init(|| built)
     }
 
     /// The local row of every entry, from the local row pointers, in parallel.
@@ -1095,6 +1104,24 @@ mod tests {
             finite + 14 >= want.len(),
             "only neighbours of the two cells are non-finite"
         );
+    }
+
+    #[test]
+    fn concurrent_first_spmvs_agree() {
+        let a = holey_stencil(15, 0.9);
+        let x: Vec<f64> = (0..a.num_cols()).map(|i| hash(7 * i) - 0.5).collect();
+        let want = times(&a, &no_bands(&a), &x);
+        let ys: Vec<Vec<f64>> = (0..8)
+            .into_par_iter()
+            .map(|_| {
+                let mut y = vec![0.0; a.num_rows()];
+                a.spmv(&x, &mut y).unwrap();
+                y
+            })
+            .collect();
+        for y in &ys {
+            assert_eq!(bits(y), bits(&want));
+        }
     }
 
     #[test]
