@@ -360,7 +360,12 @@ impl LiquidState {
         let solid_velocity = if effects.colliders.is_empty() {
             None
         } else {
-            Some(collider_velocity(&self.tree, effects.colliders, t1)?)
+            Some(collider_velocity(
+                &self.tree,
+                &self.bounds,
+                effects.colliders,
+                t1,
+            )?)
         };
         times.colliders += t0.elapsed().as_secs_f64();
         let topo = self.tree.topology();
@@ -373,7 +378,7 @@ impl LiquidState {
         let t0 = Instant::now();
         let mut known = known_faces(&self.tree, LIQUID)?;
         mark_spray_faces(&self.tree, SOLID, &grid.weight, &mut known, SPRAY_DISTANCE)?;
-        let old = if matches!(params.transfer, TransferKind::Flip { .. }) {
+        let mut old = if matches!(params.transfer, TransferKind::Flip { .. }) {
             let mut old = u.clone();
             for l in 0..topo.num_levels() {
                 // Undo gravity: `old` is P2G's field.
@@ -384,8 +389,6 @@ impl LiquidState {
                     }
                 });
             }
-            let mut k = known.clone();
-            extrapolate_faces(topo, &mut old, &mut k, &ext)?;
             Some(old)
         } else {
             None
@@ -421,6 +424,22 @@ impl LiquidState {
         report.pressure_residual = report.pressure_residual.max(pr.relative_residual);
         report.pressure_unknowns = report.pressure_unknowns.max(pr.unknowns);
         times.pressure += t0.elapsed().as_secs_f64();
+
+        // The old field takes the solids' velocity where the projection imposed it, before it
+        // is extrapolated: FLIP's change is then zero on closed faces. With P2G's value there
+        // instead, a particle next to a moving collider gained the difference between the
+        // collider's velocity and whatever P2G left inside it (often nothing) in every step:
+        // the water ahead of a ball falling at 3 m/s reached 5 m/s, and the splash 12 m/s.
+        if let Some(old) = old.as_mut() {
+            let t0 = Instant::now();
+            for &(tile, slot) in &pr.closed {
+                let (l, i, s) = (tile.level, tile.index as usize, slot as usize);
+                old.level_mut(l)[i][s] = u.level(l)[i][s];
+            }
+            let mut k = known.clone();
+            extrapolate_faces(topo, old, &mut k, &ext)?;
+            times.extrapolate += t0.elapsed().as_secs_f64();
+        }
 
         // Viscosity, only when the scene has it.
         if let Some(mu) = effects.viscosity.filter(|&m| m > 0.0) {
@@ -555,12 +574,16 @@ fn h_of(tree: &TileTree) -> f64 {
 }
 
 /// The colliders' material velocity on every face near them (the nearest collider's), zero
-/// elsewhere. `solid` (the [`SOLID`] channel, filled at the same time) skips the tiles that
+/// elsewhere. The box walls count as a solid at rest among them: a face deeper in a wall
+/// than in any collider keeps zero. (Without them, the floor's faces under a ball that
+/// reached it took the ball's velocity, and the pool drained through the floor: the deep
+/// pool lost 20% of its volume in 10 frames.) `solid` (the [`SOLID`] channel, filled at the same time) skips the tiles that
 /// every collider is far from: each face of a tile lies within half a voxel of one of the
 /// tile's voxel centres and distances are 1-Lipschitz, so a tile whose smallest solid distance
 /// is at least 3 voxels has no face within the 2 voxels that take a collider's velocity.
 fn collider_velocity(
     tree: &TileTree,
+    bounds: &Aabb,
     colliders: &[Collider],
     t: f64,
 ) -> Result<FaceChannel, FlipError> {
@@ -583,7 +606,7 @@ fn collider_velocity(
                 for (f, x) in b.iter_mut().enumerate() {
                     let (axis, c) = face_local(f);
                     let p = face_centre(&spec, l, axis, o + c);
-                    let mut best = (2.0 * h, 0.0);
+                    let mut best = ((2.0 * h).min(wall_distance(bounds, p)), 0.0);
                     for col in colliders {
                         let d = col.distance(p, t);
                         if d < best.0 {

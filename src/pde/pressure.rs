@@ -105,6 +105,10 @@ pub struct PressureReport {
     pub pressure: Vec<f32>,
     /// The unknowns: `partition.scatter(&pressure, channel)` writes them into an f32 channel.
     pub partition: TreePartition,
+    /// The faces the projection closed (set to the solids' velocity), as (tile, face slot):
+    /// a FLIP update takes its velocity change there as zero (the solid's velocity is imposed,
+    /// not a change of the liquid's).
+    pub closed: Vec<(TileId, u16)>,
 }
 
 /// How a face of the system is coupled.
@@ -947,6 +951,12 @@ pub fn project(
         assembly_seconds,
         solve_seconds,
         pressure: p.iter().map(|&x| (x * scale) as f32).collect(),
+        closed: system
+            .rows
+            .iter()
+            .filter(|r| r.kind == FaceKind::Closed)
+            .map(|r| (r.tile, r.slot))
+            .collect(),
         partition: system.partition,
     })
 }

@@ -1,0 +1,160 @@
+//! A kinematic ball entering water across a resolution jump (issue 8's Table 1 scene, small):
+//! the water ahead of and around a ball moving at U must not outrun it. FLIP's velocity change
+//! is zero on the faces the pressure closes (they carry the solid's velocity, imposed rather
+//! than changed); with P2G's value there instead, every step added the difference between the
+//! ball's velocity and what P2G left inside the ball, and the water ahead of a 3 m/s ball
+//! reached 4–5 m/s within two frames (the deep pool's splash then 12 m/s).
+
+use floe::flip::{
+    Adaptivity, ColliderBand, Effects, LiquidParams, LiquidSetup, LiquidState, TransferKind,
+    COLLIDER,
+};
+use floe::levelset::{Collider, Motion, Primitive, Transform};
+use floe::math::{Aabb, DVec3};
+
+fn placed(shape: Primitive, at: DVec3, velocity: DVec3) -> Collider {
+    Collider {
+        shape,
+        motion: Motion {
+            velocity,
+            ..Motion::fixed(Transform {
+                translation: at,
+                ..Transform::default()
+            })
+        },
+    }
+}
+
+const BALL_SPEED: f64 = 3.0;
+
+/// A pool 0.5 × 0.5 × 0.5 m in a 0.75 m tall box at finest voxels of 1/32 m on two levels
+/// (level-0 voxels of 0.156 m below the surface band), the ball's band refined to the finest
+/// level, one step per frame at 30 frames per second (the ball moves 3.2 finest voxels a
+/// step, as in `graphs/deep_pool_drop.json`).
+fn pool(adaptive: bool, transfer: TransferKind) -> LiquidState {
+    let adaptivity = if adaptive {
+        Adaptivity::Adaptive {
+            surface_band: 3.0,
+            finest_level: 1,
+            min_liquid_level: 0,
+            colliders: vec![ColliderBand {
+                channel: COLLIDER.into(),
+                band: 2.0,
+                finest_level: 1,
+            }],
+        }
+    } else {
+        Adaptivity::Uniform { level: 1 }
+    };
+    let water = placed(
+        Primitive::Box {
+            half: DVec3::new(0.25, 0.25, 0.25),
+        },
+        DVec3::new(0.25, 0.25, 0.25),
+        DVec3::ZERO,
+    );
+    let setup = LiquidSetup {
+        bounds: Aabb::new(DVec3::ZERO, DVec3::new(0.5, 0.75, 0.5)),
+        finest_voxel: 1.0 / 32.0,
+        levels: 2,
+        adaptivity,
+        fill: Some(water),
+        fill_velocity: DVec3::ZERO,
+    };
+    let params = LiquidParams {
+        step_cfl: 5.0,
+        transfer,
+        ..LiquidParams::default()
+    };
+    LiquidState::new(&setup, params).unwrap()
+}
+
+/// Runs the ball (radius 0.08 m, its bottom 2 cm above the surface, falling at 3 m/s) into the
+/// pool for `frames` frames and returns the largest particle speed after each frame.
+fn drop_ball(s: &mut LiquidState, frames: usize) -> Vec<f64> {
+    let ball = placed(
+        Primitive::Sphere { radius: 0.08 },
+        DVec3::new(0.25, 0.6, 0.25),
+        DVec3::new(0.0, -BALL_SPEED, 0.0),
+    );
+    let colliders = [ball];
+    let effects = Effects {
+        colliders: &colliders,
+        ..Effects::default()
+    };
+    (0..frames)
+        .map(|f| {
+            s.advance(1.0 / 30.0, &effects)
+                .unwrap_or_else(|e| panic!("frame {f}: {e}"));
+            let v = s.particles.velocities();
+            assert!(v.iter().all(|v| v.is_finite()), "frame {f}: non-finite");
+            v.iter().fold(0.0f64, |m, v| m.max(v.as_dvec3().length()))
+        })
+        .collect()
+}
+
+/// The ball goes 0.3 m down in three frames, through the surface and the band's jump (its
+/// bottom stays 0.2 m above the floor, so no water is squeezed against it): no particle is
+/// faster than 1.25 times the ball, adaptive or uniform. Measured: 1.65, 1.79, 1.98 m/s per
+/// frame (both); with P2G's value on the closed faces 2.99, 3.23, 4.10 m/s.
+#[test]
+fn ball_entering_water_across_a_jump_does_not_outrun_itself() {
+    for (adaptive, transfer) in [
+        (true, TransferKind::Flip { ratio: 0.97 }),
+        (false, TransferKind::Flip { ratio: 0.97 }),
+    ] {
+        let mut s = pool(adaptive, transfer);
+        let speeds = drop_ball(&mut s, 3);
+        println!(
+            "adaptive {adaptive}, {transfer:?}: max particle speed per frame {speeds:.2?} m/s"
+        );
+        let worst = speeds.iter().cloned().fold(0.0, f64::max);
+        assert!(
+            worst < 1.25 * BALL_SPEED,
+            "adaptive {adaptive}, {transfer:?}: particles reach {worst:.2} m/s ahead of a \
+             {BALL_SPEED} m/s ball (per frame {speeds:.2?})"
+        );
+        assert!(
+            worst > 0.5 * BALL_SPEED,
+            "the ball did not push the water ({worst:.2} m/s)"
+        );
+    }
+}
+
+/// A ball leaving the pool through its floor (a kinematic collider passes through walls): the
+/// floor's faces keep the wall's zero velocity where they are deeper in the wall than in the
+/// ball. With the ball's velocity on them, the water drained through the floor under the ball
+/// (the deep pool lost 20% of its volume in the ten frames after the ball reached the floor).
+#[test]
+fn ball_passing_through_the_floor_does_not_drain_the_pool() {
+    let mut s = pool(false, TransferKind::Flip { ratio: 0.97 });
+    let v0 = s.volume().unwrap();
+    let ball = placed(
+        Primitive::Sphere { radius: 0.08 },
+        DVec3::new(0.25, 0.04, 0.25),
+        DVec3::new(0.0, -1.0, 0.0),
+    );
+    let colliders = [ball];
+    let effects = Effects {
+        colliders: &colliders,
+        ..Effects::default()
+    };
+    let n0 = s.particles.len();
+    for f in 0..6 {
+        s.advance(1.0 / 30.0, &effects)
+            .unwrap_or_else(|e| panic!("frame {f}: {e}"));
+    }
+    let v1 = s.volume().unwrap();
+    let change = v1 / v0 - 1.0;
+    println!(
+        "ball through the floor: volume {v0:.5} → {v1:.5} m³ ({:+.2}%), particles {n0} → {}",
+        100.0 * change,
+        s.particles.len()
+    );
+    // The ball's part inside the box at the start is 0.3% of the water.
+    assert!(
+        change.abs() < 0.02,
+        "the volume changed by {:.2}% while the ball left through the floor",
+        100.0 * change
+    );
+}
