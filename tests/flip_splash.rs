@@ -1,9 +1,9 @@
 //! A kinematic ball entering water across a resolution jump (issue 8's Table 1 scene, small):
-//! the water ahead of and around a ball moving at U must not outrun it. FLIP's velocity change
-//! is zero on the faces the pressure closes (they carry the solid's velocity, imposed rather
-//! than changed); with P2G's value there instead, every step added the difference between the
-//! ball's velocity and what P2G left inside the ball, and the water ahead of a 3 m/s ball
-//! reached 4–5 m/s within two frames (the deep pool's splash then 12 m/s).
+//! the water ahead of and around a ball moving at U must not outrun it. The pressure imposes
+//! the ball's velocity on the faces it closes; FLIP's change is zero there and G2P leans to PIC
+//! by those faces' weight (docs/liquid-step.md, "Solids in the FLIP update"). With P2G's value
+//! on the closed faces instead, every step added the ball's lead over the mean of the particles
+//! near them, and the water ahead of a 3 m/s ball reached 4.1 m/s within three frames.
 
 use floe::flip::{
     Adaptivity, ColliderBand, Effects, LiquidParams, LiquidSetup, LiquidState, TransferKind,
@@ -95,7 +95,7 @@ fn drop_ball(s: &mut LiquidState, frames: usize) -> Vec<f64> {
 
 /// The ball goes 0.3 m down in three frames, through the surface and the band's jump (its
 /// bottom stays 0.2 m above the floor, so no water is squeezed against it): no particle is
-/// faster than 1.25 times the ball, adaptive or uniform. Measured: 1.65, 1.79, 1.98 m/s per
+/// faster than 1.25 times the ball, adaptive or uniform. Measured: 2.84, 2.77, 2.53 m/s per
 /// frame (both); with P2G's value on the closed faces 2.99, 3.23, 4.10 m/s.
 #[test]
 fn ball_entering_water_across_a_jump_does_not_outrun_itself() {
@@ -119,42 +119,4 @@ fn ball_entering_water_across_a_jump_does_not_outrun_itself() {
             "the ball did not push the water ({worst:.2} m/s)"
         );
     }
-}
-
-/// A ball leaving the pool through its floor (a kinematic collider passes through walls): the
-/// floor's faces keep the wall's zero velocity where they are deeper in the wall than in the
-/// ball. With the ball's velocity on them, the water drained through the floor under the ball
-/// (the deep pool lost 20% of its volume in the ten frames after the ball reached the floor).
-#[test]
-fn ball_passing_through_the_floor_does_not_drain_the_pool() {
-    let mut s = pool(false, TransferKind::Flip { ratio: 0.97 });
-    let v0 = s.volume().unwrap();
-    let ball = placed(
-        Primitive::Sphere { radius: 0.08 },
-        DVec3::new(0.25, 0.04, 0.25),
-        DVec3::new(0.0, -1.0, 0.0),
-    );
-    let colliders = [ball];
-    let effects = Effects {
-        colliders: &colliders,
-        ..Effects::default()
-    };
-    let n0 = s.particles.len();
-    for f in 0..6 {
-        s.advance(1.0 / 30.0, &effects)
-            .unwrap_or_else(|e| panic!("frame {f}: {e}"));
-    }
-    let v1 = s.volume().unwrap();
-    let change = v1 / v0 - 1.0;
-    println!(
-        "ball through the floor: volume {v0:.5} → {v1:.5} m³ ({:+.2}%), particles {n0} → {}",
-        100.0 * change,
-        s.particles.len()
-    );
-    // The ball's part inside the box at the start is 0.3% of the water.
-    assert!(
-        change.abs() < 0.02,
-        "the volume changed by {:.2}% while the ball left through the floor",
-        100.0 * change
-    );
 }

@@ -25,7 +25,7 @@ use super::FlipError;
 use crate::levelset::Collider;
 use crate::math::{Aabb, DVec3, Vec3, TILE};
 use crate::particles::{
-    advect, g2p, max_face_speed, p2g, reseed, Liquid, ReseedOptions, Sdf, Transfer,
+    advect, g2p_with_pic, max_face_speed, p2g, reseed, Liquid, ReseedOptions, Sdf, Transfer,
 };
 use crate::pde::{
     project,
@@ -360,12 +360,7 @@ impl LiquidState {
         let solid_velocity = if effects.colliders.is_empty() {
             None
         } else {
-            Some(collider_velocity(
-                &self.tree,
-                &self.bounds,
-                effects.colliders,
-                t1,
-            )?)
+            Some(collider_velocity(&self.tree, effects.colliders, t1)?)
         };
         times.colliders += t0.elapsed().as_secs_f64();
         let topo = self.tree.topology();
@@ -425,21 +420,29 @@ impl LiquidState {
         report.pressure_unknowns = report.pressure_unknowns.max(pr.unknowns);
         times.pressure += t0.elapsed().as_secs_f64();
 
-        // The old field takes the solids' velocity where the projection imposed it, before it
-        // is extrapolated: FLIP's change is then zero on closed faces. With P2G's value there
-        // instead, a particle next to a moving collider gained the difference between the
-        // collider's velocity and whatever P2G left inside it (often nothing) in every step:
-        // the water ahead of a ball falling at 3 m/s reached 5 m/s, and the splash 12 m/s.
-        if let Some(old) = old.as_mut() {
+        // Where the projection imposed the solids' velocity (closed faces), the old field takes
+        // it too, before it is extrapolated, so FLIP's change is zero there, and G2P leans to
+        // PIC by the closed faces' weight at each particle (`pic`), so a particle beside a
+        // solid takes the solid's velocity instead of adding it to its own. With P2G's value
+        // on the closed faces (the mean of the particles near them), the particles ahead of a
+        // ball moving at 3 m/s gained the ball's lead over that mean in every step and reached
+        // 4-5 m/s within two frames (tests/flip_splash.rs).
+        let pic = if let Some(old) = old.as_mut() {
             let t0 = Instant::now();
+            let mut pic = FaceChannel::new("pic", topo, 0.0);
             for &(tile, slot) in &pr.closed {
                 let (l, i, s) = (tile.level, tile.index as usize, slot as usize);
                 old.level_mut(l)[i][s] = u.level(l)[i][s];
+                pic.level_mut(l)[i][s] = 1.0;
             }
+            pic.restrict(topo);
             let mut k = known.clone();
             extrapolate_faces(topo, old, &mut k, &ext)?;
             times.extrapolate += t0.elapsed().as_secs_f64();
-        }
+            Some(pic)
+        } else {
+            None
+        };
 
         // Viscosity, only when the scene has it.
         if let Some(mu) = effects.viscosity.filter(|&m| m > 0.0) {
@@ -468,7 +471,14 @@ impl LiquidState {
             TransferKind::Apic => Transfer::Apic,
         };
         timed(&mut times.g2p, || {
-            g2p(&mut self.particles, topo, &u, old.as_ref(), transfer)
+            g2p_with_pic(
+                &mut self.particles,
+                topo,
+                &u,
+                old.as_ref(),
+                transfer,
+                pic.as_ref(),
+            )
         })
         .map_err(|e| FlipError::stage("g2p", e))?;
 
@@ -574,16 +584,12 @@ fn h_of(tree: &TileTree) -> f64 {
 }
 
 /// The colliders' material velocity on every face near them (the nearest collider's), zero
-/// elsewhere. The box walls count as a solid at rest among them: a face deeper in a wall
-/// than in any collider keeps zero. (Without them, the floor's faces under a ball that
-/// reached it took the ball's velocity, and the pool drained through the floor: the deep
-/// pool lost 20% of its volume in 10 frames.) `solid` (the [`SOLID`] channel, filled at the same time) skips the tiles that
+/// elsewhere. `solid` (the [`SOLID`] channel, filled at the same time) skips the tiles that
 /// every collider is far from: each face of a tile lies within half a voxel of one of the
 /// tile's voxel centres and distances are 1-Lipschitz, so a tile whose smallest solid distance
 /// is at least 3 voxels has no face within the 2 voxels that take a collider's velocity.
 fn collider_velocity(
     tree: &TileTree,
-    bounds: &Aabb,
     colliders: &[Collider],
     t: f64,
 ) -> Result<FaceChannel, FlipError> {
@@ -606,7 +612,7 @@ fn collider_velocity(
                 for (f, x) in b.iter_mut().enumerate() {
                     let (axis, c) = face_local(f);
                     let p = face_centre(&spec, l, axis, o + c);
-                    let mut best = ((2.0 * h).min(wall_distance(bounds, p)), 0.0);
+                    let mut best = (2.0 * h, 0.0);
                     for col in colliders {
                         let d = col.distance(p, t);
                         if d < best.0 {

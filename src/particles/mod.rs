@@ -47,7 +47,7 @@ pub use reblock::{Locator, ReblockStats};
 pub use reseed::{reseed, Liquid, ReseedOptions, ReseedStats};
 pub use sample::{FaceField, FaceSampler};
 pub use storage::{Particles, AFFINE};
-pub use transfer::{g2p, max_face_speed, p2g, Grid, Transfer};
+pub use transfer::{g2p, g2p_with_pic, max_face_speed, p2g, Grid, Transfer};
 
 use crate::tree::TreeError;
 use std::fmt;

@@ -264,6 +264,24 @@ pub fn g2p(
     old: Option<&FaceChannel>,
     transfer: Transfer,
 ) -> Result<(), ParticleError> {
+    g2p_with_pic(particles, topo, new, old, transfer, None)
+}
+
+/// [`g2p`] whose FLIP blend leans to PIC where `pic` says so: `pic` holds a weight in [0, 1]
+/// per face (1 on the faces a solid closes, 0 elsewhere), interpolated to each particle per
+/// axis as `c`, and that axis takes `ratio · (1 − c)` of FLIP. A solid's velocity is imposed
+/// on its faces, not a change of the liquid's: a particle beside them takes the grid value
+/// there, so it follows the solid (no penetration at a wall, the ball's speed ahead of a
+/// moving ball) without FLIP's difference adding the solid's velocity to its own.
+/// Ignored for PIC and APIC.
+pub fn g2p_with_pic(
+    particles: &mut Particles,
+    topo: &Topology,
+    new: &FaceChannel,
+    old: Option<&FaceChannel>,
+    transfer: Transfer,
+    pic: Option<&FaceChannel>,
+) -> Result<(), ParticleError> {
     particles.blocking_for(topo)?;
     let new_field = FaceField::new(topo, new)?;
     let ratio = match transfer {
@@ -288,6 +306,10 @@ pub fn g2p(
         (Transfer::Flip { .. }, Some(o)) => Some(FaceField::new(topo, o)?),
         _ => None,
     };
+    let pic_field = match (transfer, pic) {
+        (Transfer::Flip { .. }, Some(c)) => Some(FaceField::new(topo, c)?),
+        _ => None,
+    };
     let apic = transfer == Transfer::Apic;
     if apic {
         particles.add_affine()?;
@@ -308,8 +330,14 @@ pub fn g2p(
             .zip(os)
             .zip(tiles.par_iter())
             .for_each_init(
-                || (new_field.sampler(), old_field.as_ref().map(|f| f.sampler())),
-                |(sn, so), ((vs, os), &(id, _))| {
+                || {
+                    (
+                        new_field.sampler(),
+                        old_field.as_ref().map(|f| f.sampler()),
+                        pic_field.as_ref().map(|f| f.sampler()),
+                    )
+                },
+                |(sn, so, sc), ((vs, os), &(id, _))| {
                     let r0 = b.tile(id).start;
                     for v in 0..TILE_VOXELS {
                         for i in b.voxel(id, v) {
@@ -327,7 +355,15 @@ pub fn g2p(
                                     Some(so) => {
                                         let u0 = so.sample_in(id, v as u8, p, None);
                                         let flip = vs[k].as_dvec3() + u - u0;
-                                        (flip * ratio + u * (1.0 - ratio)).as_vec3()
+                                        let r = match sc {
+                                            Some(sc) => {
+                                                let c = sc.sample_in(id, v as u8, p, None);
+                                                (DVec3::ONE - c.clamp(DVec3::ZERO, DVec3::ONE))
+                                                    * ratio
+                                            }
+                                            None => DVec3::splat(ratio),
+                                        };
+                                        (flip * r + u * (DVec3::ONE - r)).as_vec3()
                                     }
                                     None => u.as_vec3(),
                                 };
