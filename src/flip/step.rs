@@ -25,7 +25,7 @@ use super::FlipError;
 use crate::levelset::Collider;
 use crate::math::{Aabb, DVec3, Vec3, TILE};
 use crate::particles::{
-    advect, g2p, max_face_speed, p2g, reseed, Liquid, ReseedOptions, Sdf, Transfer,
+    advect, g2p_with_pic, max_face_speed, p2g, reseed, Liquid, ReseedOptions, Sdf, Transfer,
 };
 use crate::pde::{
     project,
@@ -381,7 +381,7 @@ impl LiquidState {
         let t0 = Instant::now();
         let mut known = known_faces(&self.tree, LIQUID)?;
         mark_spray_faces(&self.tree, SOLID, &grid.weight, &mut known, SPRAY_DISTANCE)?;
-        let old = if matches!(params.transfer, TransferKind::Flip { .. }) {
+        let mut old = if matches!(params.transfer, TransferKind::Flip { .. }) {
             let mut old = u.clone();
             for l in 0..topo.num_levels() {
                 // Undo gravity: `old` is P2G's field.
@@ -392,8 +392,6 @@ impl LiquidState {
                     }
                 });
             }
-            let mut k = known.clone();
-            extrapolate_faces(topo, &mut old, &mut k, &ext)?;
             Some(old)
         } else {
             None
@@ -431,6 +429,30 @@ impl LiquidState {
         report.pressure_unknowns = report.pressure_unknowns.max(pr.unknowns);
         times.pressure += t0.elapsed().as_secs_f64();
 
+        // Where the projection imposed the solids' velocity (closed faces), the old field takes
+        // it too, before it is extrapolated, so FLIP's change is zero there, and G2P leans to
+        // PIC by the closed faces' weight at each particle (`pic`), so a particle beside a
+        // solid takes the solid's velocity instead of adding it to its own. With P2G's value
+        // on the closed faces (the mean of the particles near them), the particles ahead of a
+        // ball moving at 3 m/s gained the ball's lead over that mean in every step and reached
+        // 4-5 m/s within two frames (tests/flip_splash.rs).
+        let pic = if let Some(old) = old.as_mut() {
+            let t0 = Instant::now();
+            let mut pic = FaceChannel::new("pic", topo, 0.0);
+            for &(tile, slot) in &pr.closed {
+                let (l, i, s) = (tile.level, tile.index as usize, slot as usize);
+                old.level_mut(l)[i][s] = u.level(l)[i][s];
+                pic.level_mut(l)[i][s] = 1.0;
+            }
+            pic.restrict(topo);
+            let mut k = known.clone();
+            extrapolate_faces(topo, old, &mut k, &ext)?;
+            times.extrapolate += t0.elapsed().as_secs_f64();
+            Some(pic)
+        } else {
+            None
+        };
+
         // Viscosity, only when the scene has it.
         if let Some(mu) = effects.viscosity.filter(|&m| m > 0.0) {
             let t0 = Instant::now();
@@ -458,7 +480,14 @@ impl LiquidState {
             TransferKind::Apic => Transfer::Apic,
         };
         timed(&mut times.g2p, || {
-            g2p(&mut self.particles, topo, &u, old.as_ref(), transfer)
+            g2p_with_pic(
+                &mut self.particles,
+                topo,
+                &u,
+                old.as_ref(),
+                transfer,
+                pic.as_ref(),
+            )
         })
         .map_err(|e| FlipError::stage("g2p", e))?;
 
