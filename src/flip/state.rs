@@ -26,8 +26,8 @@ use rayon::prelude::*;
 pub const LIQUID: &str = "liquid";
 /// Packing above the reseeding target the density control tolerates (a fraction of it): the
 /// counts of a well-mixed liquid scatter around the target, and spreading every voxel above it
-/// would grow the liquid (measured: the main dam break ends within 0.3% of its volume with
-/// 0.25; 0.5 leaves it at −15%).
+/// would grow the liquid (measured before the closed-face FLIP change, τ = 0.1 s: the main dam
+/// break ended within 0.3% of its volume with 0.25, at −15% with 0.5).
 pub const DENSITY_SLACK: f64 = 0.25;
 /// The f32 channel of the density control's target divergence (1/s) per leaf voxel (see
 /// [`LiquidParams::density_control`]); made on the first step that uses it.
