@@ -3,8 +3,8 @@
 
 use floe::math::{DVec3, I64Vec3, Vec3};
 use floe::particles::{
-    advect, g2p, p2g, reseed, AdvectOptions, FaceField, Liquid, ParticleError, Particles,
-    ReseedOptions, Scheme, Transfer, AFFINE,
+    advect, g2p, g2p_with_pic, p2g, reseed, AdvectOptions, FaceField, Liquid, ParticleError,
+    Particles, ReseedOptions, Scheme, Transfer, AFFINE,
 };
 use floe::tree::face::FaceChannel;
 use floe::tree::{TileId, TileTree, Topology, TreeSpec};
@@ -409,6 +409,53 @@ fn flip_pic_blend() {
     )
     .unwrap_err();
     assert!(matches!(e, ParticleError::BadParameter { .. }));
+}
+
+/// `g2p_with_pic`: an axis whose faces carry PIC weight c takes `ratio · (1 − c)` of FLIP
+/// (c = 1: the grid value, as beside a solid), other axes keep the plain blend, and zero
+/// weights are bit-identical to `g2p`.
+#[test]
+fn flip_leans_to_pic_where_the_pic_weight_says() {
+    let t = tree();
+    let topo = t.topology();
+    let mut p = seeded(topo);
+    for v in p.velocities_mut() {
+        *v = Vec3::new(5.0, 0.0, 0.0);
+    }
+    let mut old = FaceChannel::new("old", topo, 0.0);
+    old.fill(topo, |a, _| if a == 1 { 1.0 } else { 0.0 });
+    let mut new = FaceChannel::new("new", topo, 0.0);
+    new.fill(topo, |a, _| if a == 1 { 3.0 } else { 0.0 });
+    let keep: Vec<usize> = (0..p.len())
+        .filter(|&i| {
+            let x = p.positions()[i];
+            x.min_element() > 1.0 && x.max_element() < 4.0
+        })
+        .collect();
+    assert!(keep.len() > 100);
+    let flip = Transfer::Flip { ratio: 0.75 };
+    for (c, want_y) in [(1.0f32, 3.0f32), (0.5, 0.375 * 2.0 + 0.625 * 3.0)] {
+        let mut pic = FaceChannel::new("pic", topo, 0.0);
+        pic.fill(topo, |a, _| if a == 1 { c } else { 0.0 });
+        let mut q = p.clone();
+        g2p_with_pic(&mut q, topo, &new, Some(&old), flip, Some(&pic)).unwrap();
+        for &i in &keep {
+            let v = q.velocities()[i];
+            assert!(
+                (v - Vec3::new(3.75, want_y, 0.0)).length() < 1e-5,
+                "c = {c}: {v}"
+            );
+        }
+    }
+    let zero = FaceChannel::new("pic", topo, 0.0);
+    let (mut a, mut b) = (p.clone(), p.clone());
+    g2p(&mut a, topo, &new, Some(&old), flip).unwrap();
+    g2p_with_pic(&mut b, topo, &new, Some(&old), flip, Some(&zero)).unwrap();
+    assert!(a
+        .velocities()
+        .iter()
+        .zip(b.velocities())
+        .all(|(x, y)| x.to_array().map(f32::to_bits) == y.to_array().map(f32::to_bits)));
 }
 
 #[test]
