@@ -4,34 +4,11 @@
 
 mod common;
 
-use common::{graphrun, text};
+use common::{block, graphrun, placed, text};
 use floe::flip::{Adaptivity, Effects, Emitter, LiquidParams, LiquidSetup, LiquidState};
-use floe::levelset::{Collider, Motion, Primitive, Transform};
+use floe::levelset::{Collider, Primitive};
 use floe::math::{Aabb, DVec3, Vec3};
 use floe::particles::Particles;
-
-fn placed(shape: Primitive, at: DVec3, velocity: DVec3) -> Collider {
-    Collider {
-        shape,
-        motion: Motion {
-            velocity,
-            ..Motion::fixed(Transform {
-                translation: at,
-                ..Transform::default()
-            })
-        },
-    }
-}
-
-fn block(min: DVec3, max: DVec3) -> Collider {
-    placed(
-        Primitive::Box {
-            half: (max - min) * 0.5,
-        },
-        (min + max) * 0.5,
-        DVec3::ZERO,
-    )
-}
 
 fn adaptivity(levels: u8, adaptive: bool) -> Adaptivity {
     if adaptive {

@@ -6,36 +6,17 @@
 //! past the tree, a group where one shape is expected, the wrong engine kind, settings that do
 //! not match the colliders) gives errors that name the node, the port and what was expected.
 
+mod common;
+
+use common::{block, placed};
+
 use floe::flip::{
     collider_channel, Adaptivity, ColliderBand, ColliderRefine, Effects, FlipError, LiquidParams,
     LiquidSetup, LiquidState, COLLIDER,
 };
 use floe::graph::{compile_str, ExecOptions, Executor, GraphError, Registry, Value};
-use floe::levelset::{Collider, Motion, Primitive, Transform};
+use floe::levelset::{Collider, Primitive};
 use floe::math::{voxel_local, Aabb, DVec3};
-
-fn placed(shape: Primitive, at: DVec3, velocity: DVec3) -> Collider {
-    Collider {
-        shape,
-        motion: Motion {
-            velocity,
-            ..Motion::fixed(Transform {
-                translation: at,
-                ..Transform::default()
-            })
-        },
-    }
-}
-
-fn block(min: DVec3, max: DVec3) -> Collider {
-    placed(
-        Primitive::Box {
-            half: (max - min) * 0.5,
-        },
-        (min + max) * 0.5,
-        DVec3::ZERO,
-    )
-}
 
 fn ball(at: DVec3, radius: f64, velocity: DVec3) -> Collider {
     placed(Primitive::Sphere { radius }, at, velocity)

@@ -5,25 +5,16 @@
 //! on the closed faces instead, every step added the ball's lead over the mean of the particles
 //! near them, and the water ahead of a 3 m/s ball reached 4.1 m/s within three frames.
 
+mod common;
+
+use common::placed;
+
 use floe::flip::{
     Adaptivity, ColliderBand, Effects, LiquidParams, LiquidSetup, LiquidState, TransferKind,
     COLLIDER,
 };
-use floe::levelset::{Collider, Motion, Primitive, Transform};
+use floe::levelset::Primitive;
 use floe::math::{Aabb, DVec3};
-
-fn placed(shape: Primitive, at: DVec3, velocity: DVec3) -> Collider {
-    Collider {
-        shape,
-        motion: Motion {
-            velocity,
-            ..Motion::fixed(Transform {
-                translation: at,
-                ..Transform::default()
-            })
-        },
-    }
-}
 
 const BALL_SPEED: f64 = 3.0;
 

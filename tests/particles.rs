@@ -359,10 +359,10 @@ fn p2g_then_g2p_reproduces_constant_and_linear_fields_across_jumps() {
     }
 }
 
-#[test]
-fn flip_pic_blend() {
-    let t = tree();
-    let topo = t.topology();
+/// The blend tests' fields: particles at (5, 0, 0), P2G's field (0, 1, 0) and the new one
+/// (0, 3, 0), and the particles away from the domain edge, where the fields fall to zero
+/// within half a voxel.
+fn blend_case(topo: &Topology) -> (Particles, FaceChannel, FaceChannel, Vec<usize>) {
     let mut p = seeded(topo);
     for v in p.velocities_mut() {
         *v = Vec3::new(5.0, 0.0, 0.0);
@@ -371,13 +371,20 @@ fn flip_pic_blend() {
     old.fill(topo, |a, _| if a == 1 { 1.0 } else { 0.0 });
     let mut new = FaceChannel::new("new", topo, 0.0);
     new.fill(topo, |a, _| if a == 1 { 3.0 } else { 0.0 });
-    // Away from the domain edge, where the field falls to zero within half a voxel.
     let keep: Vec<usize> = (0..p.len())
         .filter(|&i| {
             let x = p.positions()[i];
             x.min_element() > 1.0 && x.max_element() < 4.0
         })
         .collect();
+    (p, old, new, keep)
+}
+
+#[test]
+fn flip_pic_blend() {
+    let t = tree();
+    let topo = t.topology();
+    let (mut p, old, new, keep) = blend_case(topo);
     let mut flip = p.clone();
     g2p(
         &mut flip,
@@ -418,20 +425,7 @@ fn flip_pic_blend() {
 fn flip_leans_to_pic_where_the_pic_weight_says() {
     let t = tree();
     let topo = t.topology();
-    let mut p = seeded(topo);
-    for v in p.velocities_mut() {
-        *v = Vec3::new(5.0, 0.0, 0.0);
-    }
-    let mut old = FaceChannel::new("old", topo, 0.0);
-    old.fill(topo, |a, _| if a == 1 { 1.0 } else { 0.0 });
-    let mut new = FaceChannel::new("new", topo, 0.0);
-    new.fill(topo, |a, _| if a == 1 { 3.0 } else { 0.0 });
-    let keep: Vec<usize> = (0..p.len())
-        .filter(|&i| {
-            let x = p.positions()[i];
-            x.min_element() > 1.0 && x.max_element() < 4.0
-        })
-        .collect();
+    let (p, old, new, keep) = blend_case(topo);
     assert!(keep.len() > 100);
     let flip = Transfer::Flip { ratio: 0.75 };
     for (c, want_y) in [(1.0f32, 3.0f32), (0.5, 0.375 * 2.0 + 0.625 * 3.0)] {

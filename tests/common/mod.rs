@@ -1,5 +1,5 @@
-//! Helpers shared by the integration tests that run the `graphrun` binary from the repository
-//! root (each test crate uses only some of them).
+//! Helpers shared by the integration tests: running the `graphrun` binary from the repository
+//! root, and placing colliders (each test crate uses only some of them).
 #![allow(dead_code)]
 
 use std::process::{Command, Output};
@@ -19,4 +19,34 @@ pub fn graphrun(args: &[&str]) -> Output {
 /// Process output as text.
 pub fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
+}
+
+/// A collider of `shape` placed at `at`, moving at `velocity`.
+pub fn placed(
+    shape: floe::levelset::Primitive,
+    at: floe::math::DVec3,
+    velocity: floe::math::DVec3,
+) -> floe::levelset::Collider {
+    use floe::levelset::{Collider, Motion, Transform};
+    Collider {
+        shape,
+        motion: Motion {
+            velocity,
+            ..Motion::fixed(Transform {
+                translation: at,
+                ..Transform::default()
+            })
+        },
+    }
+}
+
+/// An axis-aligned box collider from `min` to `max`, at rest.
+pub fn block(min: floe::math::DVec3, max: floe::math::DVec3) -> floe::levelset::Collider {
+    placed(
+        floe::levelset::Primitive::Box {
+            half: (max - min) * 0.5,
+        },
+        (min + max) * 0.5,
+        floe::math::DVec3::ZERO,
+    )
 }
