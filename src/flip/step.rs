@@ -362,7 +362,9 @@ impl LiquidState {
         } else {
             Some(collider_velocity(&self.tree, effects.colliders, t1)?)
         };
-        // The density control reads the particles as P2G saw them.
+        times.colliders += t0.elapsed().as_secs_f64();
+        // The density control reads the particles as P2G saw them; its time is the pressure's.
+        let t0 = Instant::now();
         let density_channel = match params.density_control {
             Some(tau) => {
                 self.density_expansion(tau.max(dt))?;
@@ -370,7 +372,7 @@ impl LiquidState {
             }
             None => None,
         };
-        times.colliders += t0.elapsed().as_secs_f64();
+        times.pressure += t0.elapsed().as_secs_f64();
         let topo = self.tree.topology();
 
         // The velocity before the update, extrapolated like the new one (FLIP's difference
