@@ -171,6 +171,26 @@ impl<T: Scalar> Bands<T> {
 }
 
 /// True when every x value that the bands multiply (holes included) is finite.
+/// `out[r] += v · x[r + d]` for every band, band by band in the order given (the order that
+/// makes the sum the payload's, see [`Bands`]), reading `x` in place.
+#[inline(always)]
+fn add_bands<T: Scalar, X: Scalar>(bands: &[Band], vals: &[T], xb: &[X], out: &mut [f64]) {
+    for bd in bands {
+        let (r0, n) = (bd.r0 as usize, bd.len as usize);
+        let c0 = (r0 as isize + bd.d as isize) as usize;
+        let (Some(oo), Some(vv), Some(xx)) = (
+            out.get_mut(r0..r0 + n),
+            vals.get(bd.v0..bd.v0 + n),
+            xb.get(c0..c0 + n),
+        ) else {
+            continue;
+        };
+        for ((o, &v), &x) in oo.iter_mut().zip(vv).zip(xx) {
+            *o += v.to_f64() * x.to_f64();
+        }
+    }
+}
+
 #[inline(always)]
 fn bands_see_finite_x<X: Scalar>(bands: &[Band], xb: &[X]) -> bool {
     bands.iter().all(|bd| {
@@ -755,20 +775,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
                     // Band by band in increasing diagonal (see `Bands` for why this is the
                     // payload's sum bit for bit), reading x in place.
                     let mut s = [0.0f64; 128];
-                    for bd in bs {
-                        let (r0, n) = (bd.r0 as usize, bd.len as usize);
-                        let c0 = (r0 as isize + bd.d as isize) as usize;
-                        let (Some(ss), Some(vv), Some(xx)) = (
-                            s.get_mut(r0..r0 + n),
-                            bands.vals.get(bd.v0..bd.v0 + n),
-                            xb.get(c0..c0 + n),
-                        ) else {
-                            continue;
-                        };
-                        for ((s, &v), &x) in ss.iter_mut().zip(vv).zip(xx) {
-                            *s += v.to_f64() * x.to_f64();
-                        }
-                    }
+                    add_bands(bs, &bands.vals, xb, &mut s);
                     for (a, &s) in acc[..nr].iter_mut().zip(&s) {
                         *a += s;
                     }
@@ -802,20 +809,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
                     // A sparse block on a few diagonals (a z face of a stencil: one band of
                     // 25 rows): each band adds straight into the accumulator, in increasing
                     // diagonal, as the scatter below adds the entries of a row.
-                    for bd in bs {
-                        let (r0, n) = (bd.r0 as usize, bd.len as usize);
-                        let c0 = (r0 as isize + bd.d as isize) as usize;
-                        let (Some(aa), Some(vv), Some(xx)) = (
-                            acc.get_mut(r0..r0 + n),
-                            bands.vals.get(bd.v0..bd.v0 + n),
-                            xb.get(c0..c0 + n),
-                        ) else {
-                            continue;
-                        };
-                        for ((a, &v), &x) in aa.iter_mut().zip(vv).zip(xx) {
-                            *a += v.to_f64() * x.to_f64();
-                        }
-                    }
+                    add_bands(bs, &bands.vals, xb, acc);
                     continue;
                 }
                 // Sparse (a face block: about one entry per touched row): stream the entries
