@@ -14,7 +14,7 @@ use floe::flip::{
     collider_channel, Adaptivity, ColliderBand, ColliderRefine, Effects, FlipError, LiquidParams,
     LiquidSetup, LiquidState, COLLIDER,
 };
-use floe::graph::{compile_str, ExecOptions, Executor, GraphError, Registry, Value};
+use floe::graph::{compile_str, GraphError, Registry};
 use floe::levelset::{Collider, Primitive};
 use floe::math::{voxel_local, Aabb, DVec3};
 
@@ -365,22 +365,7 @@ fn scene(nodes: &str, links: &str, collider: &str) -> String {
 
 /// Runs `frames` frames and returns the liquid, or the errors of the failing frame.
 fn run(text: &str, frames: i64) -> Result<LiquidState, Vec<GraphError>> {
-    let reg = registry();
-    let plan = compile_str(text, None, &reg).unwrap_or_else(|e| panic!("{e:#?}"));
-    let mut ex = Executor::new(&plan, ExecOptions::default()).unwrap();
-    let mut last = None;
-    for f in 0..frames {
-        let r = ex.run_frame(f)?;
-        last = r
-            .terminals
-            .into_iter()
-            .find(|(n, _)| n.as_ref() == "liquid")
-            .and_then(|(_, v)| v);
-    }
-    match last {
-        Some(Value::Engine(e)) => Ok(e.get::<LiquidState>().expect("a liquid").clone()),
-        other => panic!("no liquid: {other:?}"),
-    }
+    common::run_liquid(&registry(), text, frames)
 }
 
 fn same(a: &LiquidState, b: &LiquidState) -> bool {

@@ -5,6 +5,8 @@
 //! the same at 1 and 2 threads. Below the graph: `flip::refine_tree_with` and a Rust vote (the
 //! combination rules), and the time argument of refine kernels.
 
+mod common;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -12,9 +14,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use floe::flip::{
     refine_tree, refine_tree_with, Adaptivity, LiquidState, RefineCriterion, VoxelVote,
 };
-use floe::graph::{
-    compile_str, EngineKind, ExecOptions, Executor, GraphError, PortType, Registry, Value,
-};
+use floe::graph::{compile_str, EngineKind, GraphError, PortType, Registry};
 use floe::math::{voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3};
 use floe::script::{register_lua_dir, CallContext, Limits, LuaNode, RefineDecision};
 use floe::tree::{Action, ChannelSpec, Restriction, TileTree, TreeSpec};
@@ -99,21 +99,7 @@ fn probe() -> (&'static str, String) {
 
 /// Runs `frames` frames and returns the liquid, or the errors of the failing frame.
 fn run(reg: &Registry, text: &str, frames: i64) -> Result<LiquidState, Vec<GraphError>> {
-    let plan = compile_str(text, None, reg).unwrap_or_else(|e| panic!("{e:#?}"));
-    let mut ex = Executor::new(&plan, ExecOptions::default()).unwrap();
-    let mut last = None;
-    for f in 0..frames {
-        let r = ex.run_frame(f)?;
-        last = r
-            .terminals
-            .into_iter()
-            .find(|(n, _)| n.as_ref() == "liquid")
-            .and_then(|(_, v)| v);
-    }
-    match last {
-        Some(Value::Engine(e)) => Ok(e.get::<LiquidState>().expect("a liquid").clone()),
-        other => panic!("no liquid: {other:?}"),
-    }
+    common::run_liquid(reg, text, frames)
 }
 
 /// Finest-level (level 2) leaf voxels of the liquid's tree whose centres lie in the ball at

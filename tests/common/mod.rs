@@ -50,3 +50,31 @@ pub fn block(min: floe::math::DVec3, max: floe::math::DVec3) -> floe::levelset::
         floe::math::DVec3::ZERO,
     )
 }
+
+/// Compiles `text` with `reg`, runs frames `0..frames` and returns the terminal `liquid` of
+/// the last one, or the errors of the failing frame.
+pub fn run_liquid(
+    reg: &floe::graph::Registry,
+    text: &str,
+    frames: i64,
+) -> Result<floe::flip::LiquidState, Vec<floe::graph::GraphError>> {
+    use floe::graph::{compile_str, ExecOptions, Executor, Value};
+    let plan = compile_str(text, None, reg).unwrap_or_else(|e| panic!("{e:#?}"));
+    let mut ex = Executor::new(&plan, ExecOptions::default()).unwrap();
+    let mut last = None;
+    for f in 0..frames {
+        let r = ex.run_frame(f)?;
+        last = r
+            .terminals
+            .into_iter()
+            .find(|(n, _)| n.as_ref() == "liquid")
+            .and_then(|(_, v)| v);
+    }
+    match last {
+        Some(Value::Engine(e)) => Ok(e
+            .get::<floe::flip::LiquidState>()
+            .expect("a liquid")
+            .clone()),
+        other => panic!("no liquid: {other:?}"),
+    }
+}
