@@ -38,7 +38,7 @@ fn scene(n: f64) -> LiquidState {
         finest_voxel: 1.0 / n,
         levels: 2,
         adaptivity: Adaptivity::Uniform { level: 1 },
-        fill: Some(block),
+        fill: vec![block],
         fill_velocity: DVec3::ZERO,
     };
     let params = LiquidParams {
@@ -123,7 +123,7 @@ fn pool() -> (LiquidState, Vec<Collider>) {
                 finest_level: 1,
             }],
         },
-        fill: Some(water),
+        fill: vec![water],
         fill_velocity: DVec3::ZERO,
     };
     let params = LiquidParams {

@@ -71,7 +71,7 @@ fn bench(c: &mut Criterion) {
             min_liquid_level: 0,
             colliders: vec![],
         },
-        fill: Some(Collider {
+        fill: vec![Collider {
             shape: Primitive::Box {
                 half: DVec3::new(0.125, 0.25, 0.5),
             },
@@ -79,7 +79,7 @@ fn bench(c: &mut Criterion) {
                 translation: DVec3::new(0.125, 0.25, 0.5),
                 ..Transform::default()
             }),
-        }),
+        }],
         fill_velocity: DVec3::ZERO,
     };
     let state = LiquidState::new(&setup, LiquidParams::default()).unwrap();

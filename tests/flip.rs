@@ -30,7 +30,7 @@ fn liquid(bounds: Aabb, h: f64, levels: u8, adaptive: bool, fill: Option<Collide
         finest_voxel: h,
         levels,
         adaptivity: adaptivity(levels, adaptive),
-        fill,
+        fill: fill.into_iter().collect(),
         fill_velocity: DVec3::ZERO,
     };
     let params = LiquidParams {
@@ -99,7 +99,7 @@ fn density_control_spreads_packed_particles() {
             finest_voxel: 1.0 / 32.0,
             levels: 2,
             adaptivity: adaptivity(2, false),
-            fill: Some(block(DVec3::ZERO, DVec3::new(0.5, 0.25, 0.25))),
+            fill: vec![block(DVec3::ZERO, DVec3::new(0.5, 0.25, 0.25))],
             fill_velocity: DVec3::ZERO,
         };
         let params = LiquidParams {
@@ -418,7 +418,7 @@ fn bad_parameters_are_named() {
         finest_voxel: 0.05,
         levels: 2,
         adaptivity: adaptivity(2, true),
-        fill: None,
+        fill: Vec::new(),
         fill_velocity: DVec3::ZERO,
     };
     let e = LiquidState::new(&setup, LiquidParams::default()).unwrap_err();

@@ -50,7 +50,7 @@ fn liquid(
             min_liquid_level: 0,
             colliders,
         },
-        fill: water,
+        fill: water.into_iter().collect(),
         fill_velocity: DVec3::ZERO,
     };
     let params = LiquidParams {
@@ -423,6 +423,63 @@ fn one_collider_in_a_group_is_the_single_input_bit_for_bit() {
     );
 }
 
+/// `scene` with `source.shape` fed by `shape` (an output), after the extra `nodes`/`links`.
+fn filled_with(nodes: &str, links: &str, shape: &str) -> String {
+    scene(nodes, links, "").replace(
+        r#"{"from": "water.collider", "to": "source.shape"}"#,
+        &format!(r#"{{"from": "{shape}", "to": "source.shape"}}"#),
+    )
+}
+
+#[test]
+fn a_group_of_shapes_fills_their_union() {
+    let group = r#"{"id": "g", "type": "collider.group"},"#;
+    let water = run(&filled_with("", "", "water.collider"), 1).unwrap();
+    let high = run(&filled_with("", "", "high.collider"), 1).unwrap();
+    let both = run(
+        &filled_with(
+            group,
+            r#"{"from": "water.collider", "to": "g.a"}, {"from": "high.collider", "to": "g.b"},"#,
+            "g.collider",
+        ),
+        1,
+    )
+    .unwrap();
+    // The same shape twice is its union with itself: the shape once, bit for bit.
+    let twice = run(
+        &filled_with(
+            group,
+            r#"{"from": "water.collider", "to": "g.a"}, {"from": "water.collider", "to": "g.b"},"#,
+            "g.collider",
+        ),
+        1,
+    )
+    .unwrap();
+    let (n_w, n_h, n_b) = (
+        water.particles.len(),
+        high.particles.len(),
+        both.particles.len(),
+    );
+    let (v_w, v_h, v_b) = (
+        water.volume().unwrap(),
+        high.volume().unwrap(),
+        both.volume().unwrap(),
+    );
+    println!("particles {n_w} + {n_h} -> {n_b}; volume {v_w:.5} + {v_h:.5} -> {v_b:.5} m³");
+    assert!(n_h > 100 && n_w > 10 * n_h, "{n_w} {n_h}");
+    // Two disjoint shapes: the particles and the volume of both, each within 2%.
+    let rel = |a: f64, b: f64| (a / b - 1.0).abs();
+    assert!(
+        rel(n_b as f64, (n_w + n_h) as f64) < 0.02,
+        "{n_b} vs {n_w} + {n_h}"
+    );
+    assert!(rel(v_b, v_w + v_h) < 0.02, "{v_b} vs {v_w} + {v_h}");
+    assert!(
+        same(&water, &twice),
+        "the union of a shape with itself differs from it"
+    );
+}
+
 #[test]
 fn a_collider_without_a_band_does_not_refine_and_a_group_adds_both() {
     // `high` hangs in the air, away from the liquid's band: only its own band refines there.
@@ -507,27 +564,6 @@ fn bad_input_names_node_port_and_what_was_expected() {
             "collider.refine \"r\"",
             "asks for level 3",
             "levels 0..=1",
-        ],
-    );
-    // A group where one shape is expected.
-    let g = r#"{"id": "g", "type": "collider.group"},"#;
-    let text = scene(
-        g,
-        r#"{"from": "ball.collider", "to": "g.a"}, {"from": "high.collider", "to": "g.b"},"#,
-        "",
-    )
-    .replace(
-        r#"{"from": "water.collider", "to": "source.shape"}"#,
-        r#"{"from": "g.collider", "to": "source.shape"}"#,
-    );
-    let m = failure(&text);
-    println!("{m}");
-    contains_all(
-        &m,
-        &[
-            "node \"source\"",
-            "input shape",
-            "expected one collider, got a group of 2",
         ],
     );
     // The wrong engine kind on an input is caught before anything runs.

@@ -49,7 +49,7 @@ fn pool(adaptive: bool, transfer: TransferKind) -> LiquidState {
         finest_voxel: 1.0 / 32.0,
         levels: 2,
         adaptivity,
-        fill: Some(water),
+        fill: vec![water],
         fill_velocity: DVec3::ZERO,
     };
     let params = LiquidParams {

@@ -229,8 +229,9 @@ pub struct LiquidSetup {
     pub levels: u8,
     /// The refinement criterion's adaptivity (its channels are named by this module).
     pub adaptivity: Adaptivity,
-    /// The shape filled with liquid at the start (none: an empty domain).
-    pub fill: Option<Collider>,
+    /// The shapes filled with liquid at the start: their union, each clipped to the box
+    /// (empty: an empty domain). Their motions are read at time 0 only.
+    pub fill: Vec<Collider>,
     pub fill_velocity: DVec3,
 }
 
@@ -548,13 +549,20 @@ impl LiquidState {
             liquid_slack: 0.0,
         };
         let fill = setup.fill.clone();
-        if let Some(f) = &fill {
+        for f in &fill {
             f.validate(0.0).map_err(|e| FlipError::stage("source", e))?;
         }
+        // The union's distance is exact outside the shapes and a bound inside where two
+        // overlap, which is all refinement and seeding read (the surface is rebuilt from the
+        // particles below).
         let shape = |p: DVec3| -> f64 {
-            match &fill {
-                Some(f) => f.distance(p, 0.0).max(-wall_distance(&b, p)),
-                None => 1e30,
+            let d = fill
+                .iter()
+                .fold(f64::INFINITY, |d, f| d.min(f.distance(p, 0.0)));
+            if d.is_finite() {
+                d.max(-wall_distance(&b, p))
+            } else {
+                1e30
             }
         };
         // Refine around the shape's free surface, one level per pass: its exact distance
@@ -563,27 +571,66 @@ impl LiquidState {
         // Where a level has no zero crossing at all (a shape smaller than its voxels),
         // redistancing leaves the far value: the shape's own distance stands there
         // (`LIQUID` holds it meanwhile; `surface` fills it from the particles below).
-        let free_surface = |tree: &mut TileTree| -> Result<(), FlipError> {
-            tree.fill(|p| shape(p) as f32, FREE_SURFACE)?;
-            if fill.is_some() {
-                tree.fill(|p| shape(p) as f32, LIQUID)?;
-                mirror_through_walls(tree, FREE_SURFACE, &b)
-                    .and_then(|()| {
-                        redistance(tree, FREE_SURFACE, &RedistanceOptions::default()).map(|_| ())
-                    })
-                    .map_err(|e| FlipError::stage("source", e))?;
-                let (topo, raw, free) = tree.split_pair::<f32, f32>(LIQUID, FREE_SURFACE)?;
-                for l in 0..topo.num_levels() {
-                    free.level_mut(l)
-                        .par_iter_mut()
-                        .zip(raw.level(l).par_iter())
-                        .for_each(|(f, r)| {
-                            for (x, &y) in f.iter_mut().zip(r.iter()) {
-                                if x.abs() >= 1e29 {
-                                    *x = y;
-                                }
+        // Several shapes: each one's continued level set on its own, then their minimum, so
+        // that a shape smaller than the voxels keeps its own distance next to a larger one
+        // whose surface would otherwise be the only zero crossing of the level.
+        let continued = |tree: &mut TileTree, f: &(dyn Fn(DVec3) -> f64 + Sync)| {
+            tree.fill(|p| f(p) as f32, FREE_SURFACE)?;
+            tree.fill(|p| f(p) as f32, LIQUID)?;
+            mirror_through_walls(tree, FREE_SURFACE, &b)
+                .and_then(|()| {
+                    redistance(tree, FREE_SURFACE, &RedistanceOptions::default()).map(|_| ())
+                })
+                .map_err(|e| FlipError::stage("source", e))?;
+            let (topo, raw, free) = tree.split_pair::<f32, f32>(LIQUID, FREE_SURFACE)?;
+            for l in 0..topo.num_levels() {
+                free.level_mut(l)
+                    .par_iter_mut()
+                    .zip(raw.level(l).par_iter())
+                    .for_each(|(f, r)| {
+                        for (x, &y) in f.iter_mut().zip(r.iter()) {
+                            if x.abs() >= 1e29 {
+                                *x = y;
                             }
-                        });
+                        }
+                    });
+            }
+            Ok::<(), FlipError>(())
+        };
+        const UNION: &str = "__fill_union";
+        let free_surface = |tree: &mut TileTree| -> Result<(), FlipError> {
+            match fill.len() {
+                0 => tree.fill(|p| shape(p) as f32, FREE_SURFACE)?,
+                1 => continued(tree, &shape)?,
+                _ => {
+                    tree.add_channel(ChannelSpec::new(
+                        UNION,
+                        f32::INFINITY,
+                        Restriction::Mean,
+                        Interp::Linear,
+                    ))?;
+                    for f in &fill {
+                        continued(tree, &|p| f.distance(p, 0.0).max(-wall_distance(&b, p)))?;
+                        let (topo, one, union) =
+                            tree.split_pair::<f32, f32>(FREE_SURFACE, UNION)?;
+                        for l in 0..topo.num_levels() {
+                            union
+                                .level_mut(l)
+                                .par_iter_mut()
+                                .zip(one.level(l).par_iter())
+                                .for_each(|(u, o)| {
+                                    for (x, &y) in u.iter_mut().zip(o.iter()) {
+                                        *x = x.min(y);
+                                    }
+                                });
+                        }
+                    }
+                    let (topo, union, free) = tree.split_pair::<f32, f32>(UNION, FREE_SURFACE)?;
+                    for l in 0..topo.num_levels() {
+                        free.level_mut(l).copy_from_slice(union.level(l));
+                    }
+                    tree.remove_channel(UNION)?;
+                    tree.fill(|p| shape(p) as f32, LIQUID)?;
                 }
             }
             Ok(())
@@ -613,7 +660,7 @@ impl LiquidState {
             max: u32::MAX,
             ..params.reseed
         };
-        if fill.is_some() {
+        if !fill.is_empty() {
             reseed(
                 &mut particles,
                 topo,

@@ -6,10 +6,10 @@
 //!
 //! A `collider` engine value holds either one [`Collider`] or a [`ColliderGroup`] (entries in
 //! order, each a collider with how it attracts the liquid's resolution). Inputs that take
-//! several solids (`liquid.step`'s `collider`, `emitter` and `kill`, `preview.slice`,
-//! `collider.distance`) read both through [`colliders_input`]; inputs that need one shape
-//! (`liquid.source`'s `shape`, `collider.to_tree`) read [`single_collider`], which names a
-//! group as the wrong thing.
+//! several solids or shapes (`liquid.step`'s `collider`, `emitter` and `kill`,
+//! `liquid.source`'s `shape`, `preview.slice`, `collider.distance`) read both through
+//! [`colliders_input`]; an input that needs one shape (`collider.to_tree`) reads
+//! [`single_collider`], which names a group as the wrong thing.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -109,7 +109,7 @@ pub(super) fn single_collider<'a>(
             (Some(c), _) => Ok(Some(c)),
             (None, Some(g)) => Err(NodeError::new(format!(
                 "input {port}: expected one collider, got a group of {} (groups are for \
-                 liquid.step, preview.slice and collider.distance)",
+                 liquid.step, liquid.source, preview.slice and collider.distance)",
                 g.entries.len()
             ))),
             (None, None) => engine_input::<Collider>(i, idx, "a collider").map(Some),
@@ -132,8 +132,9 @@ fn group_ops(out: &mut Vec<Op>) {
         "collider",
         "Several colliders as one: connect up to eight colliders (or groups, which are \
          flattened) to a..h; the output is a collider group for liquid.step's collider, \
-         emitter and kill inputs, preview.slice and collider.distance (their union: the \
-         smallest distance, the nearest one's velocity). In liquid.step every entry is a solid \
+         emitter and kill inputs, liquid.source's shape (filled as one union), preview.slice \
+         and collider.distance (their union: the smallest distance, the nearest one's \
+         velocity). In liquid.step every entry is a solid \
          that imposes its own velocity and, by default, attracts resolution with \
          liquid.refine's collider_band and collider_level; wrap a collider in collider.refine \
          first to give it its own band and level or none. Entries keep the order a..h.",

@@ -7,7 +7,7 @@
 
 use std::sync::Arc;
 
-use super::collider::{colliders_input, single_collider, EntryRefine, GroupEntry};
+use super::collider::{colliders_input, EntryRefine, GroupEntry};
 use super::{engine_input, engine_opt, Op};
 use crate::flip::{
     Adaptivity, ColliderBand, ColliderRefine, Effects, Emitter, LiquidParams, LiquidSetup,
@@ -164,7 +164,10 @@ fn source_op() -> Op {
     )
     .input(
         PortSpec::new("shape", PortType::Engine(EngineKind::Collider))
-            .doc("the shape filled with liquid at the start (its inside); none: an empty box"),
+            .doc(
+                "the shape filled with liquid at the start (its inside), or a collider.group of \
+                 shapes (their union); none: an empty box",
+            ),
     )
     .input(criterion_port())
     .param(
@@ -204,7 +207,10 @@ fn source_op() -> Op {
         PortSpec::new("liquid", PortType::Engine(EngineKind::Liquid)).doc("the liquid at time 0"),
     );
     Op::new(spec, |ctx: &EvalContext<'_>, i| {
-        let shape: Option<&Collider> = single_collider(&i, 0, "shape")?;
+        let shapes: Vec<Collider> = colliders_input(&i, 0, "shape", "shape")?
+            .into_iter()
+            .map(|e| e.collider)
+            .collect();
         let (lo, hi) = (i.param_vec3(0)?, i.param_vec3(1)?);
         if !lo.cmplt(hi).all() {
             return Err(NodeError::new(format!(
@@ -221,7 +227,7 @@ fn source_op() -> Op {
             finest_voxel: i.param_float(2)?,
             levels,
             adaptivity: criterion(&i, 6, levels)?,
-            fill: shape.cloned(),
+            fill: shapes,
             fill_velocity: i.param_vec3(5)?,
         };
         let mut state = LiquidState::new(&setup, params).map_err(err)?;
