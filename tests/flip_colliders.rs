@@ -436,25 +436,15 @@ fn a_group_of_shapes_fills_their_union() {
     let group = r#"{"id": "g", "type": "collider.group"},"#;
     let water = run(&filled_with("", "", "water.collider"), 1).unwrap();
     let high = run(&filled_with("", "", "high.collider"), 1).unwrap();
-    let both = run(
-        &filled_with(
-            group,
-            r#"{"from": "water.collider", "to": "g.a"}, {"from": "high.collider", "to": "g.b"},"#,
-            "g.collider",
-        ),
-        1,
-    )
-    .unwrap();
+    let grouped = |a: &str, b: &str| {
+        let links = format!(
+            r#"{{"from": "{a}.collider", "to": "g.a"}}, {{"from": "{b}.collider", "to": "g.b"}},"#
+        );
+        run(&filled_with(group, &links, "g.collider"), 1).unwrap()
+    };
+    let both = grouped("water", "high");
     // The same shape twice is its union with itself: the shape once, bit for bit.
-    let twice = run(
-        &filled_with(
-            group,
-            r#"{"from": "water.collider", "to": "g.a"}, {"from": "water.collider", "to": "g.b"},"#,
-            "g.collider",
-        ),
-        1,
-    )
-    .unwrap();
+    let twice = grouped("water", "water");
     let (n_w, n_h, n_b) = (
         water.particles.len(),
         high.particles.len(),

@@ -582,20 +582,11 @@ impl LiquidState {
                     redistance(tree, FREE_SURFACE, &RedistanceOptions::default()).map(|_| ())
                 })
                 .map_err(|e| FlipError::stage("source", e))?;
-            let (topo, raw, free) = tree.split_pair::<f32, f32>(LIQUID, FREE_SURFACE)?;
-            for l in 0..topo.num_levels() {
-                free.level_mut(l)
-                    .par_iter_mut()
-                    .zip(raw.level(l).par_iter())
-                    .for_each(|(f, r)| {
-                        for (x, &y) in f.iter_mut().zip(r.iter()) {
-                            if x.abs() >= 1e29 {
-                                *x = y;
-                            }
-                        }
-                    });
-            }
-            Ok::<(), FlipError>(())
+            merge_into(tree, LIQUID, FREE_SURFACE, |x, y| {
+                if x.abs() >= 1e29 {
+                    *x = y;
+                }
+            })
         };
         const UNION: &str = "__fill_union";
         let free_surface = |tree: &mut TileTree| -> Result<(), FlipError> {
@@ -611,24 +602,9 @@ impl LiquidState {
                     ))?;
                     for f in &fill {
                         continued(tree, &|p| f.distance(p, 0.0).max(-wall_distance(&b, p)))?;
-                        let (topo, one, union) =
-                            tree.split_pair::<f32, f32>(FREE_SURFACE, UNION)?;
-                        for l in 0..topo.num_levels() {
-                            union
-                                .level_mut(l)
-                                .par_iter_mut()
-                                .zip(one.level(l).par_iter())
-                                .for_each(|(u, o)| {
-                                    for (x, &y) in u.iter_mut().zip(o.iter()) {
-                                        *x = x.min(y);
-                                    }
-                                });
-                        }
+                        merge_into(tree, FREE_SURFACE, UNION, |x, y| *x = x.min(y))?;
                     }
-                    let (topo, union, free) = tree.split_pair::<f32, f32>(UNION, FREE_SURFACE)?;
-                    for l in 0..topo.num_levels() {
-                        free.level_mut(l).copy_from_slice(union.level(l));
-                    }
+                    merge_into(tree, UNION, FREE_SURFACE, |x, y| *x = y)?;
                     tree.remove_channel(UNION)?;
                     tree.fill(|p| shape(p) as f32, LIQUID)?;
                 }
@@ -946,6 +922,28 @@ impl LiquidState {
         self.counters.user_votes += 1;
         Some((v, time))
     }
+}
+
+/// Updates every voxel (level of detail included) of the f32 channel `dst` from the same
+/// voxel of `src` with `op(dst, src)`.
+fn merge_into(
+    tree: &mut TileTree,
+    src: &str,
+    dst: &str,
+    op: impl Fn(&mut f32, f32) + Sync,
+) -> Result<(), FlipError> {
+    let (topo, from, to) = tree.split_pair::<f32, f32>(src, dst)?;
+    for l in 0..topo.num_levels() {
+        to.level_mut(l)
+            .par_iter_mut()
+            .zip(from.level(l).par_iter())
+            .for_each(|(t, f)| {
+                for (x, &y) in t.iter_mut().zip(f.iter()) {
+                    op(x, y);
+                }
+            });
+    }
+    Ok(())
 }
 
 /// Every collider channel ([`collider_channel`]) that the criterion's bands read exists
