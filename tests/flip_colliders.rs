@@ -18,6 +18,10 @@ use floe::graph::{compile_str, GraphError, Registry};
 use floe::levelset::{Collider, Primitive};
 use floe::math::{voxel_local, Aabb, DVec3};
 
+/// The cone below the ball where the water moves with it (45°): around its equator the
+/// displaced water goes sideways and up.
+const COS_BELOW: f64 = 0.7;
+
 fn ball(at: DVec3, radius: f64, velocity: DVec3) -> Collider {
     placed(Primitive::Sphere { radius }, at, velocity)
 }
@@ -91,21 +95,27 @@ fn paddle_and_ball(frames: usize) -> (LiquidState, [Collider; 2]) {
     );
     let falling = ball(DVec3::new(0.6, 0.3, 0.1), 0.07, DVec3::new(0.0, -2.0, 0.0));
     let colliders = [paddle, falling];
+    run_frames(&mut s, &colliders, frames);
+    (s, colliders)
+}
+
+/// Advances `s` by `frames` frames of 1/60 s with `colliders`.
+fn run_frames(s: &mut LiquidState, colliders: &[Collider], frames: usize) {
     let effects = Effects {
-        colliders: &colliders,
+        colliders,
         ..Effects::default()
     };
     for f in 0..frames {
         s.advance(1.0 / 60.0, &effects)
             .unwrap_or_else(|e| panic!("frame {f}: {e}"));
     }
-    (s, colliders)
 }
 
 /// Mean velocity of the particles whose distance to `c` (at the liquid's time) is in
-/// `(0, shell)` and that lie on the side the collider moves to (`(p − centre) · v > 0`), and
-/// their count.
-fn ahead(s: &LiquidState, c: &Collider, shell: f64) -> (DVec3, usize) {
+/// `(0, shell)` and that lie ahead of the collider's centre, within the cone of half-angle
+/// `acos(cos)` around its velocity (`(p − centre) · v̂ > cos · |p − centre|`; 0: the half-space
+/// it moves to), and their count.
+fn ahead(s: &LiquidState, c: &Collider, shell: f64, cos: f64) -> (DVec3, usize) {
     let t = s.time;
     let centre = c.motion.at(t).translation;
     let v = c.motion.velocity;
@@ -114,7 +124,8 @@ fn ahead(s: &LiquidState, c: &Collider, shell: f64) -> (DVec3, usize) {
     for (p, u) in s.particles.positions().iter().zip(s.particles.velocities()) {
         let p = p.as_dvec3();
         let d = c.distance(p, t);
-        if d > 0.0 && d < shell && (p - centre).dot(v) > 0.0 {
+        let r = p - centre;
+        if d > 0.0 && d < shell && r.dot(v) > cos * r.length() * v.length() {
             sum += u.as_dvec3();
             n += 1;
         }
@@ -122,10 +133,28 @@ fn ahead(s: &LiquidState, c: &Collider, shell: f64) -> (DVec3, usize) {
     (sum / n.max(1) as f64, n)
 }
 
+/// After 4 frames the ball (2 m/s from 0.3 m, radius 0.07 m) is 0.1 m into the water, its bottom
+/// 0.097 m (3.9 voxels) above the floor: the water below it moves down with it. Two frames
+/// later its bottom is 0.03 m above the floor, where the water below it can only go sideways
+/// (the floor's faces within two voxels of the ball take the wall's zero velocity, not the
+/// ball's, see tests/flip_pool.rs); no particle is inside either solid.
 #[test]
 fn two_moving_colliders_keep_particles_out_and_impose_their_velocity() {
-    let (s, [paddle, falling]) = paddle_and_ball(6);
+    let (mut s, colliders) = paddle_and_ball(4);
+    let [paddle, falling] = colliders.clone();
     let h = s.finest_voxel();
+    // The ball has entered the water (its centre at 0.167 m, the surface at 0.2 m).
+    assert!(falling.motion.at(s.time).translation.y < 0.17);
+    // The liquid right ahead of each moves with it: the paddle's +x, the ball's −y.
+    let (u, n) = ahead(&s, &paddle, 1.5 * h, 0.0);
+    println!("ahead of the paddle: {n} particles, mean velocity {u:.3}");
+    assert!(n > 50, "{n}");
+    assert!(u.x > 0.5, "the paddle does not push the water: {u}");
+    let (u, n) = ahead(&s, &falling, 1.5 * h, COS_BELOW);
+    println!("below the ball: {n} particles, mean velocity {u:.3}");
+    assert!(n > 20, "{n}");
+    assert!(u.y < -0.5, "the ball does not push the water: {u}");
+    run_frames(&mut s, &colliders, 2);
     let t = s.time;
     // Nothing inside either solid (projected out at the step's end to within a tenth of a
     // voxel; the paddle is 0.4 voxels thick).
@@ -141,17 +170,10 @@ fn two_moving_colliders_keep_particles_out_and_impose_their_velocity() {
             "a particle is {worst} m inside the {name}"
         );
     }
-    // The ball has entered the water (0.1 s at 2 m/s from 0.3 m: its centre at 0.1 m).
-    assert!(falling.motion.at(t).translation.y < 0.13);
-    // The liquid right ahead of each moves with it: the paddle's +x, the ball's −y.
-    let (u, n) = ahead(&s, &paddle, 1.5 * h);
-    println!("ahead of the paddle: {n} particles, mean velocity {u:.3}");
-    assert!(n > 50, "{n}");
+    let (u, _) = ahead(&s, &paddle, 1.5 * h, 0.0);
     assert!(u.x > 0.5, "the paddle does not push the water: {u}");
-    let (u, n) = ahead(&s, &falling, 1.5 * h);
-    println!("below the ball: {n} particles, mean velocity {u:.3}");
-    assert!(n > 20, "{n}");
-    assert!(u.y < -0.5, "the ball does not push the water: {u}");
+    let (u, n) = ahead(&s, &falling, 1.5 * h, COS_BELOW);
+    println!("below the ball 3 cm above the floor: {n} particles, mean velocity {u:.3}");
     assert!(bits(&s)
         .iter()
         .all(|b| b.iter().all(|&x| f32::from_bits(x).is_finite())));

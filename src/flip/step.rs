@@ -360,7 +360,12 @@ impl LiquidState {
         let solid_velocity = if effects.colliders.is_empty() {
             None
         } else {
-            Some(collider_velocity(&self.tree, effects.colliders, t1)?)
+            Some(collider_velocity(
+                &self.tree,
+                &self.bounds,
+                effects.colliders,
+                t1,
+            )?)
         };
         times.colliders += t0.elapsed().as_secs_f64();
         // The density control reads the particles as P2G saw them; its time is the pressure's.
@@ -594,13 +599,17 @@ fn h_of(tree: &TileTree) -> f64 {
     tree.topology().voxel_size(tree.spec().levels - 1)
 }
 
-/// The colliders' material velocity on every face near them (the nearest collider's), zero
-/// elsewhere. `solid` (the [`SOLID`] channel, filled at the same time) skips the tiles that
+/// The colliders' material velocity on every face near them (the nearest solid's, the box
+/// walls being a solid at rest), zero elsewhere. The walls compete: a face nearer to a wall
+/// (or inside it) than to every collider takes the wall's zero velocity, so a collider near
+/// the floor does not impose its velocity on the floor's faces and drain the liquid through
+/// them (the deep pool lost 24% of its volume once its ball neared the floor). `solid` (the [`SOLID`] channel, filled at the same time) skips the tiles that
 /// every collider is far from: each face of a tile lies within half a voxel of one of the
 /// tile's voxel centres and distances are 1-Lipschitz, so a tile whose smallest solid distance
 /// is at least 3 voxels has no face within the 2 voxels that take a collider's velocity.
 fn collider_velocity(
     tree: &TileTree,
+    bounds: &Aabb,
     colliders: &[Collider],
     t: f64,
 ) -> Result<FaceChannel, FlipError> {
@@ -623,7 +632,7 @@ fn collider_velocity(
                 for (f, x) in b.iter_mut().enumerate() {
                     let (axis, c) = face_local(f);
                     let p = face_centre(&spec, l, axis, o + c);
-                    let mut best = (2.0 * h, 0.0);
+                    let mut best = ((2.0 * h).min(wall_distance(bounds, p)), 0.0);
                     for col in colliders {
                         let d = col.distance(p, t);
                         if d < best.0 {
