@@ -76,122 +76,6 @@ pub struct RefineCriterion {
     pub liquid_slack: f64,
 }
 
-/// A per-place bound on how far the liquid surface moved in the last advection, which tightens
-/// [`RefineCriterion::liquid_slack`] (a single bound for the whole domain, the largest grid
-/// speed times the step) where the liquid moved less: the largest particle displacement in each
-/// cell of a uniform grid over the box, taken as the largest over the cells within `reach` of a
-/// point. Built by [`SlackField::from_displacements`]; the criterion uses
-/// `min(liquid_slack, floor + field)` at each voxel.
-///
-/// Why it matters: in `graphs/deep_pool_drop.json` the splash's jets reach 10 m/s, so the global
-/// slack (≈ 0.19 m at 1/50 m) refined every level-1 voxel within 0.34 m of the surface, the
-/// whole pool's upper half, for the sake of a few jets.
-#[derive(Clone, Debug, PartialEq)]
-pub struct SlackField {
-    origin: DVec3,
-    cell: f64,
-    dims: [usize; 3],
-    /// Per cell, the largest displacement within `reach` cells (already dilated).
-    value: Vec<f32>,
-    /// Added everywhere (the level set's own error, one finest voxel in the step).
-    pub floor: f64,
-    /// The field applies to the voxels of this level and finer (its reach covers their bands);
-    /// coarser voxels keep the criterion's `liquid_slack`.
-    pub min_level: u8,
-}
-
-impl SlackField {
-    /// The field over `bounds` with cells of `cell` (world units) from the particles' positions
-    /// before (`old`) and after (`new`, same order) the advection: each cell holds the largest
-    /// displacement of the particles that ended in it (non-finite positions are skipped), then
-    /// the largest over the cells within `reach` (world units) of it, so a voxel reads the
-    /// largest displacement of every particle that now lies within `reach` of it. Points
-    /// outside the grid read the nearest cell. The result does not depend on the thread count
-    /// (maxima).
-    pub fn from_displacements(
-        bounds: &Aabb,
-        cell: f64,
-        reach: f64,
-        floor: f64,
-        min_level: u8,
-        old: &[Vec3],
-        new: &[Vec3],
-    ) -> Result<Self, String> {
-        if !(cell.is_finite() && cell > 0.0 && reach.is_finite() && reach >= 0.0) {
-            return Err(format!(
-                "slack field: cell {cell} and reach {reach} must be finite, cell > 0"
-            ));
-        }
-        if old.len() != new.len() {
-            return Err(format!(
-                "slack field: {} positions before and {} after the advection",
-                old.len(),
-                new.len()
-            ));
-        }
-        let size = bounds.max - bounds.min;
-        let dims = [0, 1, 2].map(|a| ((size[a] / cell).ceil() as usize).clamp(1, 1 << 10));
-        let n = dims[0] * dims[1] * dims[2];
-        let index = |p: DVec3| -> usize {
-            let q = (p - bounds.min) / cell;
-            let c = [0, 1, 2].map(|a| (q[a].floor().max(0.0) as usize).min(dims[a] - 1));
-            (c[2] * dims[1] + c[1]) * dims[0] + c[0]
-        };
-        let raw = old
-            .par_chunks(1 << 14)
-            .zip(new.par_chunks(1 << 14))
-            .fold(
-                || vec![0.0f32; n],
-                |mut g, (o, w)| {
-                    for (a, b) in o.iter().zip(w) {
-                        if a.is_finite() && b.is_finite() {
-                            let i = index(b.as_dvec3());
-                            g[i] = g[i].max((*b - *a).length());
-                        }
-                    }
-                    g
-                },
-            )
-            .reduce(
-                || vec![0.0f32; n],
-                |mut a, b| {
-                    a.iter_mut().zip(&b).for_each(|(x, y)| *x = x.max(*y));
-                    a
-                },
-            );
-        // Separable max filter over ±r cells (a box, which holds the ball of radius `reach`).
-        let r = (reach / cell).ceil() as usize;
-        let mut value = raw;
-        for axis in 0..3 {
-            let stride = [1, dims[0], dims[0] * dims[1]][axis];
-            let len = dims[axis];
-            let src = value.clone();
-            value.par_iter_mut().enumerate().for_each(|(i, v)| {
-                let k = (i / stride) % len;
-                let (lo, hi) = (k.saturating_sub(r), (k + r).min(len - 1));
-                let base = i - k * stride;
-                *v = (lo..=hi).fold(0.0f32, |m, j| m.max(src[base + j * stride]));
-            });
-        }
-        Ok(Self {
-            origin: bounds.min,
-            cell,
-            dims,
-            value,
-            floor,
-            min_level,
-        })
-    }
-
-    /// The slack at `p`: `floor` plus the dilated displacement of the cell holding `p` (the
-    /// nearest cell outside the grid).
-    pub fn at(&self, p: DVec3) -> f64 {
-        let q = (p - self.origin) / self.cell;
-        let c = [0, 1, 2].map(|a| (q[a].floor().max(0.0) as usize).min(self.dims[a] - 1));
-        self.floor + self.value[(c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0]] as f64
-    }
-}
-
 /// How far from its centre a voxel of size `h` reaches towards a surface in any direction (half
 /// its diagonal): a voxel whose centre lies within `band · h_child + VOXEL_REACH · h` of the
 /// surface holds points of its children's band.
@@ -302,53 +186,9 @@ impl RefineCriterion {
         }
     }
 
-    /// The [`SlackField`] that tightens `liquid_slack` for this criterion: cells of the voxel
-    /// size one level coarser than the surface's finest level, a reach that covers the surface
-    /// band's refine and coarsen tests of that level and the finest (the coarsening margin
-    /// times the band plus the coarse voxel's reach, plus one coarse voxel), `floor` added
-    /// everywhere; `None` for a
-    /// uniform criterion or a finest level of 0.
-    pub fn slack_field(
-        &self,
-        spec: &crate::tree::TreeSpec,
-        bounds: &Aabb,
-        floor: f64,
-        old: &[Vec3],
-        new: &[Vec3],
-    ) -> Result<Option<SlackField>, String> {
-        let Adaptivity::Adaptive {
-            surface_band,
-            finest_level,
-            ..
-        } = &self.adaptivity
-        else {
-            return Ok(None);
-        };
-        if *finest_level == 0 {
-            return Ok(None);
-        }
-        let coarse = finest_level - 1;
-        let (hf, hc) = (spec.voxel_size(*finest_level), spec.voxel_size(coarse));
-        // One coarse voxel more: a coarse level's level set is made of aggregated spheres up
-        // to about a voxel in radius, so particles that far past the band move its values.
-        let reach = COARSEN_MARGIN * (surface_band * hf + VOXEL_REACH * hc) + hc;
-        SlackField::from_displacements(bounds, hc, reach, floor, coarse, old, new).map(Some)
-    }
-
     /// The decision for every voxel of every tile (`[level][tile][voxel]`); only leaf voxels'
     /// decisions matter to the restructure.
     pub fn decide(&self, tree: &TileTree) -> Result<Vec<Vec<[Action; 125]>>, TreeError> {
-        self.decide_with(tree, None)
-    }
-
-    /// [`Self::decide`] with the liquid slack tightened per voxel by `slack` (the smaller of
-    /// `liquid_slack` and the field's value at the voxel's centre, and at its parent's centre
-    /// for the parent's distance).
-    pub fn decide_with(
-        &self,
-        tree: &TileTree,
-        slack: Option<&SlackField>,
-    ) -> Result<Vec<Vec<[Action; 125]>>, TreeError> {
         let topo = tree.topology();
         let liquid = tree.channel::<f32>(&self.liquid_channel)?;
         // The domain grown by one finest tile: the tiles just outside the walls exist at the
@@ -396,11 +236,6 @@ impl RefineCriterion {
                                     cut.1 = overlaps(b, cp, hp) && !inside(b, cp, hp);
                                 }
                             }
-                            let centre = || tree.spec().voxel_centre(l, origin + voxel_local(v));
-                            let parent_centre = || {
-                                let g = crate::math::floor_div3(origin + voxel_local(v), 5);
-                                tree.spec().voxel_centre(l.saturating_sub(1), g)
-                            };
                             let at = |ch: &crate::tree::Channel<f32>| -> Result<_, TreeError> {
                                 let d = ch.block(id)?[v] as f64;
                                 let dp = match parent {
@@ -425,24 +260,10 @@ impl RefineCriterion {
                                     ..
                                 } => {
                                     let (d, dp) = at(liquid)?;
-                                    let local = |level: u8, p: DVec3| match slack {
-                                        Some(f) if level >= f.min_level => {
-                                            self.liquid_slack.min(f.at(p))
-                                        }
-                                        _ => self.liquid_slack,
+                                    let slack = |d: f64| {
+                                        d.signum() * (d.abs() - self.liquid_slack).max(0.0)
                                     };
-                                    let reduce =
-                                        |d: f64, s: f64| d.signum() * (d.abs() - s).max(0.0);
-                                    let (d, dp) = if self.liquid_slack > 0.0 {
-                                        (
-                                            reduce(d, local(l, centre())),
-                                            dp.map(|(dp, hp)| {
-                                                (reduce(dp, local(l - 1, parent_centre())), hp)
-                                            }),
-                                        )
-                                    } else {
-                                        (d, dp)
-                                    };
+                                    let (d, dp) = (slack(d), dp.map(|(dp, hp)| (slack(dp), hp)));
                                     let mut a =
                                         band_vote(d, dp, l, *finest_level, *surface_band, h);
                                     // Depth floor: deep liquid stays at least this fine.
@@ -520,21 +341,8 @@ pub fn refine_tree_with(
     criterion: &RefineCriterion,
     user: Option<(&dyn VoxelVote, f64)>,
 ) -> Result<RestructureStats, String> {
-    refine_tree_slack(tree, criterion, user, None)
-}
-
-/// [`refine_tree_with`] with the liquid slack tightened per voxel by `slack` (see
-/// [`RefineCriterion::decide_with`]).
-pub fn refine_tree_slack(
-    tree: &mut TileTree,
-    criterion: &RefineCriterion,
-    user: Option<(&dyn VoxelVote, f64)>,
-    slack: Option<&SlackField>,
-) -> Result<RestructureStats, String> {
     criterion.validate(tree)?;
-    let mut decisions = criterion
-        .decide_with(tree, slack)
-        .map_err(|e| e.to_string())?;
+    let mut decisions = criterion.decide(tree).map_err(|e| e.to_string())?;
     if let Some((vote, time)) = user {
         combine_vote(tree, criterion, vote, time, &mut decisions)?;
     }
@@ -751,72 +559,6 @@ mod tests {
             let o = tree.topology().tile_origin_voxel(id).unwrap();
             let y = tree.spec().voxel_centre(2, o).y;
             assert!((y - 4.6).abs() < 6.0 * h2, "fine tile at y {y}");
-        }
-    }
-
-    #[test]
-    fn slack_field_holds_the_largest_displacement_within_its_reach() {
-        let b = Aabb::new(DVec3::ZERO, DVec3::splat(2.0));
-        let old = [
-            Vec3::new(0.55, 0.5, 0.5),
-            Vec3::new(1.5, 1.5, 1.5),
-            Vec3::NAN,
-        ];
-        let new = [
-            Vec3::new(0.55, 0.8, 0.5),
-            Vec3::new(1.5, 1.5, 1.5),
-            Vec3::ZERO,
-        ];
-        let f = SlackField::from_displacements(&b, 0.1, 0.25, 0.01, 1, &old, &new).unwrap();
-        // The moved particle ended in cell (5, 8, 5); the reach is 3 cells.
-        for (p, want) in [
-            (DVec3::new(0.55, 0.85, 0.55), 0.31),
-            (DVec3::new(0.25, 0.55, 0.25), 0.31),
-            (DVec3::new(0.15, 0.85, 0.55), 0.01),
-            (DVec3::new(1.5, 1.5, 1.5), 0.01),
-            // Outside the grid: the nearest cell.
-            (DVec3::new(0.55, 0.85, -3.0), 0.01),
-            (DVec3::new(0.55, 0.85, 0.21), 0.31),
-        ] {
-            assert!(
-                (f.at(p) - want).abs() < 1e-6,
-                "{p}: {} (want {want})",
-                f.at(p)
-            );
-        }
-        assert!(SlackField::from_displacements(&b, 0.0, 0.25, 0.0, 1, &old, &new).is_err());
-        assert!(SlackField::from_displacements(&b, 0.1, 0.25, 0.0, 1, &old, &new[..2]).is_err());
-    }
-
-    /// A global slack of 1 m widens the finest band everywhere; the field, from one particle
-    /// that moved 1 m near x = 1.5, only there.
-    #[test]
-    fn local_slack_widens_the_band_only_where_the_liquid_moved() {
-        let mut c = adaptive(vec![], 0);
-        c.liquid_slack = 1.0;
-        let old = [Vec3::new(1.5, 3.6, 2.1), Vec3::new(7.5, 4.6, 2.1)];
-        let new = [Vec3::new(1.5, 4.6, 2.1), Vec3::new(7.5, 4.6, 2.1)];
-        for local in [false, true] {
-            let mut tree = scene(4.6);
-            let field = c
-                .slack_field(tree.spec(), &domain(), 0.0, &old, &new)
-                .unwrap()
-                .unwrap();
-            let slack = local.then_some(&field);
-            for _ in 0..8 {
-                let before = tree.topology().to_sets();
-                refine_tree_slack(&mut tree, &c, None, slack).unwrap();
-                fill(&mut tree, 4.6);
-                if tree.topology().to_sets() == before {
-                    break;
-                }
-            }
-            tree.topology().check_grading().unwrap();
-            // 0.3 m below the surface: in the band only with the slack.
-            let near = leaf_level_at(&tree, DVec3::new(1.5, 4.3, 2.1));
-            let far = leaf_level_at(&tree, DVec3::new(7.5, 4.3, 2.1));
-            assert_eq!(near, 2, "local {local}");
-            assert_eq!(far, if local { 1 } else { 2 }, "local {local}");
         }
     }
 

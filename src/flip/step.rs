@@ -11,7 +11,7 @@
 use std::time::Instant;
 
 use super::extrapolate::{extrapolate_faces, known_faces, mark_spray_faces, ExtrapolateOptions};
-use super::refine::{refine_tree_slack, ColliderRefine, VoxelVote};
+use super::refine::{refine_tree_with, ColliderRefine, VoxelVote};
 
 /// Faces reached by particles away from the liquid and the solids keep the particles'
 /// velocity: spray flies ballistically (see [`mark_spray_faces`]); this is the distance to the
@@ -260,16 +260,6 @@ impl LiquidState {
         // refinement band below.
         let speed = max_face_speed(self.tree.topology(), &self.velocity)
             .map_err(|e| FlipError::stage("advect", e))?;
-        // The positions before, for the refinement's local slack (adaptive trees only).
-        let adaptive = matches!(
-            self.criterion.adaptivity,
-            super::Adaptivity::Adaptive { .. }
-        );
-        let before_advect: Vec<Vec3> = if adaptive {
-            timed(&mut times.refine, || self.particles.positions().to_vec())
-        } else {
-            Vec::new()
-        };
         let a = timed(&mut times.advect, || {
             advect(
                 &mut self.particles,
@@ -282,25 +272,6 @@ impl LiquidState {
         })
         .map_err(|e| FlipError::stage("advect", e))?;
         report.advect_substeps += a.substeps;
-        let h = h_of(&self.tree);
-        let slack_field = if adaptive {
-            let t0 = Instant::now();
-            let f = self
-                .criterion
-                .slack_field(
-                    self.tree.spec(),
-                    &self.bounds,
-                    h,
-                    &before_advect,
-                    self.particles.positions(),
-                )
-                .map_err(|e| FlipError::stage("refine", e))?;
-            times.refine += t0.elapsed().as_secs_f64();
-            f
-        } else {
-            None
-        };
-        drop(before_advect);
 
         // Kill: a non-finite position is dropped by the re-block.
         if !effects.kill.is_empty() {
@@ -325,7 +296,7 @@ impl LiquidState {
         // reseeded or thinned (before the surface is rebuilt, so newly refined voxels have
         // their density).
         let t0 = Instant::now();
-        let slack = speed * dt + h;
+        let slack = speed * dt + h_of(&self.tree);
         self.criterion.liquid_slack = slack;
         self.collider_refine = match effects.collider_refine {
             [] => vec![ColliderRefine::Default; effects.colliders.len()],
@@ -336,7 +307,7 @@ impl LiquidState {
         self.fill_collider_channels(&criterion, effects.colliders, t1)?;
         let old_topo = self.tree.topology().clone();
         let vote = self.vote_at(effects.refine, t1);
-        let r = refine_tree_slack(&mut self.tree, &criterion, vote, slack_field.as_ref())
+        let r = refine_tree_with(&mut self.tree, &criterion, vote)
             .map_err(|e| FlipError::stage("refine", e))?;
         self.criterion.liquid_slack = 0.0;
         times.refine += t0.elapsed().as_secs_f64();
