@@ -38,7 +38,7 @@ fn pool(adaptive: bool) -> LiquidState {
         finest_voxel: 1.0 / 40.0,
         levels: 2,
         adaptivity,
-        fill: Some(block(DVec3::ZERO, DVec3::new(0.4, 0.25, 0.4))),
+        fill: vec![block(DVec3::ZERO, DVec3::new(0.4, 0.25, 0.4))],
         fill_velocity: DVec3::ZERO,
     };
     let params = LiquidParams {

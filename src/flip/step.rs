@@ -603,10 +603,11 @@ fn h_of(tree: &TileTree) -> f64 {
 /// walls being a solid at rest), zero elsewhere. The walls compete: a face nearer to a wall
 /// (or inside it) than to every collider takes the wall's zero velocity, so a collider near
 /// the floor does not impose its velocity on the floor's faces and drain the liquid through
-/// them (the deep pool lost 24% of its volume once its ball neared the floor). `solid` (the [`SOLID`] channel, filled at the same time) skips the tiles that
-/// every collider is far from: each face of a tile lies within half a voxel of one of the
-/// tile's voxel centres and distances are 1-Lipschitz, so a tile whose smallest solid distance
-/// is at least 3 voxels has no face within the 2 voxels that take a collider's velocity.
+/// them (the deep pool lost 24% of its volume once its ball neared the floor). `solid` (the
+/// [`SOLID`] channel, filled at the same time) skips the tiles that every collider is far
+/// from: each face of a tile lies within half a voxel of one of the tile's voxel centres and
+/// distances are 1-Lipschitz, so a tile whose smallest solid distance is at least 3 voxels has
+/// no face within the 2 voxels that take a collider's velocity.
 fn collider_velocity(
     tree: &TileTree,
     bounds: &Aabb,
