@@ -237,6 +237,8 @@ impl RowMajor {
                 got: bt.num_cols(),
             });
         }
+        // Built before the parallel loop, whose rows read it.
+        bt.local_ptr();
         let parts: Vec<Parts<T>> = (0..bt.rows.num_blocks())
             .into_par_iter()
             .map_init(Scratch::default, |s, i| self.gram_row(bt, weights, i, s))
@@ -297,7 +299,7 @@ impl RowMajor {
             row_start.push(tmp.len());
             for b in stored.clone() {
                 let f0 = bt.cols.offset(bt.block_col[b] as usize);
-                let lp = &bt.local_ptr[bt.block_lptr[b]..bt.block_lptr[b] + nr + 1];
+                let lp = &bt.local_ptr()[bt.block_lptr[b]..bt.block_lptr[b] + nr + 1];
                 let e = bt.block_entry[b];
                 let (a, z) = (e + lp[r] as usize, e + lp[r + 1] as usize);
                 for (&lf, &bv) in bt.local_col[a..z].iter().zip(&bt.values[a..z]) {

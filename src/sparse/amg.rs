@@ -261,6 +261,8 @@ fn jacobi_smoothing_matrix<T: Scalar>(
     omega: f64,
 ) -> SegmentedMatrix<T> {
     let mut s = a.clone();
+    // Built before the parallel loop, whose blocks read it.
+    a.local_ptr();
     let part = a.row_partition();
     let row_entries: Vec<usize> = (0..=part.num_blocks())
         .map(|i| a.block_entry[a.block_row_ptr[i]])
@@ -291,6 +293,8 @@ fn tentative_prolongator<T: Scalar>(
 ) -> Result<SegmentedMatrix<T>, SparseError> {
     let part = a.row_partition();
     let nb = part.num_blocks();
+    // Built before the parallel loop, whose blocks read it.
+    a.local_ptr();
     let aggs: Vec<(Vec<u8>, usize)> = (0..nb)
         .into_par_iter()
         .map(|i| aggregate_block(a, inv_diag, theta, i))

@@ -14,9 +14,12 @@ use std::sync::OnceLock;
 /// - `block_row_ptr[I]..block_row_ptr[I+1]` are the stored blocks of block row `I`, with sorted
 ///   block-column indices `block_col[b]`;
 /// - block `b` is a small CSR matrix of `rows.size(I)` local rows: its local row pointer is
-///   `local_ptr[block_lptr[b]..][..rows.size(I) + 1]` (u16, relative to the block's first
-///   entry `block_entry[b]`), its entries are `local_col` (u8, sorted within a row) and
-///   `values`.
+///   `local_ptr()[block_lptr[b]..][..rows.size(I) + 1]` (u16, relative to the block's first
+///   entry `block_entry[b]`), its entries are `local_col` (u8, sorted within a row), their
+///   local rows `local_row` and `values`.
+///
+/// The local row pointers may be built lazily from `local_row` (a product's output does not
+/// write them: they are a seventh of its bytes, and products of products never read them).
 ///
 /// The first SpMV also builds a band form of the blocks whose entries lie on a few diagonals
 /// (the diagonal block of a stencil; see [`Bands`]), which later SpMVs and smoother sweeps
@@ -29,10 +32,12 @@ pub struct SegmentedMatrix<T: Scalar> {
     pub(crate) block_col: Vec<u32>,
     pub(crate) block_entry: Vec<usize>,
     pub(crate) block_lptr: Vec<usize>,
-    pub(crate) local_ptr: Vec<u16>,
+    /// Built from `local_row` on first use when the constructor did not provide it; read it
+    /// through [`Self::local_ptr`].
+    local_ptr: OnceLock<Vec<u16>>,
     pub(crate) local_col: Vec<u8>,
-    /// Local row of every entry (redundant with `local_ptr`; lets SpMV stream the entries of
-    /// a block without visiting its empty rows).
+    /// Local row of every entry (always present; redundant with the local row pointers; lets
+    /// SpMV stream the entries of a block without visiting its empty rows).
     pub(crate) local_row: Vec<u8>,
     pub(crate) values: Vec<T>,
     /// Built from the payload on first use; code that changes `values` in place must do so
@@ -44,7 +49,7 @@ impl<T: Scalar> Clone for SegmentedMatrix<T> {
     /// The clone starts without the band form (it is rebuilt on its first SpMV), so a clone
     /// whose values are then changed in place never runs on stale bands.
     fn clone(&self) -> Self {
-        Self::from_raw(
+        Self::with_lazy_ptr(
             self.rows.clone(),
             self.cols.clone(),
             self.block_row_ptr.clone(),
@@ -103,6 +108,9 @@ const BAND_MIN_ROWS: usize = 8;
 impl<T: Scalar> Bands<T> {
     fn build(m: &SegmentedMatrix<T>) -> Self {
         let nbr = m.rows.num_blocks();
+        // Built before the parallel loops below, whose blocks read it (and so are the SpMV's,
+        // which get the bands first).
+        m.local_ptr();
         // Band descriptors per block row (small), then the values in parallel into place.
         let per_row: Vec<(Vec<usize>, Vec<Band>)> = (0..nbr)
             .into_par_iter()
@@ -537,6 +545,36 @@ impl<T: Scalar> SegmentedMatrix<T> {
         local_row: Vec<u8>,
         values: Vec<T>,
     ) -> Self {
+        Self::with_lazy_ptr(
+            rows,
+            cols,
+            block_row_ptr,
+            block_col,
+            block_entry,
+            block_lptr,
+            OnceLock::from(local_ptr),
+            local_col,
+            local_row,
+            values,
+        )
+    }
+
+    /// A matrix from its raw arrays whose local row pointers are built from `local_row` on
+    /// first use (by [`Self::local_ptr`]) unless `local_ptr` already holds them;
+    /// `block_lptr` lays them out as for [`Self::from_raw`].
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn with_lazy_ptr(
+        rows: BlockPartition,
+        cols: BlockPartition,
+        block_row_ptr: Vec<usize>,
+        block_col: Vec<u32>,
+        block_entry: Vec<usize>,
+        block_lptr: Vec<usize>,
+        local_ptr: OnceLock<Vec<u16>>,
+        local_col: Vec<u8>,
+        local_row: Vec<u8>,
+        values: Vec<T>,
+    ) -> Self {
         Self {
             rows,
             cols,
@@ -550,6 +588,46 @@ impl<T: Scalar> SegmentedMatrix<T> {
             values,
             bands: OnceLock::new(),
         }
+    }
+
+    /// The local row pointers of all blocks (see [`SegmentedMatrix`]), built from
+    /// `local_row` on first use.
+    ///
+    /// Built outside the `OnceLock` (in parallel) for the reason given at [`Self::bands`];
+    /// parallel kernels call this before their loops, so that their tasks find it built.
+    #[inline]
+    pub(crate) fn local_ptr(&self) -> &[u16] {
+        if let Some(p) = self.local_ptr.get() {
+            return p;
+        }
+        let built = self.compute_local_ptrs();
+        self.local_ptr.get_or_init(|| built)
+    }
+
+    /// The local row pointers from the local rows of the entries, in parallel: every block
+    /// counts its entries per row, and the counts are summed in place.
+    fn compute_local_ptrs(&self) -> Vec<u16> {
+        let nbr = self.rows.num_blocks();
+        let row_lptrs: Vec<usize> = (0..=nbr)
+            .map(|i| self.block_lptr[self.block_row_ptr[i]])
+            .collect();
+        let mut out = vec![0u16; row_lptrs[nbr]];
+        for_each_block_mut(&row_lptrs, &mut out, &|i, lp: &mut [u16]| {
+            let nr = self.rows.size(i);
+            for b in self.block_row_ptr[i]..self.block_row_ptr[i + 1] {
+                let l0 = self.block_lptr[b] - row_lptrs[i];
+                let ptr = &mut lp[l0..l0 + nr + 1];
+                for &r in &self.local_row[self.block_entry[b]..self.block_entry[b + 1]] {
+                    if let Some(p) = ptr.get_mut(r as usize + 1) {
+                        *p += 1;
+                    }
+                }
+                for r in 1..nr + 1 {
+                    ptr[r] += ptr[r - 1];
+                }
+            }
+        });
+        out
     }
 
     /// The band form of the blocks that lie on a few diagonals, built on first use.
@@ -574,11 +652,12 @@ impl<T: Scalar> SegmentedMatrix<T> {
             .map(|i| self.block_entry[self.block_row_ptr[i]])
             .collect();
         let mut out = vec![0u8; self.values.len()];
+        let local_ptr = self.local_ptr();
         for_each_block_mut(&row_entries, &mut out, &|i, lr: &mut [u8]| {
             let nr = self.rows.size(i);
             for b in self.block_row_ptr[i]..self.block_row_ptr[i + 1] {
                 let e0 = self.block_entry[b] - row_entries[i];
-                let lp = &self.local_ptr[self.block_lptr[b]..self.block_lptr[b] + nr + 1];
+                let lp = &local_ptr[self.block_lptr[b]..self.block_lptr[b] + nr + 1];
                 for r in 0..nr {
                     lr[e0 + lp[r] as usize..e0 + lp[r + 1] as usize].fill(r as u8);
                 }
@@ -623,7 +702,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
         (self.block_row_ptr.len() + self.block_entry.len() + self.block_lptr.len())
             * size_of::<usize>()
             + self.block_col.len() * 4
-            + self.local_ptr.len() * 2
+            + self.local_ptr.get().map_or(0, |p| p.len() * 2)
             + self.local_col.len()
             + self.local_row.len()
             + self.values.len() * size_of::<T>()
@@ -644,7 +723,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
         let l0 = self.block_lptr[b];
         BlockRef {
             col_block: self.block_col[b] as usize,
-            local_ptr: &self.local_ptr[l0..l0 + nr + 1],
+            local_ptr: &self.local_ptr()[l0..l0 + nr + 1],
             local_col: &self.local_col[e0..e1],
             values: &self.values[e0..e1],
         }
@@ -652,7 +731,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
 
     /// The matrix with values converted to another scalar type.
     pub fn convert<U: Scalar>(&self) -> SegmentedMatrix<U> {
-        SegmentedMatrix::from_raw(
+        SegmentedMatrix::with_lazy_ptr(
             self.rows.clone(),
             self.cols.clone(),
             self.block_row_ptr.clone(),
@@ -761,6 +840,8 @@ impl<T: Scalar> SegmentedMatrix<T> {
         acc: &mut [f64; 256],
     ) {
         let nr = self.rows.size(i);
+        // Built by `bands` (which the callers get first).
+        let local_ptr = self.local_ptr();
         for b in self.block_row_ptr[i]..self.block_row_ptr[i + 1] {
             let xb = &x[self.cols.range(self.block_col[b] as usize)];
             let e0 = self.block_entry[b];
@@ -788,7 +869,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
                     *d = s.to_f64();
                 }
                 // Row by row, the row sum in a register.
-                let lp = &self.local_ptr[self.block_lptr[b]..self.block_lptr[b] + nr + 1];
+                let lp = &local_ptr[self.block_lptr[b]..self.block_lptr[b] + nr + 1];
                 let mut rest_c = lc;
                 let mut rest_v = vs;
                 for (a, w) in acc[..nr].iter_mut().zip(lp.windows(2)) {
@@ -824,6 +905,8 @@ impl<T: Scalar> SegmentedMatrix<T> {
     /// The diagonal (missing entries are 0). Needs a square matrix with equal partitions.
     pub fn diagonal(&self) -> Result<Vec<f64>, SparseError> {
         self.check_square()?;
+        // Built before the parallel loop (see `local_ptr`).
+        self.local_ptr();
         let mut d = vec![0.0f64; self.num_rows()];
         for_each_block_mut(self.rows.offsets(), &mut d, &|i, db: &mut [f64]| {
             for blk in self.block_row(i) {
@@ -879,6 +962,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
         if self.check_square().is_err() {
             return false;
         }
+        self.local_ptr();
         (0..self.rows.num_blocks()).into_par_iter().all(|i| {
             self.block_row(i).all(|blk| {
                 (0..self.rows.size(i)).all(|r| {
@@ -1134,5 +1218,35 @@ mod tests {
         for (p, q) in y.iter().zip(&yc) {
             assert_eq!(2.0 * p, *q);
         }
+    }
+
+    #[test]
+    fn lazily_built_row_pointers_equal_the_assembled_ones() {
+        // 13³: trimmed boundary blocks; the holes leave empty rows, trailing ones included.
+        let a = holey_stencil(13, 0.6);
+        let eager = a.local_ptr().to_vec();
+        assert!(eager.windows(2).filter(|w| w[0] == w[1]).count() > 100);
+        assert_eq!(a.compute_local_ptrs(), eager);
+        let lazy = SegmentedMatrix::with_lazy_ptr(
+            a.rows.clone(),
+            a.cols.clone(),
+            a.block_row_ptr.clone(),
+            a.block_col.clone(),
+            a.block_entry.clone(),
+            a.block_lptr.clone(),
+            OnceLock::new(),
+            a.local_col.clone(),
+            a.local_row.clone(),
+            a.values.clone(),
+        );
+        assert!(lazy.local_ptr.get().is_none());
+        assert_eq!(lazy.memory_bytes() + 2 * eager.len(), a.memory_bytes());
+        assert_eq!(lazy.to_csr(), a.to_csr());
+        assert_eq!(lazy.local_ptr(), &eager[..]);
+        let x: Vec<f64> = (0..a.num_cols()).map(hash).collect();
+        let (mut y, mut z) = (vec![0.0; a.num_rows()], vec![0.0; a.num_rows()]);
+        a.spmv(&x, &mut y).unwrap();
+        lazy.clone().spmv(&x, &mut z).unwrap();
+        assert_eq!(bits(&y), bits(&z));
     }
 }

@@ -54,14 +54,17 @@ impl<T: Scalar> SegmentedMatrix<T> {
             .for_each(&lptr_row, &entry_row, 0, nbc, 0, 0, &|j, o| {
                 let nr = rows_t.size(j);
                 let mut base = 0usize;
-                for (q, &(i, b)) in src[start[j]..start[j + 1]].iter().enumerate() {
-                    let i = i as usize;
-                    let blk = self.block(b, self.rows.size(i));
-                    let n = blk.values.len();
+                for (q, &(_, b)) in src[start[j]..start[j + 1]].iter().enumerate() {
+                    // The entries are read with their local rows: the source's row pointers
+                    // are not needed (and may not be built, for a product's output).
+                    let e0 = self.block_entry[b];
+                    let e1 = self.block_entry[b + 1];
+                    let n = e1 - e0;
+                    let (src_cols, src_vals) = (&self.local_col[e0..e1], &self.values[e0..e1]);
                     let ptr = &mut o.local_ptr[q * (nr + 1)..(q + 1) * (nr + 1)];
                     // Counts shifted by two and summed, so that `ptr[c + 1]` is the fill cursor
                     // of output row c and ends as its end: no separate cursor array.
-                    for &c in blk.local_col {
+                    for &c in src_cols {
                         if let Some(p) = ptr.get_mut(c as usize + 2) {
                             *p += 1;
                         }
@@ -72,9 +75,8 @@ impl<T: Scalar> SegmentedMatrix<T> {
                     let lc = &mut o.local_col[base..base + n];
                     let lr = &mut o.local_row[base..base + n];
                     let vs = &mut o.values[base..base + n];
-                    let e0 = self.block_entry[b];
-                    let src_rows = &self.local_row[e0..e0 + n];
-                    for ((&r, &c), &w) in src_rows.iter().zip(blk.local_col).zip(blk.values) {
+                    let src_rows = &self.local_row[e0..e1];
+                    for ((&r, &c), &w) in src_rows.iter().zip(src_cols).zip(src_vals) {
                         let slot = &mut ptr[c as usize + 1];
                         let p = *slot as usize;
                         *slot += 1;
@@ -174,11 +176,9 @@ impl<T: Scalar> SegmentedMatrix<T> {
         let mut block_entry = vec![0usize];
         let mut block_lptr = vec![0usize];
         let mut entry_row = Vec::with_capacity(nbr + 1);
-        let mut lptr_row = Vec::with_capacity(nbr + 1);
         block_row_ptr.push(0);
         for (i, plan) in plans.iter().enumerate() {
             entry_row.push(*block_entry.last().unwrap_or(&0));
-            lptr_row.push(*block_lptr.last().unwrap_or(&0));
             let stride = self.rows.size(i) + 1;
             for (&j, &n) in plan.cand.iter().zip(&plan.count) {
                 if n > 0 {
@@ -190,23 +190,26 @@ impl<T: Scalar> SegmentedMatrix<T> {
             block_row_ptr.push(block_col.len());
         }
         entry_row.push(*block_entry.last().unwrap_or(&0));
-        lptr_row.push(*block_lptr.last().unwrap_or(&0));
         let nnz = entry_row[nbr];
-        let mut out = Payload::<T>::zeroed(lptr_row[nbr], nnz);
+        // The local row pointers are left to be built from the local rows when a kernel first
+        // needs them (a seventh of the output's bytes: 126 u16 per block, most of them for
+        // blocks of a few entries), so they are neither written nor page-cleared here.
+        let no_lptr = vec![0usize; nbr + 1];
+        let mut out = Payload::<T>::zeroed(0, nnz);
         out.rows()
-            .for_each(&lptr_row, &entry_row, 0, nbr, 0, 0, &|i, o| {
+            .for_each(&no_lptr, &entry_row, 0, nbr, 0, 0, &|i, o| {
                 SCRATCH.with(|s| {
                     self.spgemm_numeric(&merged_a[i], &merged, &plans[i], i, o, &mut s.borrow_mut())
                 })
             });
-        Ok(SegmentedMatrix::from_raw(
+        Ok(SegmentedMatrix::with_lazy_ptr(
             self.rows.clone(),
             b.cols.clone(),
             block_row_ptr,
             block_col,
             block_entry,
             block_lptr,
-            out.local_ptr,
+            std::sync::OnceLock::new(),
             out.local_col,
             out.local_row,
             out.values,
@@ -375,18 +378,11 @@ impl<T: Scalar> SegmentedMatrix<T> {
         let nr = self.rows.size(i);
         let a_cols = &self.block_col[self.block_row_ptr[i]..self.block_row_ptr[i + 1]];
         let m = plan.cand.len();
-        // Entry cursor of every slot (relative to the block row), and its output block.
+        // Entry cursor of every slot (relative to the block row).
         s.cursor.clear();
-        s.base.clear();
-        s.out_pos.clear();
         let mut e = 0usize;
-        let mut q = 0u32;
         for &n in &plan.count {
             s.cursor.push(e);
-            s.base.push(e);
-            // Position of the slot's block among the block row's output blocks.
-            s.out_pos.push(q);
-            q += (n > 0) as u32;
             e += n as usize;
         }
         if s.acc.len() < 128 * m {
@@ -396,12 +392,10 @@ impl<T: Scalar> SegmentedMatrix<T> {
         // the optimiser knows) do not force the scratch vectors' pointers to be reloaded.
         let acc: &mut [f64] = &mut s.acc[..128 * m];
         let cursor: &mut [usize] = &mut s.cursor;
-        let base: &[usize] = &s.base;
-        let out_pos: &[u32] = &s.out_pos;
         let mask_slot: &[u32] = &plan.mask_slot;
         let mask_bits: &[[u64; 2]] = &plan.mask_bits;
         let OutRows {
-            local_ptr: lp,
+            local_ptr: _,
             local_col: lc,
             local_row: lr,
             values: vs,
@@ -438,18 +432,6 @@ impl<T: Scalar> SegmentedMatrix<T> {
                     }
                 }
                 cursor[t] = p;
-                // The row's end in its output block; rows that do not touch the block keep
-                // 0 here until the pass below.
-                lp[out_pos[t] as usize * (nr + 1) + r + 1] = (p - base[t]) as u16;
-            }
-        }
-        // Row ends are non-decreasing, so a running maximum fills in the rows that did not
-        // touch a block (the output arrays start zeroed).
-        for ptr in lp.chunks_exact_mut(nr + 1) {
-            let mut end = 0u16;
-            for x in ptr.iter_mut() {
-                end = end.max(*x);
-                *x = end;
             }
         }
     }
@@ -590,20 +572,25 @@ struct MergedRows<T> {
 }
 
 impl<T: Scalar> MergedRows<T> {
-    /// Block row `k` of `b`, merged: a counting pass over the blocks' row pointers sizes the
+    /// Block row `k` of `b`, merged: a counting pass over the blocks' local rows sizes the
     /// rows, then each block streams its rows into place (blocks in order, so every merged row
-    /// lists its entries by block, then by column).
+    /// lists its entries by block, then by column). The local row pointers are not read, so a
+    /// product's output (which has them unbuilt) is merged without building them.
     fn new(b: &SegmentedMatrix<T>, k: usize) -> Self {
         let nk = b.rows.size(k);
         let blocks = b.block_row_ptr[k]..b.block_row_ptr[k + 1];
         let mut ptr = vec![0u32; nk + 1];
         let mut mptr = vec![0u32; nk + 1];
         for bb in blocks.clone() {
-            let lp = &b.local_ptr[b.block_lptr[bb]..b.block_lptr[bb] + nk + 1];
-            for (c, w) in lp.windows(2).enumerate() {
-                let n = (w[1] - w[0]) as u32;
-                ptr[c + 1] += n;
-                mptr[c + 1] += (n > 0) as u32;
+            let lr = &b.local_row[b.block_entry[bb]..b.block_entry[bb + 1]];
+            let mut prev = usize::MAX;
+            for &r in lr {
+                let r = r as usize;
+                if let (Some(p), Some(m)) = (ptr.get_mut(r + 1), mptr.get_mut(r + 1)) {
+                    *p += 1;
+                    *m += (r != prev) as u32;
+                }
+                prev = r;
             }
         }
         for c in 0..nk {
@@ -619,15 +606,18 @@ impl<T: Scalar> MergedRows<T> {
         let mut cur: Vec<u32> = ptr[..nk].to_vec();
         let mut mcur: Vec<u32> = mptr[..nk].to_vec();
         for (q, bb) in blocks.enumerate() {
-            let lp = &b.local_ptr[b.block_lptr[bb]..b.block_lptr[bb] + nk + 1];
             let e0 = b.block_entry[bb];
             let e1 = b.block_entry[bb + 1];
+            let lr = &b.local_row[e0..e1];
             let lc = &b.local_col[e0..e1];
             let vs = &b.values[e0..e1];
-            for (c, w) in lp.windows(2).enumerate() {
-                let (s, t) = (w[0] as usize, w[1] as usize);
-                if s == t {
-                    continue;
+            // The block's entries run row by row: each run of one local row is a row here.
+            let mut t = 0;
+            while t < lr.len() {
+                let s = t;
+                let c = lr[s] as usize;
+                while t < lr.len() && lr[t] as usize == c {
+                    t += 1;
                 }
                 let mut mask = [0u64; 2];
                 let mut p = cur[c] as usize;
@@ -682,6 +672,4 @@ struct Scratch {
     bits: Vec<[u64; 2]>,
     touched: Vec<u32>,
     cursor: Vec<usize>,
-    base: Vec<usize>,
-    out_pos: Vec<u32>,
 }
