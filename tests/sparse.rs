@@ -1042,3 +1042,37 @@ fn tree_partition_identical_at_one_and_two_threads() {
     assert_eq!(one.3, two.3, "PCG solution");
     assert_eq!(one.4, two.4, "scattered channel");
 }
+
+/// Outputs large enough (4 MiB or more per array) to take their arrays from dropped matrices
+/// equal those written into fresh memory, bit for bit: every recycled entry is overwritten.
+/// The dropped matrices come from a larger grid, so their arrays hold other columns, rows
+/// and values at every position.
+#[test]
+fn recycled_outputs_equal_fresh_ones() {
+    let a = TiledGrid::new(56)
+        .unwrap()
+        .poisson_dirichlet::<f64>()
+        .unwrap();
+    let other = TiledGrid::new(60)
+        .unwrap()
+        .poisson_dirichlet::<f64>()
+        .unwrap();
+    floe::sparse::release_buffers();
+    let fresh = a.spgemm(&a).unwrap().to_csr();
+    let fresh_t = a.transpose().to_csr();
+    assert!(
+        fresh.2.len() > 4 << 20,
+        "the product's u8 arrays must be recycled"
+    );
+    drop(other.spgemm(&other).unwrap());
+    let again = a.spgemm(&a).unwrap().to_csr();
+    assert_eq!(fresh.0, again.0);
+    assert_eq!(fresh.1, again.1);
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&fresh.2), bits(&again.2));
+    drop(other.transpose());
+    let again_t = a.transpose().to_csr();
+    assert_eq!(fresh_t.0, again_t.0);
+    assert_eq!(fresh_t.1, again_t.1);
+    assert_eq!(bits(&fresh_t.2), bits(&again_t.2));
+}

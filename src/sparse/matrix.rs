@@ -2,7 +2,7 @@
 //! parallel lock-free assembly, SpMV (with a band form of the blocks that lie on a few
 //! diagonals, built on first use), diagonal extraction and the symmetry check.
 
-use super::vector::for_each_block_mut;
+use super::vector::{for_each_block_mut, recycle};
 use super::{BlockPartition, Scalar, SparseError};
 use rayon::prelude::*;
 use std::sync::OnceLock;
@@ -43,6 +43,16 @@ pub struct SegmentedMatrix<T: Scalar> {
     /// Built from the payload on first use; code that changes `values` in place must do so
     /// on a matrix whose bands were not built yet (a clone starts without them).
     pub(crate) bands: OnceLock<Bands<T>>,
+}
+
+impl<T: Scalar> Drop for SegmentedMatrix<T> {
+    /// The large entry arrays go to the pool that the outputs of later products and
+    /// transposes are taken from (see `vector::recycle`): their pages need no clearing there.
+    fn drop(&mut self) {
+        recycle(std::mem::take(&mut self.values));
+        recycle(std::mem::take(&mut self.local_col));
+        recycle(std::mem::take(&mut self.local_row));
+    }
 }
 
 impl<T: Scalar> Clone for SegmentedMatrix<T> {

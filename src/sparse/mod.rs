@@ -41,4 +41,4 @@ pub use self::partition::{BlockPartition, MAX_BLOCK};
 pub use self::pcg::{pcg, Identity, Jacobi, PcgOptions, Preconditioner, SolveReport};
 pub use self::scalar::Scalar;
 pub use self::tree_partition::TreePartition;
-pub use self::vector::{axpy, dot, norm2, xpby};
+pub use self::vector::{axpy, dot, norm2, release_buffers, xpby};

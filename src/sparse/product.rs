@@ -2,7 +2,7 @@
 //! over output block rows: each block row is computed independently from read-only inputs,
 //! so there are no locks and the result is the same at any thread count.
 
-use super::vector::zeroed_large;
+use super::vector::{large_for_overwrite, zeroed_large};
 use super::{Scalar, SegmentedMatrix, SparseError};
 use rayon::prelude::*;
 
@@ -49,7 +49,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
         }
         let entry_row: Vec<usize> = start.iter().map(|&s| block_entry[s]).collect();
         let lptr_row: Vec<usize> = start.iter().map(|&s| block_lptr[s]).collect();
-        let mut out = Payload::<T>::zeroed(block_lptr[nnzb], block_entry[nnzb]);
+        let mut out = Payload::<T>::new(block_lptr[nnzb], block_entry[nnzb]);
         out.rows()
             .for_each(&lptr_row, &entry_row, 0, nbc, 0, 0, &|j, o| {
                 let nr = rows_t.size(j);
@@ -195,7 +195,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
         // needs them (a seventh of the output's bytes: 126 u16 per block, most of them for
         // blocks of a few entries), so they are neither written nor page-cleared here.
         let no_lptr = vec![0usize; nbr + 1];
-        let mut out = Payload::<T>::zeroed(0, nnz);
+        let mut out = Payload::<T>::new(0, nnz);
         out.rows()
             .for_each(&no_lptr, &entry_row, 0, nbr, 0, 0, &|i, o| {
                 SCRATCH.with(|s| {
@@ -444,7 +444,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
     }
 }
 
-/// The payload arrays of a product's output, allocated zeroed (in huge pages when large).
+/// The payload arrays of a product's output (in huge pages when large and fresh).
 struct Payload<T> {
     local_ptr: Vec<u16>,
     local_col: Vec<u8>,
@@ -452,13 +452,15 @@ struct Payload<T> {
     values: Vec<T>,
 }
 
-impl<T: Clone + Default> Payload<T> {
-    fn zeroed(local_ptrs: usize, entries: usize) -> Self {
+impl<T: Clone + Default + Send + 'static> Payload<T> {
+    /// Zeroed local row pointers (the transpose counts into them) and entry arrays that the
+    /// caller overwrites entry by entry, recycled from dropped matrices when possible.
+    fn new(local_ptrs: usize, entries: usize) -> Self {
         Self {
             local_ptr: zeroed_large(local_ptrs),
-            local_col: zeroed_large(entries),
-            local_row: zeroed_large(entries),
-            values: zeroed_large(entries),
+            local_col: large_for_overwrite(entries),
+            local_row: large_for_overwrite(entries),
+            values: large_for_overwrite(entries),
         }
     }
 

@@ -3,6 +3,8 @@
 
 use super::Scalar;
 use rayon::prelude::*;
+use std::any::Any;
+use std::sync::Mutex;
 
 /// Reductions split vectors into chunks of this many entries, whatever the thread count; the
 /// per-chunk partial sums are then added in chunk order.
@@ -104,6 +106,72 @@ pub(crate) fn zeroed_large<T: Clone + Default>(n: usize) -> Vec<T> {
     let v = vec![T::default(); n];
     advise_huge(&v);
     v
+}
+
+/// The large arrays of dropped matrices, kept for the outputs of later products and
+/// transposes (oldest first, with their sizes in bytes).
+///
+/// A fresh output's pages are cleared by the kernel on first touch, which on this project's
+/// machines costs more than the product's own arithmetic (about 1.4 GB/s); a recycled array
+/// was touched before. The pool holds at most [`RECYCLE_MAX_BUFFERS`] arrays and
+/// [`RECYCLE_MAX_BYTES`] bytes (the oldest are freed first); [`release_buffers`] frees them.
+static RECYCLED: Mutex<Vec<(usize, Box<dyn Any + Send>)>> = Mutex::new(Vec::new());
+const RECYCLE_MAX_BUFFERS: usize = 8;
+const RECYCLE_MAX_BYTES: usize = 512 << 20;
+
+fn recycled() -> std::sync::MutexGuard<'static, Vec<(usize, Box<dyn Any + Send>)>> {
+    // The pool holds plain arrays; a panic while it was locked cannot leave it inconsistent.
+    RECYCLED.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Keeps a large array of a dropped matrix for a later output (small ones are freed).
+pub(crate) fn recycle<T: Send + 'static>(v: Vec<T>) {
+    let bytes = v.capacity() * std::mem::size_of::<T>();
+    if !(HUGE_MIN_BYTES..=RECYCLE_MAX_BYTES).contains(&bytes) {
+        return;
+    }
+    let mut pool = recycled();
+    pool.push((bytes, Box::new(v)));
+    let mut total: usize = pool.iter().map(|e| e.0).sum();
+    while pool.len() > RECYCLE_MAX_BUFFERS || total > RECYCLE_MAX_BYTES {
+        total -= pool.remove(0).0;
+    }
+}
+
+/// Frees the arrays that dropped matrices left for later products (see [`recycle`]); they
+/// are otherwise kept (at most 8 arrays, 512 MiB) until a product or transpose reuses them.
+pub fn release_buffers() {
+    // Taken out first, so that the arrays are freed after the lock is released.
+    let pool = std::mem::take(&mut *recycled());
+    drop(pool);
+}
+
+/// `n` values for an output array whose every entry the caller overwrites: the smallest
+/// recycled array that holds `n` values without wasting more than half of it, else
+/// [`zeroed_large`]. The values it starts with are unspecified (but initialised).
+pub(crate) fn large_for_overwrite<T: Clone + Default + Send + 'static>(n: usize) -> Vec<T> {
+    let bytes = n * std::mem::size_of::<T>();
+    if bytes >= HUGE_MIN_BYTES {
+        let found = {
+            let mut pool = recycled();
+            let best = pool
+                .iter()
+                .enumerate()
+                .filter_map(|(k, (_, b))| {
+                    let cap = b.downcast_ref::<Vec<T>>()?.capacity();
+                    (cap >= n && cap <= 2 * n).then_some((cap, k))
+                })
+                .min();
+            best.map(|(_, k)| pool.remove(k).1)
+        };
+        if let Some(Ok(v)) = found.map(|b| b.downcast::<Vec<T>>()) {
+            let mut v = *v;
+            v.truncate(n);
+            v.resize(n, T::default());
+            return v;
+        }
+    }
+    zeroed_large(n)
 }
 
 #[cfg(target_os = "linux")]
