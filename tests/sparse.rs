@@ -1049,14 +1049,8 @@ fn tree_partition_identical_at_one_and_two_threads() {
 /// and values at every position.
 #[test]
 fn recycled_outputs_equal_fresh_ones() {
-    let a = TiledGrid::new(56)
-        .unwrap()
-        .poisson_dirichlet::<f64>()
-        .unwrap();
-    let other = TiledGrid::new(60)
-        .unwrap()
-        .poisson_dirichlet::<f64>()
-        .unwrap();
+    let poisson = |n| TiledGrid::new(n).and_then(|g| g.poisson_dirichlet::<f64>());
+    let (a, other) = (poisson(56).unwrap(), poisson(60).unwrap());
     floe::sparse::release_buffers();
     let fresh = a.spgemm(&a).unwrap().to_csr();
     let fresh_t = a.transpose().to_csr();

@@ -59,7 +59,7 @@ impl<T: Scalar> Clone for SegmentedMatrix<T> {
     /// The clone starts without the band form (it is rebuilt on its first SpMV), so a clone
     /// whose values are then changed in place never runs on stale bands.
     fn clone(&self) -> Self {
-        Self::with_lazy_ptr(
+        Self::from_raw(
             self.rows.clone(),
             self.cols.clone(),
             self.block_row_ptr.clone(),
@@ -541,7 +541,9 @@ impl<T: Scalar> SegmentedMatrix<T> {
     }
 
     /// A matrix from its raw arrays (see the field docs of [`SegmentedMatrix`]); the band
-    /// form is built on the first SpMV.
+    /// form is built on the first SpMV. `local_ptr` is either the local row pointers
+    /// (`Vec<u16>`) or an empty `OnceLock`, in which case they are built from `local_row` on
+    /// first use (by [`Self::local_ptr`]); `block_lptr` lays them out in both cases.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn from_raw(
         rows: BlockPartition,
@@ -550,37 +552,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
         block_col: Vec<u32>,
         block_entry: Vec<usize>,
         block_lptr: Vec<usize>,
-        local_ptr: Vec<u16>,
-        local_col: Vec<u8>,
-        local_row: Vec<u8>,
-        values: Vec<T>,
-    ) -> Self {
-        Self::with_lazy_ptr(
-            rows,
-            cols,
-            block_row_ptr,
-            block_col,
-            block_entry,
-            block_lptr,
-            OnceLock::from(local_ptr),
-            local_col,
-            local_row,
-            values,
-        )
-    }
-
-    /// A matrix from its raw arrays whose local row pointers are built from `local_row` on
-    /// first use (by [`Self::local_ptr`]) unless `local_ptr` already holds them;
-    /// `block_lptr` lays them out as for [`Self::from_raw`].
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn with_lazy_ptr(
-        rows: BlockPartition,
-        cols: BlockPartition,
-        block_row_ptr: Vec<usize>,
-        block_col: Vec<u32>,
-        block_entry: Vec<usize>,
-        block_lptr: Vec<usize>,
-        local_ptr: OnceLock<Vec<u16>>,
+        local_ptr: impl Into<OnceLock<Vec<u16>>>,
         local_col: Vec<u8>,
         local_row: Vec<u8>,
         values: Vec<T>,
@@ -592,7 +564,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
             block_col,
             block_entry,
             block_lptr,
-            local_ptr,
+            local_ptr: local_ptr.into(),
             local_col,
             local_row,
             values,
@@ -741,7 +713,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
 
     /// The matrix with values converted to another scalar type.
     pub fn convert<U: Scalar>(&self) -> SegmentedMatrix<U> {
-        SegmentedMatrix::with_lazy_ptr(
+        SegmentedMatrix::from_raw(
             self.rows.clone(),
             self.cols.clone(),
             self.block_row_ptr.clone(),
@@ -1237,7 +1209,7 @@ mod tests {
         let eager = a.local_ptr().to_vec();
         assert!(eager.windows(2).filter(|w| w[0] == w[1]).count() > 100);
         assert_eq!(a.compute_local_ptrs(), eager);
-        let lazy = SegmentedMatrix::with_lazy_ptr(
+        let lazy = SegmentedMatrix::from_raw(
             a.rows.clone(),
             a.cols.clone(),
             a.block_row_ptr.clone(),

@@ -202,7 +202,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
                     self.spgemm_numeric(&merged_a[i], &merged, &plans[i], i, o, &mut s.borrow_mut())
                 })
             });
-        Ok(SegmentedMatrix::with_lazy_ptr(
+        Ok(SegmentedMatrix::from_raw(
             self.rows.clone(),
             b.cols.clone(),
             block_row_ptr,
