@@ -748,6 +748,18 @@ fn interface_distance(p: &[f32], x: usize, y: usize, z: usize, h: f32, bg: f32) 
     Some(if inside { -d } else { d })
 }
 
+/// The smaller of two values that are never NaN (the sweep's `u` is `|φ|` capped at
+/// [`FAR`], and Godunov's results of such values): `f32::min`'s NaN handling is a third of the
+/// sweep's instructions, and without NaNs both give the same value.
+#[inline(always)]
+fn min_num(a: f32, b: f32) -> f32 {
+    if b < a {
+        b
+    } else {
+        a
+    }
+}
+
 /// Godunov upwind solution of |∇u| = 1 from the smallest neighbour per axis.
 #[inline(always)]
 fn godunov(mut a: [f32; 3], h: f32) -> f32 {
@@ -797,11 +809,11 @@ fn sweep_tile(halo: &Halo<f32>, frozen: u128, h: f32, out: &mut Block<f32>) -> f
                     }
                     let c = hidx(x, y, z);
                     let a = [
-                        u[c - 1].min(u[c + 1]),
-                        u[c - N7].min(u[c + N7]),
-                        u[c - N7 * N7].min(u[c + N7 * N7]),
+                        min_num(u[c - 1], u[c + 1]),
+                        min_num(u[c - N7], u[c + N7]),
+                        min_num(u[c - N7 * N7], u[c + N7 * N7]),
                     ];
-                    if a[0].min(a[1]).min(a[2]) >= FAR {
+                    if min_num(min_num(a[0], a[1]), a[2]) >= FAR {
                         continue;
                     }
                     u[c] = godunov(a, h);
