@@ -1,6 +1,7 @@
 //! Velocity extrapolation on MAC faces (issue 8, a stage of the liquid step): which faces are
 //! known, the layer-by-layer fill on uniform and adaptive trees, determinism and bad input.
 
+use floe::flip::extrapolate::{extrapolate_faces_many, MAX_FIELDS};
 use floe::flip::{extrapolate_faces, known_faces, ExtrapolateOptions, FlipError};
 use floe::math::{DVec3, I64Vec3, Interp};
 use floe::tree::face::{face_centre, face_local, owns_upper, FaceChannel, FACE_BLOCK};
@@ -527,6 +528,62 @@ fn bit_identical_at_one_and_two_threads() {
     assert_eq!(a.0, b.0);
     assert!(a.1 == b.1, "velocities differ between 1 and 2 threads");
     assert!(a.2 == b.2, "known flags differ between 1 and 2 threads");
+}
+
+/// The liquid step fills its P2G and projected fields in one pass: each must come out exactly
+/// as its own extrapolation, on a tree with jumps (coarse fallbacks, restricted faces) and
+/// two levels of layers.
+#[test]
+fn many_fields_in_one_pass_equal_separate_passes_bit_for_bit() {
+    let tree = sphere_tree(3);
+    let topo = tree.topology();
+    let field = |k: f64| {
+        let mut u = FaceChannel::new("velocity", topo, 0.0);
+        u.fill(topo, |axis, p| {
+            ((p.x * 1.7 * k + p.y * p.z) * (axis as f64 + 0.3)).sin() as f32
+        });
+        u
+    };
+    let bits = |c: &FaceChannel| -> Vec<u32> {
+        (0..topo.num_levels())
+            .flat_map(|l| c.level(l).iter().flatten().map(|v| v.to_bits()))
+            .collect()
+    };
+    let opts = ExtrapolateOptions::default();
+    let known0 = known_faces(&tree, "phi").unwrap();
+    let (mut a, mut b) = (field(1.0), field(-0.6));
+    let (mut ka, mut kb) = (known0.clone(), known0.clone());
+    let sa = extrapolate_faces(topo, &mut a, &mut ka, &opts).unwrap();
+    extrapolate_faces(topo, &mut b, &mut kb, &opts).unwrap();
+    let (mut c, mut d) = (field(1.0), field(-0.6));
+    let mut kc = known0.clone();
+    let sc = extrapolate_faces_many(topo, &mut [&mut c, &mut d], &mut kc, &opts).unwrap();
+    assert!(sa.filled > 0 && sa.layers > 1, "{sa:?}");
+    assert_eq!(sa, sc);
+    assert!(bits(&a) == bits(&c), "the first field differs");
+    assert!(bits(&b) == bits(&d), "the second field differs");
+    assert!(bits(&ka) == bits(&kc), "the known flags differ");
+    assert!(
+        bits(&a) != bits(&b),
+        "the two fields must differ for the test to mean anything"
+    );
+    // No field, or more than MAX_FIELDS, is a named error.
+    let mut k = known0.clone();
+    let e = extrapolate_faces_many(topo, &mut [], &mut k, &opts).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            FlipError::BadParameter {
+                name: "velocities",
+                ..
+            }
+        ),
+        "{e}"
+    );
+    let mut many: Vec<FaceChannel> = (0..=MAX_FIELDS).map(|i| field(i as f64)).collect();
+    let mut refs: Vec<&mut FaceChannel> = many.iter_mut().collect();
+    let e = extrapolate_faces_many(topo, &mut refs, &mut k, &opts).unwrap_err();
+    assert!(e.to_string().contains("velocities"), "{e}");
 }
 
 #[test]

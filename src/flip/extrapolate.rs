@@ -156,8 +156,10 @@ fn normalise(known: &mut FaceChannel, levels: u8, threshold: f32) {
 /// Rebuilds level-of-detail values and flags: restricted velocities, and a flag of 1 on a
 /// level-of-detail face exactly when all 25 fine faces under it are known (the mean of 0/1
 /// flags is 1 only then, exactly, in f64 → f32).
-fn restrict_both(topo: &Topology, velocity: &mut FaceChannel, known: &mut FaceChannel) {
-    velocity.restrict(topo);
+fn restrict_all(topo: &Topology, velocities: &mut [&mut FaceChannel], known: &mut FaceChannel) {
+    for v in velocities.iter_mut() {
+        v.restrict(topo);
+    }
     known.restrict(topo);
     normalise(known, topo.num_levels(), 1.0);
 }
@@ -260,44 +262,74 @@ pub fn extrapolate_faces(
     known: &mut FaceChannel,
     opts: &ExtrapolateOptions,
 ) -> Result<ExtrapolateStats, FlipError> {
+    extrapolate_faces_many(topo, &mut [velocity], known, opts)
+}
+
+/// Most fields one [`extrapolate_faces_many`] call fills.
+pub const MAX_FIELDS: usize = 4;
+
+/// [`extrapolate_faces`] of several face fields that share the known faces (the liquid
+/// step's P2G and projected velocities): which faces a layer fills depends on the flags
+/// alone, so one pass walks the faces, their neighbours and the coarse fallbacks once and
+/// fills every field. Each field ends as [`extrapolate_faces`] alone would leave it
+/// (bit-identical for finite values; a coarse fallback counts as known by its flags, so a
+/// non-finite coarse value spreads instead of being skipped). At most [`MAX_FIELDS`] fields.
+pub fn extrapolate_faces_many(
+    topo: &Topology,
+    velocities: &mut [&mut FaceChannel],
+    known: &mut FaceChannel,
+    opts: &ExtrapolateOptions,
+) -> Result<ExtrapolateStats, FlipError> {
     if opts.layers == 0 {
         return Err(FlipError::BadParameter {
             name: "layers",
             why: "must be at least 1 (faces to fill around the known ones), got 0".into(),
         });
     }
-    check_faces(topo, velocity)?;
+    if velocities.is_empty() || velocities.len() > MAX_FIELDS {
+        return Err(FlipError::BadParameter {
+            name: "velocities",
+            why: format!(
+                "1 to {MAX_FIELDS} fields per extrapolation, got {}",
+                velocities.len()
+            ),
+        });
+    }
+    for v in velocities.iter() {
+        check_faces(topo, v)?;
+    }
     check_faces(topo, known)?;
     normalise(known, topo.num_levels(), 0.5);
     let mut stats = ExtrapolateStats::default();
     for l in (0..topo.num_levels()).rev() {
-        restrict_both(topo, velocity, known);
-        let (filled, layers) = extrapolate_level(topo, l, velocity, known, opts.layers);
+        restrict_all(topo, velocities, known);
+        let (filled, layers) = extrapolate_level(topo, l, velocities, known, opts.layers);
         stats.filled += filled;
         stats.layers = stats.layers.max(layers);
     }
-    restrict_both(topo, velocity, known);
+    restrict_all(topo, velocities, known);
     Ok(stats)
 }
 
 /// The coarser level's face field at the level-`l` lattice point `g`: FaceField's trilinear
 /// interpolation of the nested coarse faces, over the known ones (weights renormalised; the
-/// weights are non-negative, so the value stays within the known values), `None` when none of
-/// them is known.
+/// weights are non-negative, so the value stays within the known values), for every field of
+/// `cv` into `out`; `false` (and `out` untouched) when none of them is known.
 fn coarse_value(
     coarse: &Level,
-    cv: &[FaceBlock],
+    cv: &[&[FaceBlock]],
     ck: &[FaceBlock],
     hint: u32,
     axis: usize,
     g: I64Vec3,
-) -> Option<f64> {
+    out: &mut [f32],
+) -> bool {
     let tc = floor_div3(g, TILE);
     let local = g - tc * TILE;
     // Outside the coarser level's voxels (past the domain), FaceField reads no coarse value.
     let below = (local[axis] == 0).then(|| tc - unit(axis));
     if !has_voxel(coarse, hint, tc) && !below.is_some_and(|b| has_voxel(coarse, hint, b)) {
-        return None;
+        return false;
     }
     let mut w = [[0.0f64; 3]; 3];
     for (d, wd) in w.iter_mut().enumerate() {
@@ -310,7 +342,8 @@ fn coarse_value(
             *wd = [m[0] as f64, m[1] as f64, m[2] as f64];
         }
     }
-    let (mut acc, mut wsum) = (0.0, 0.0);
+    let mut acc = [0.0f64; MAX_FIELDS];
+    let mut wsum = 0.0;
     for (k, &wz) in w[2].iter().enumerate() {
         for (j, &wy) in w[1].iter().enumerate() {
             for (i, &wx) in w[0].iter().enumerate() {
@@ -321,19 +354,29 @@ fn coarse_value(
                 let q = tc + I64Vec3::new(i as i64 - 1, j as i64 - 1, k as i64 - 1);
                 if let Some((t, s)) = owner_global(coarse, hint, axis, q) {
                     if ck[t as usize][s] >= 1.0 {
-                        acc += wt * cv[t as usize][s] as f64;
+                        for (a, f) in acc.iter_mut().zip(cv) {
+                            *a += wt * f[t as usize][s] as f64;
+                        }
                         wsum += wt;
                     }
                 }
             }
         }
     }
-    (wsum > 0.0).then(|| acc / wsum)
+    if wsum > 0.0 {
+        for (o, a) in out.iter_mut().zip(acc) {
+            *o = (a / wsum) as f32;
+        }
+    }
+    wsum > 0.0
 }
 
 /// Slots of a tile's coarse-fallback cache: per axis block, neighbour direction and side, the
 /// 6 × 6 (at most) face coordinates across that direction.
 const GHOSTS: usize = 3 * 3 * 2 * 36;
+
+/// `ghost_of` of a tile without a coarse-fallback cache.
+const NO_GHOSTS: usize = u32::MAX as usize;
 
 /// Cache slot of the neighbour of face `c` (axis block `axis`) one step along `d` by `s`.
 #[inline]
@@ -342,31 +385,44 @@ fn ghost_index(axis: usize, d: usize, s: i64, c: I64Vec3) -> usize {
     ((axis * 3 + d) * 2 + (s > 0) as usize) * 36 + (c[e1] * 6 + c[e2]) as usize
 }
 
-/// Jacobi layers on one level; returns the faces filled and the layers that filled any.
+/// Where a known neighbour's value comes from.
+#[derive(Clone, Copy)]
+enum Source {
+    /// Tile and slot of this level (in the layer's read buffers).
+    Face(u32, usize),
+    /// Slot of the tile's coarse-fallback cache.
+    Ghost(usize),
+}
+
+/// Jacobi layers on one level of every field; returns the faces filled and the layers that
+/// filled any.
 fn extrapolate_level(
     topo: &Topology,
     l: u8,
-    velocity: &mut FaceChannel,
+    velocities: &mut [&mut FaceChannel],
     known: &mut FaceChannel,
     layers: u32,
 ) -> (usize, u32) {
     let level = &topo.levels[l as usize];
     let n = level.len();
+    let nf = velocities.len();
     if n == 0 {
         return (0, 0);
     }
-    // Double buffers of this level: a layer reads `cur` only and writes `next`.
-    let mut cur_v: Vec<FaceBlock> = velocity.level(l).to_vec();
+    // Double buffers of this level: a layer reads `cur` only and writes `next`. The fields
+    // of one tile are adjacent (tile t, field f at t · nf + f).
+    let mut cur_v: Vec<FaceBlock> = (0..n)
+        .flat_map(|t| velocities.iter().map(move |v| v.level(l)[t]))
+        .collect();
     let mut cur_k: Vec<FaceBlock> = known.level(l).to_vec();
     let mut next_v = cur_v.clone();
     let mut next_k = cur_k.clone();
-    let coarse = (l > 0).then(|| {
-        (
-            &topo.levels[l as usize - 1],
-            velocity.level(l - 1),
-            known.level(l - 1),
-        )
-    });
+    let coarse_v: Vec<&[FaceBlock]> = if l > 0 {
+        velocities.iter().map(|v| v.level(l - 1)).collect()
+    } else {
+        Vec::new()
+    };
+    let coarse = (l > 0).then(|| (&topo.levels[l as usize - 1], known.level(l - 1)));
     // Per tile: which upper planes it owns, and whether a face-neighbour tile is missing
     // (only then can a neighbour lookup fall back to the coarser level).
     let owns: Vec<[bool; 3]> = (0..n)
@@ -382,36 +438,62 @@ fn extrapolate_level(
         })
         .collect();
     // The coarse values past the jump do not change during this level's layers: computed once
-    // per tile, NaN where no known coarse face contributes.
-    let ghosts: Vec<[f32; GHOSTS]> = (0..n)
-        .into_par_iter()
-        .map(|t| {
-            let mut out = [f32::NAN; GHOSTS];
-            let Some((cl, cv, ck)) = coarse.filter(|_| at_jump[t]) else {
-                return out;
-            };
-            let origin = level.coords[t] * TILE;
-            for (axis, c) in (0..FACE_BLOCK).map(face_local) {
-                for d in 0..3 {
-                    for s in [-1i64, 1] {
-                        let mut q = c;
-                        q[d] += s;
-                        // A face of the tile's own slots always has an owner (the tile, or its
-                        // +axis neighbour for slot 5): only steps out of the block can miss.
-                        let inside = (0..3).all(|e| (0..=4 + (e == axis) as i64).contains(&q[e]));
-                        if !inside && owner(level, t as u32, axis, q).is_none() {
-                            if let Some(v) =
-                                coarse_value(cl, cv, ck, level.parent[t], axis, origin + q)
-                            {
-                                out[ghost_index(axis, d, s, c)] = v as f32;
+    // per tile at a jump (`ghost_of` its index there), with a flag per slot saying whether a
+    // known coarse face contributes; values of tile g, field f, slot s at
+    // (g · nf + f) · GHOSTS + s.
+    let mut ghost_of = vec![NO_GHOSTS as u32; n];
+    let mut jumps = 0u32;
+    for (t, &j) in at_jump.iter().enumerate() {
+        if j {
+            ghost_of[t] = jumps;
+            jumps += 1;
+        }
+    }
+    let jump_tiles: Vec<usize> = (0..n).filter(|&t| at_jump[t]).collect();
+    let mut ghost_v = vec![0.0f32; jump_tiles.len() * nf * GHOSTS];
+    let mut ghost_k = vec![false; jump_tiles.len() * GHOSTS];
+    if let Some((cl, ck)) = coarse {
+        ghost_v
+            .par_chunks_mut(nf * GHOSTS)
+            .zip(ghost_k.par_chunks_mut(GHOSTS))
+            .zip(jump_tiles.par_iter())
+            .for_each(|((gv, gk), &t)| {
+                let origin = level.coords[t] * TILE;
+                let mut vals = [0.0f32; MAX_FIELDS];
+                for (axis, c) in (0..FACE_BLOCK).map(face_local) {
+                    for d in 0..3 {
+                        for s in [-1i64, 1] {
+                            let mut q = c;
+                            q[d] += s;
+                            // A face of the tile's own slots always has an owner (the tile, or
+                            // its +axis neighbour for slot 5): only steps out of the block can
+                            // miss.
+                            let inside =
+                                (0..3).all(|e| (0..=4 + (e == axis) as i64).contains(&q[e]));
+                            if inside || owner(level, t as u32, axis, q).is_some() {
+                                continue;
+                            }
+                            let gi = ghost_index(axis, d, s, c);
+                            let out = &mut vals[..nf];
+                            if coarse_value(
+                                cl,
+                                &coarse_v,
+                                ck,
+                                level.parent[t],
+                                axis,
+                                origin + q,
+                                out,
+                            ) {
+                                gk[gi] = true;
+                                for (f, &v) in out.iter().enumerate() {
+                                    gv[f * GHOSTS + gi] = v;
+                                }
                             }
                         }
                     }
                 }
-            }
-            out
-        })
-        .collect();
+            });
+    }
     let (mut filled, mut done) = (0usize, 0u32);
     for layer in 1..=layers {
         let any_known: Vec<bool> = cur_k
@@ -419,11 +501,11 @@ fn extrapolate_level(
             .map(|b| b.iter().any(|&k| k >= 1.0))
             .collect();
         let count: usize = next_v
-            .par_iter_mut()
+            .par_chunks_mut(nf)
             .zip(next_k.par_iter_mut())
             .enumerate()
             .map(|(t, (nv, nk))| {
-                *nv = cur_v[t];
+                nv.copy_from_slice(&cur_v[t * nf..(t + 1) * nf]);
                 *nk = cur_k[t];
                 let active = at_jump[t]
                     || level.neighbors[t]
@@ -432,8 +514,9 @@ fn extrapolate_level(
                 if !active {
                     return 0;
                 }
+                let g = ghost_of[t] as usize;
                 let t = t as u32;
-                let (vt, kt) = (&cur_v[t as usize], &cur_k[t as usize]);
+                let kt = &cur_k[t as usize];
                 let mut filled = 0;
                 for axis in 0..3 {
                     // Slots per dimension and strides of this axis block (x fastest).
@@ -457,37 +540,56 @@ fn extrapolate_level(
                                     continue;
                                 }
                                 let c = I64Vec3::new(x, y, z);
-                                let (mut sum, mut m) = (0.0f64, 0u32);
+                                let mut sources = [Source::Ghost(0); 6];
+                                let mut m = 0usize;
                                 for d in 0..3 {
                                     for s in [-1i64, 1] {
                                         let q = c[d] + s;
-                                        let value = if (0..=top[d]).contains(&q) {
+                                        let source = if (0..=top[d]).contains(&q) {
                                             let j = (i as i64 + s * stride[d]) as usize;
-                                            (kt[j] >= 1.0).then(|| vt[j] as f64)
+                                            (kt[j] >= 1.0).then_some(Source::Face(t, j))
                                         } else {
                                             let mut q3 = c;
                                             q3[d] = q;
                                             match owner(level, t, axis, q3) {
                                                 Some((o, j)) => (cur_k[o as usize][j] >= 1.0)
-                                                    .then(|| cur_v[o as usize][j] as f64),
-                                                None => {
-                                                    let g = ghosts[t as usize]
-                                                        [ghost_index(axis, d, s, c)];
-                                                    (!g.is_nan()).then_some(g as f64)
+                                                    .then_some(Source::Face(o, j)),
+                                                // Past a jump, the coarse fallback; at the
+                                                // domain's edge (no cache), nothing.
+                                                None if g != NO_GHOSTS => {
+                                                    let gi = ghost_index(axis, d, s, c);
+                                                    ghost_k[g * GHOSTS + gi]
+                                                        .then_some(Source::Ghost(gi))
                                                 }
+                                                None => None,
                                             }
                                         };
-                                        if let Some(v) = value {
-                                            sum += v;
+                                        if let Some(src) = source {
+                                            sources[m] = src;
                                             m += 1;
                                         }
                                     }
                                 }
-                                if m > 0 {
-                                    nv[i] = (sum / m as f64) as f32;
-                                    nk[i] = 1.0;
-                                    filled += 1;
+                                if m == 0 {
+                                    continue;
                                 }
+                                // Each field's mean, summed in the neighbours' order.
+                                for (f, out) in nv.iter_mut().enumerate() {
+                                    let mut sum = 0.0f64;
+                                    for src in &sources[..m] {
+                                        sum += match *src {
+                                            Source::Face(o, j) => {
+                                                cur_v[o as usize * nf + f][j] as f64
+                                            }
+                                            Source::Ghost(gi) => {
+                                                ghost_v[(g * nf + f) * GHOSTS + gi] as f64
+                                            }
+                                        };
+                                    }
+                                    out[i] = (sum / m as f64) as f32;
+                                }
+                                nk[i] = 1.0;
+                                filled += 1;
                             }
                         }
                     }
@@ -505,16 +607,23 @@ fn extrapolate_level(
     }
     // Beyond the layers: zero (mirrors and level-of-detail faces are rebuilt by restrict).
     cur_v
-        .par_iter_mut()
+        .par_chunks_mut(nf)
         .zip(cur_k.par_iter())
-        .for_each(|(v, k)| {
-            for (v, &k) in v.iter_mut().zip(k.iter()) {
-                if k < 1.0 {
-                    *v = 0.0;
+        .for_each(|(vs, k)| {
+            for v in vs.iter_mut() {
+                for (v, &k) in v.iter_mut().zip(k.iter()) {
+                    if k < 1.0 {
+                        *v = 0.0;
+                    }
                 }
             }
         });
-    velocity.level_mut(l).copy_from_slice(&cur_v);
+    for (f, vel) in velocities.iter_mut().enumerate() {
+        vel.level_mut(l)
+            .par_iter_mut()
+            .enumerate()
+            .for_each(|(t, b)| *b = cur_v[t * nf + f]);
+    }
     known.level_mut(l).copy_from_slice(&cur_k);
     (filled, done)
 }

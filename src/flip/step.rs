@@ -10,7 +10,9 @@
 
 use std::time::Instant;
 
-use super::extrapolate::{extrapolate_faces, known_faces, mark_spray_faces, ExtrapolateOptions};
+use super::extrapolate::{
+    extrapolate_faces, extrapolate_faces_many, known_faces, mark_spray_faces, ExtrapolateOptions,
+};
 use super::refine::{refine_tree_with, ColliderRefine, VoxelVote};
 
 /// Faces reached by particles away from the liquid and the solids keep the particles'
@@ -447,8 +449,6 @@ impl LiquidState {
                 pic.level_mut(l)[i][s] = 1.0;
             }
             pic.restrict(topo);
-            let mut k = known.clone();
-            extrapolate_faces(topo, old, &mut k, &ext)?;
             times.extrapolate += t0.elapsed().as_secs_f64();
             Some(pic)
         } else {
@@ -472,9 +472,13 @@ impl LiquidState {
             times.viscosity += t0.elapsed().as_secs_f64();
         }
 
+        // The new and the old field share the known faces: one pass fills both.
         let t0 = Instant::now();
         let mut k = known;
-        extrapolate_faces(topo, &mut u, &mut k, &ext)?;
+        match old.as_mut() {
+            Some(old) => extrapolate_faces_many(topo, &mut [&mut u, old], &mut k, &ext)?,
+            None => extrapolate_faces(topo, &mut u, &mut k, &ext)?,
+        };
         times.extrapolate += t0.elapsed().as_secs_f64();
 
         let transfer = match params.transfer {
