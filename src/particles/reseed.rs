@@ -328,6 +328,11 @@ pub fn reseed(
         stats.thinned_voxels += p.stats.thinned_voxels;
         stats.rejected_subcells += p.stats.rejected_subcells;
     }
+    // Nothing added or deleted: every plan keeps its voxels' particles in order, so the
+    // storage and its blocking stay as they are (no gather of every column).
+    if stats.added == 0 && stats.deleted == 0 {
+        return Ok(stats);
+    }
     let total = n_old + stats.added - stats.deleted;
     if total > MAX_PARTICLES || n_old + stats.added >= NEW as usize {
         return Err(ParticleError::TooMany {
