@@ -1,7 +1,8 @@
 //! Velocity extrapolation on the MAC faces of the tile tree: after P2G and the pressure
 //! projection only faces next to liquid hold meaningful velocities, but G2P and the advection
 //! read the grid interpolant up to a few voxels into the air. This module owns which faces are
-//! known ([`known_faces`]) and the layer-by-layer fill of the others ([`extrapolate_faces`]).
+//! known ([`known_faces`]) and the layer-by-layer fill of the others ([`extrapolate_faces`];
+//! several fields that share the known faces in one pass with [`extrapolate_faces_many`]).
 //!
 //! Each level is extrapolated on its own face lattice (`layers` counts that level's voxels),
 //! finest level first: a face whose neighbour position has no tile at its level reads the
