@@ -59,18 +59,7 @@ impl<T: Scalar> Clone for SegmentedMatrix<T> {
     /// The clone starts without the band form (it is rebuilt on its first SpMV), so a clone
     /// whose values are then changed in place never runs on stale bands.
     fn clone(&self) -> Self {
-        Self::from_raw(
-            self.rows.clone(),
-            self.cols.clone(),
-            self.block_row_ptr.clone(),
-            self.block_col.clone(),
-            self.block_entry.clone(),
-            self.block_lptr.clone(),
-            self.local_ptr.clone(),
-            self.local_col.clone(),
-            self.local_row.clone(),
-            self.values.clone(),
-        )
+        self.with_values(self.values.clone())
     }
 }
 
@@ -713,6 +702,17 @@ impl<T: Scalar> SegmentedMatrix<T> {
 
     /// The matrix with values converted to another scalar type.
     pub fn convert<U: Scalar>(&self) -> SegmentedMatrix<U> {
+        self.with_values(
+            self.values
+                .par_iter()
+                .map(|v| U::from_f64(v.to_f64()))
+                .collect(),
+        )
+    }
+
+    /// This matrix's structure (copied, without the band form) with `values` in its entry
+    /// order.
+    fn with_values<U: Scalar>(&self, values: Vec<U>) -> SegmentedMatrix<U> {
         SegmentedMatrix::from_raw(
             self.rows.clone(),
             self.cols.clone(),
@@ -723,10 +723,7 @@ impl<T: Scalar> SegmentedMatrix<T> {
             self.local_ptr.clone(),
             self.local_col.clone(),
             self.local_row.clone(),
-            self.values
-                .par_iter()
-                .map(|v| U::from_f64(v.to_f64()))
-                .collect(),
+            values,
         )
     }
 
