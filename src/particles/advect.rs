@@ -1,12 +1,12 @@
 //! Advection through the grid interpolant with CFL substeps, and projection out of colliders.
 
-use super::sample::FaceField;
-use super::storage::Particles;
+use super::sample::{FaceField, TileCache, CACHE_FIELDS};
+use super::storage::{split_lengths, Particles};
 use super::transfer::max_face_speed;
 use super::ParticleError;
 use crate::math::DVec3;
 use crate::tree::face::FaceChannel;
-use crate::tree::Topology;
+use crate::tree::{TileId, Topology};
 use rayon::prelude::*;
 
 /// Time integration of `dx/dt = u(x)` within one substep.
@@ -58,7 +58,12 @@ pub struct AdvectStats {
 /// A collider given as a signed distance function (negative inside the solid).
 pub type Sdf<'a> = &'a (dyn Fn(DVec3) -> f64 + Sync);
 
-const CHUNK: usize = 2048;
+/// Tiles with fewer particles sample without a cache (filling it costs about as much as
+/// sampling a few dozen particles through the tree).
+const CACHE_MIN_PARTICLES: usize = 32;
+/// Voxels cached around a tile: a particle may travel a few voxels over the substeps and
+/// still sample from the cache.
+const CACHE_RADIUS: i64 = 3;
 
 /// Moves the particles through the velocity field `velocity` (the interpolant of
 /// [`FaceField`]) for time `dt`, in substeps at the CFL number of `opts` measured on the
@@ -108,12 +113,33 @@ pub fn advect(
     let ds = dt / substeps as f64;
     let margin = opts.collider_margin * h;
     let scheme = opts.scheme;
-    let projected: usize = particles
-        .positions_mut()
-        .par_chunks_mut(CHUNK)
+    // Tile by tile (the particles are blocked): a tile with enough particles samples from a
+    // dense copy of the faces around it, the others and the points that leave it ask the
+    // sampler; both give the same bits.
+    let b = particles.blocking_for(topo)?;
+    let tiles: Vec<(TileId, usize)> = (0..topo.num_levels())
+        .flat_map(|l| topo.level_tiles(l))
+        .map(|id| (id, b.tile(id).len()))
+        .collect();
+    let slices = split_lengths(particles.positions_mut(), tiles.iter().map(|t| t.1));
+    let projected: usize = slices
+        .into_par_iter()
+        .zip(tiles.par_iter())
         .map_init(
-            || field.sampler(),
-            |s, chunk| {
+            || (field.sampler(), TileCache::new()),
+            |(s, cache), (chunk, &(id, len))| {
+                let cached = len >= CACHE_MIN_PARTICLES;
+                if cached {
+                    cache.fill([Some(&mut *s), None, None], id, CACHE_RADIUS);
+                }
+                let mut out = [DVec3::ZERO; CACHE_FIELDS];
+                let mut sample = |x: DVec3| {
+                    if cached && cache.sample(x, &mut out) {
+                        out[0]
+                    } else {
+                        s.sample(x)
+                    }
+                };
                 let mut projected = 0;
                 for p in chunk.iter_mut() {
                     let mut x = p.as_dvec3();
@@ -123,13 +149,13 @@ pub fn advect(
                     for _ in 0..substeps {
                         x = match scheme {
                             Scheme::Rk2 => {
-                                let k1 = s.sample(x);
-                                x + s.sample(x + 0.5 * ds * k1) * ds
+                                let k1 = sample(x);
+                                x + sample(x + 0.5 * ds * k1) * ds
                             }
                             Scheme::Rk3 => {
-                                let k1 = s.sample(x);
-                                let k2 = s.sample(x + 0.5 * ds * k1);
-                                let k3 = s.sample(x + 0.75 * ds * k2);
+                                let k1 = sample(x);
+                                let k2 = sample(x + 0.5 * ds * k1);
+                                let k3 = sample(x + 0.75 * ds * k2);
                                 x + (2.0 * k1 + 3.0 * k2 + 4.0 * k3) * (ds / 9.0)
                             }
                         };

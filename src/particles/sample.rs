@@ -188,9 +188,6 @@ impl FaceSampler<'_> {
             base[d] = f;
             t[d] = y - f as f64;
         }
-        let mut val = 0.0;
-        let mut g = DVec3::ZERO;
-        let want = grad.is_some();
         // Fast path: all 8 faces in one existing tile (about 2 stencils in 3), read directly.
         let tc = floor_div3(base, TILE);
         let local = base - tc * TILE;
@@ -227,36 +224,7 @@ impl FaceSampler<'_> {
                 }
             }
         }
-        for k in 0..2 {
-            let (wz, dz) = if k == 0 {
-                (1.0 - t.z, -1.0)
-            } else {
-                (t.z, 1.0)
-            };
-            for j in 0..2 {
-                let (wy, dy) = if j == 0 {
-                    (1.0 - t.y, -1.0)
-                } else {
-                    (t.y, 1.0)
-                };
-                for i in 0..2 {
-                    let (wx, dx) = if i == 0 {
-                        (1.0 - t.x, -1.0)
-                    } else {
-                        (t.x, 1.0)
-                    };
-                    let v = vals[(k * 4 + j * 2 + i) as usize];
-                    val += wx * wy * wz * v;
-                    if want {
-                        g += DVec3::new(dx * wy * wz, wx * dy * wz, wx * wy * dz) * v;
-                    }
-                }
-            }
-        }
-        if let Some(out) = grad {
-            *out = g;
-        }
-        val
+        blend(t, &vals, grad)
     }
 
     fn eval(&mut self, s: u8, p: DVec3, grad: Option<&mut [DVec3; 3]>) -> DVec3 {
@@ -343,5 +311,423 @@ impl FaceSampler<'_> {
     ) -> DVec3 {
         let s = self.level_at(id, voxel, p);
         self.eval(s, p, grad)
+    }
+}
+
+/// The trilinear blend of a stencil's 8 values (`vals[i + 2j + 4k]`) at fractions `t`, and
+/// with `grad` its gradient in voxel units. The one place the blend is written, so the cached
+/// and the uncached samplers give the same bits.
+#[inline(always)]
+fn blend(t: DVec3, vals: &[f64; 8], grad: Option<&mut DVec3>) -> f64 {
+    let mut val = 0.0;
+    let mut g = DVec3::ZERO;
+    let want = grad.is_some();
+    for k in 0..2 {
+        let (wz, dz) = if k == 0 {
+            (1.0 - t.z, -1.0)
+        } else {
+            (t.z, 1.0)
+        };
+        for j in 0..2 {
+            let (wy, dy) = if j == 0 {
+                (1.0 - t.y, -1.0)
+            } else {
+                (t.y, 1.0)
+            };
+            for i in 0..2 {
+                let (wx, dx) = if i == 0 {
+                    (1.0 - t.x, -1.0)
+                } else {
+                    (t.x, 1.0)
+                };
+                let v = vals[k * 4 + j * 2 + i];
+                val += wx * wy * wz * v;
+                if want {
+                    g += DVec3::new(dx * wy * wz, wx * dy * wz, wx * wy * dz) * v;
+                }
+            }
+        }
+    }
+    if let Some(out) = grad {
+        *out = g;
+    }
+    val
+}
+
+/// Most fields one [`TileCache`] holds (G2P's new, old and PIC-weight fields).
+pub(crate) const CACHE_FIELDS: usize = 3;
+
+/// A dense copy of the level-`l` face fields around one level-`l` tile, `r` voxels past each
+/// side, so the particles of the tile sample them without tile lookups, coarse fallbacks or
+/// point location: the particles are blocked by leaf tile, and most of their samples (the
+/// RK2 midpoints and several substeps of the advection, every G2P sample) stay near it.
+///
+/// A cached sample is bit-for-bit the sample of [`FaceSampler`]: the values are the ones its
+/// stencils read ([`FaceSampler::face_value`], the same-level tiles' slots; slot 5 of a tile
+/// is read from the next tile's slot 0, equal where the mirrors are in sync, as after
+/// [`FaceChannel::restrict`], and as the uncached sampler's two stencil paths already assume),
+/// and the blend is the same code ([`blend`]). Points whose sampling level would differ, or
+/// whose stencil leaves the box, are answered by `None` (the caller asks the sampler).
+pub(crate) struct TileCache {
+    level: u8,
+    /// Lattice points per dimension (`6 + 2r`).
+    n: i64,
+    /// Global level-`level` lattice coordinate of the box's first point.
+    lo: I64Vec3,
+    nf: usize,
+    /// `[field][axis][z][y][x]`, `n³` per field and axis (f64: a coarse fallback is an
+    /// interpolated value, which the sampler does not round to f32).
+    vals: Vec<f64>,
+    /// Per voxel of the box (`n − 1` per dimension): the voxel and its 26 neighbours are
+    /// level-`level` leaves sampled at their own level (no finer neighbour), so a point
+    /// located anywhere within one voxel of it samples this level (see [`TileCache::sample`]).
+    ok: Vec<bool>,
+    raw: Vec<bool>,
+    origin: DVec3,
+    h: f64,
+}
+
+impl TileCache {
+    pub(crate) fn new() -> Self {
+        Self {
+            level: 0,
+            n: 0,
+            lo: I64Vec3::ZERO,
+            nf: 0,
+            vals: Vec::new(),
+            ok: Vec::new(),
+            raw: Vec::new(),
+            origin: DVec3::ZERO,
+            h: 1.0,
+        }
+    }
+
+    /// Fills the cache for tile `id` with the fields of the given samplers (all on the same
+    /// topology; field f is the f-th `Some`), `r` voxels (1 to 5) around the tile.
+    pub(crate) fn fill(
+        &mut self,
+        samplers: [Option<&mut FaceSampler<'_>>; CACHE_FIELDS],
+        id: TileId,
+        r: i64,
+    ) {
+        debug_assert!((1..=5).contains(&r));
+        let mut samplers = samplers.into_iter().flatten();
+        let Some(first) = samplers.next() else {
+            self.nf = 0;
+            self.n = 0;
+            return;
+        };
+        let topo = first.field.topo;
+        let level = &topo.levels[id.level as usize];
+        let t = id.index as usize;
+        let spec = topo.spec();
+        let n = 6 + 2 * r;
+        let tile_origin = level.coords[t] * TILE;
+        self.level = id.level;
+        self.n = n;
+        self.lo = tile_origin - I64Vec3::splat(r);
+        let mut list: [Option<&mut FaceSampler<'_>>; CACHE_FIELDS] = [Some(first), None, None];
+        for (slot, s) in list.iter_mut().skip(1).zip(samplers) {
+            *slot = Some(s);
+        }
+        self.nf = list.iter().filter(|s| s.is_some()).count();
+        self.h = spec.voxel_size(id.level);
+        self.origin = spec.origin;
+        let n3 = (n * n * n) as usize;
+        self.vals.resize(self.nf * 3 * n3, 0.0);
+        let nb = &level.neighbors[t];
+        for (f, s) in list.iter_mut().flatten().enumerate() {
+            let blocks = s.field.faces.level(id.level);
+            for axis in 0..3 {
+                let out = &mut self.vals[(f * 3 + axis) * n3..(f * 3 + axis + 1) * n3];
+                let mut k = 0;
+                for z in 0..n {
+                    for y in 0..n {
+                        for x in 0..n {
+                            let c = I64Vec3::new(x, y, z) - I64Vec3::splat(r);
+                            let d = floor_div3(c, TILE);
+                            let m = nb[crate::tree::neighbor_slot(d)];
+                            out[k] = if m != NONE {
+                                let lc = c - d * TILE;
+                                blocks[m as usize][face_index(axis, lc.x, lc.y, lc.z)] as f64
+                            } else {
+                                // Interpolated coarse values are not f32: keep all their bits.
+                                s.face_value(id.level, axis, tile_origin + c)
+                            };
+                            k += 1;
+                        }
+                    }
+                }
+            }
+        }
+        // Voxels sampled at this level: leaves of a same-level tile with no finer neighbour.
+        let nv = n - 1;
+        self.raw.clear();
+        for z in 0..nv {
+            for y in 0..nv {
+                for x in 0..nv {
+                    let c = I64Vec3::new(x, y, z) - I64Vec3::splat(r);
+                    let d = floor_div3(c, TILE);
+                    let m = nb[crate::tree::neighbor_slot(d)];
+                    let ok = m != NONE && {
+                        let lc = c - d * TILE;
+                        let v = crate::math::voxel_index(lc.x, lc.y, lc.z);
+                        (level.child_mask[m as usize] | level.near_finer[m as usize]) >> v & 1 == 0
+                    };
+                    self.raw.push(ok);
+                }
+            }
+        }
+        self.ok.clear();
+        self.ok.resize((nv * nv * nv) as usize, false);
+        for z in 1..nv - 1 {
+            for y in 1..nv - 1 {
+                for x in 1..nv - 1 {
+                    let all = (-1..=1).all(|dz| {
+                        (-1..=1).all(|dy| {
+                            (-1..=1).all(|dx| {
+                                self.raw[(((z + dz) * nv + y + dy) * nv + x + dx) as usize]
+                            })
+                        })
+                    });
+                    self.ok[((z * nv + y) * nv + x) as usize] = all;
+                }
+            }
+        }
+    }
+
+    /// Position `p` in the level's voxel units, as [`FaceSampler`] computes it.
+    #[inline(always)]
+    fn units(&self, p: DVec3) -> DVec3 {
+        (p - self.origin) / self.h
+    }
+
+    /// The box voxel of `x` if it lies one voxel inside the box (so every stencil of a point
+    /// in it fits), else `None` (also for non-finite `x`).
+    #[inline(always)]
+    fn inner_voxel(&self, x: DVec3) -> Option<I64Vec3> {
+        let lo = self.lo.as_dvec3() + DVec3::ONE;
+        let hi = lo + DVec3::splat((self.n - 4) as f64 + 1.0);
+        // Comparisons fail for NaN, so only finite points pass.
+        if x.x >= lo.x && x.y >= lo.y && x.z >= lo.z && x.x < hi.x && x.y < hi.y && x.z < hi.z {
+            Some(I64Vec3::new(floor_i64(x.x), floor_i64(x.y), floor_i64(x.z)) - self.lo)
+        } else {
+            None
+        }
+    }
+
+    /// The cached fields at level-unit position `x` into `out[..nf]`.
+    #[inline(always)]
+    fn blend_all(&self, x: DVec3, out: &mut [DVec3; CACHE_FIELDS]) {
+        let n = self.n;
+        let n3 = (n * n * n) as usize;
+        for axis in 0..3 {
+            let mut base = I64Vec3::ZERO;
+            let mut t = DVec3::ZERO;
+            for d in 0..3 {
+                let y = if d == axis { x[d] } else { x[d] - 0.5 };
+                let f = floor_i64(y);
+                base[d] = f;
+                t[d] = y - f as f64;
+            }
+            let b = base - self.lo;
+            let i0 = ((b.z * n + b.y) * n + b.x) as usize;
+            let (sy, sz) = (n as usize, (n * n) as usize);
+            for (f, o) in out.iter_mut().enumerate().take(self.nf) {
+                let blk = &self.vals[(f * 3 + axis) * n3..(f * 3 + axis + 1) * n3];
+                let vals = [
+                    blk[i0],
+                    blk[i0 + 1],
+                    blk[i0 + sy],
+                    blk[i0 + sy + 1],
+                    blk[i0 + sz],
+                    blk[i0 + sz + 1],
+                    blk[i0 + sz + sy],
+                    blk[i0 + sz + sy + 1],
+                ];
+                o[axis] = blend(t, &vals, None);
+            }
+        }
+    }
+
+    /// [`FaceSampler::sample`] of every cached field at `p`, located by the cache: `Some`
+    /// only where the point's voxel and its neighbours are this level's leaves sampled at this
+    /// level (point location may round to a neighbouring voxel; it samples here too).
+    #[inline]
+    pub(crate) fn sample(&self, p: DVec3, out: &mut [DVec3; CACHE_FIELDS]) -> bool {
+        let x = self.units(p);
+        let Some(q) = self.inner_voxel(x) else {
+            return false;
+        };
+        let nv = self.n - 1;
+        if !self.ok[((q.z * nv + q.y) * nv + q.x) as usize] {
+            return false;
+        }
+        self.blend_all(x, out);
+        true
+    }
+
+    /// [`FaceSampler::sample_in`] (no gradient) of every cached field at `p` in leaf voxel
+    /// `voxel` of the cached tile: `false` where that voxel samples a finer level or the
+    /// stencil leaves the box.
+    #[inline]
+    pub(crate) fn sample_in(
+        &self,
+        field: &FaceField<'_>,
+        id: TileId,
+        voxel: u8,
+        p: DVec3,
+        out: &mut [DVec3; CACHE_FIELDS],
+    ) -> bool {
+        if id.level != self.level || field.sample_level(id, voxel) != id.level {
+            return false;
+        }
+        let x = self.units(p);
+        if self.inner_voxel(x).is_none() {
+            return false;
+        }
+        self.blend_all(x, out);
+        true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tree::{TileTree, TreeSpec};
+
+    /// 2×2×2 level-0 tiles (h0 = 1); level 1 within 3 of the centre, level 2 within 0.6 of
+    /// (5, 5, 4): same-level neighbours, jumps 0→1 and 1→2, and the domain's edge.
+    fn tree() -> TileTree {
+        let spec = TreeSpec::new(DVec3::ZERO, 1.0, 3).unwrap();
+        let tiles: Vec<I64Vec3> = (0..8)
+            .map(|i| I64Vec3::new(i & 1, i >> 1 & 1, i >> 2))
+            .collect();
+        TileTree::build(spec, &tiles, |v| {
+            (v.level == 0 && (v.centre - DVec3::splat(5.0)).length() < 3.0)
+                || (v.level == 1 && (v.centre - DVec3::new(5.0, 5.0, 4.0)).length() < 0.6)
+        })
+        .unwrap()
+    }
+
+    fn channel(topo: &Topology, k: f64) -> FaceChannel {
+        let mut u = FaceChannel::new("u", topo, 0.0);
+        u.fill(topo, |a, x| {
+            ((x.x * k).sin() + x.y * x.z * 0.1 + (x.z * 1.7).cos() * a as f64) as f32
+        });
+        u.restrict(topo);
+        u
+    }
+
+    /// Deterministic pseudo-random numbers in [0, 1).
+    fn rng(seed: u64) -> impl FnMut() -> f64 {
+        let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
+
+    #[test]
+    fn cached_samples_equal_the_sampler_bit_for_bit() {
+        let t = tree();
+        let topo = t.topology();
+        let (u, w, c) = (channel(topo, 1.3), channel(topo, 0.4), channel(topo, 2.9));
+        let fields = [
+            FaceField::new(topo, &u).unwrap(),
+            FaceField::new(topo, &w).unwrap(),
+            FaceField::new(topo, &c).unwrap(),
+        ];
+        let mut s: Vec<FaceSampler<'_>> = fields.iter().map(|f| f.sampler()).collect();
+        let mut cache = TileCache::new();
+        let mut next = rng(7);
+        let (mut hits, mut misses, mut hits_in) = (0usize, 0usize, 0usize);
+        let spec = *topo.spec();
+        for l in 0..topo.num_levels() {
+            let h = spec.voxel_size(l);
+            for id in topo.level_tiles(l) {
+                let o = spec.origin + topo.tile_origin_voxel(id).unwrap().as_dvec3() * h;
+                let [a, b, cc] = &mut s[..] else {
+                    unreachable!()
+                };
+                cache.fill([Some(a), Some(b), Some(cc)], id, 3);
+                // Random points up to 4 voxels around the tile, and lattice points (voxel
+                // corners, where location rounds either way).
+                let mut pts: Vec<DVec3> = (0..300)
+                    .map(|_| o + DVec3::new(next(), next(), next()) * (13.0 * h) - 4.0 * h)
+                    .collect();
+                pts.extend((0..60).map(|_| {
+                    let k = |r: f64| (r * 13.0).floor() - 4.0;
+                    o + DVec3::new(k(next()), k(next()), k(next())) * h
+                }));
+                let mut out = [DVec3::ZERO; CACHE_FIELDS];
+                for &p in &pts {
+                    if cache.sample(p, &mut out) {
+                        hits += 1;
+                        for (f, sf) in s.iter_mut().enumerate() {
+                            let want = sf.sample(p);
+                            assert_eq!(
+                                out[f].to_array().map(f64::to_bits),
+                                want.to_array().map(f64::to_bits),
+                                "field {f} at {p} in {id:?}: {} vs {want}",
+                                out[f]
+                            );
+                        }
+                    } else {
+                        misses += 1;
+                    }
+                }
+                // G2P's query: points in the tile's own leaf voxels, radius 1.
+                let [a, b, cc] = &mut s[..] else {
+                    unreachable!()
+                };
+                cache.fill([Some(a), Some(b), Some(cc)], id, 1);
+                for _ in 0..200 {
+                    let p = o + DVec3::new(next(), next(), next()) * (5.0 * h);
+                    let Some((lid, v)) = topo.locate(p) else {
+                        continue;
+                    };
+                    if lid != id {
+                        continue;
+                    }
+                    if cache.sample_in(&fields[0], id, v, p, &mut out) {
+                        hits_in += 1;
+                        for (f, sf) in s.iter_mut().enumerate() {
+                            let want = sf.sample_in(id, v, p, None);
+                            assert_eq!(
+                                out[f].to_array().map(f64::to_bits),
+                                want.to_array().map(f64::to_bits),
+                                "field {f} at {p} in {id:?} voxel {v}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+        // Both answers occur: the cache serves most points, the jumps and edges fall back.
+        assert!(
+            hits > 10_000 && misses > 5_000,
+            "{hits} hits, {misses} misses"
+        );
+        assert!(hits_in > 5_000, "{hits_in}");
+    }
+
+    #[test]
+    fn an_empty_cache_answers_nothing() {
+        let t = tree();
+        let topo = t.topology();
+        let u = channel(topo, 1.0);
+        let f = FaceField::new(topo, &u).unwrap();
+        let mut s = f.sampler();
+        let mut cache = TileCache::new();
+        let mut out = [DVec3::ZERO; CACHE_FIELDS];
+        assert!(!cache.sample(DVec3::splat(5.0), &mut out));
+        let id = TileId::new(1, 0);
+        cache.fill([Some(&mut s), None, None], id, 2);
+        cache.fill([None, None, None], id, 2);
+        assert!(!cache.sample(DVec3::splat(5.0), &mut out));
+        assert!(!cache.sample(DVec3::NAN, &mut out));
     }
 }

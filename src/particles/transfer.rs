@@ -2,7 +2,7 @@
 //! (G2P) updates: PIC, FLIP with a blend ratio, APIC.
 
 use super::reblock::floor_i64;
-use super::sample::{check_faces, FaceField};
+use super::sample::{check_faces, FaceField, TileCache, CACHE_FIELDS};
 use super::storage::{split_lengths, Blocking, Particles, AFFINE};
 use super::ParticleError;
 use crate::math::{floor_div3, voxel_index, voxel_local, DVec3, I64Vec3, Vec3, TILE, TILE_VOXELS};
@@ -36,6 +36,9 @@ pub enum Transfer {
 }
 
 const FULL: u128 = (1u128 << TILE_VOXELS) - 1;
+
+/// Tiles with fewer particles in G2P sample without a cache (see `advect`'s own threshold).
+const G2P_CACHE_MIN_PARTICLES: usize = 32;
 
 /// Local coordinate `q` (each component in −1..=5, relative to the tile) to the index of the
 /// 7³ neighbourhood buffer.
@@ -335,15 +338,37 @@ pub fn g2p_with_pic(
                         new_field.sampler(),
                         old_field.as_ref().map(|f| f.sampler()),
                         pic_field.as_ref().map(|f| f.sampler()),
+                        TileCache::new(),
                     )
                 },
-                |(sn, so, sc), ((vs, os), &(id, _))| {
+                |(sn, so, sc, cache), ((vs, os), &(id, len))| {
                     let r0 = b.tile(id).start;
+                    // A tile with enough particles reads every field from one dense copy of
+                    // the faces around it (same bits as the samplers, one stencil set-up for
+                    // all fields).
+                    let cached = !apic && len >= G2P_CACHE_MIN_PARTICLES;
+                    if cached {
+                        cache.fill([Some(&mut *sn), so.as_mut(), sc.as_mut()], id, 1);
+                    }
+                    let mut out = [DVec3::ZERO; CACHE_FIELDS];
                     for v in 0..TILE_VOXELS {
                         for i in b.voxel(id, v) {
                             let p = pos[i].as_dvec3();
                             let k = i - r0;
-                            if apic {
+                            if cached && cache.sample_in(&new_field, id, v as u8, p, &mut out) {
+                                let u = out[0];
+                                vs[k] = if so.is_some() {
+                                    let flip = vs[k].as_dvec3() + u - out[1];
+                                    let r = if sc.is_some() {
+                                        (DVec3::ONE - out[2].clamp(DVec3::ZERO, DVec3::ONE)) * ratio
+                                    } else {
+                                        DVec3::splat(ratio)
+                                    };
+                                    (flip * r + u * (DVec3::ONE - r)).as_vec3()
+                                } else {
+                                    u.as_vec3()
+                                };
+                            } else if apic {
                                 let mut g = [DVec3::ZERO; 3];
                                 let u = sn.sample_in(id, v as u8, p, Some(&mut g));
                                 vs[k] = u.as_vec3();
