@@ -546,6 +546,48 @@ fn colliders_keep_particles_outside() {
     assert!(projected > 500, "{projected}");
 }
 
+/// A particle that crosses a wall is reflected back as far as it went in, so the slab that
+/// crossed keeps its spacing: projecting onto the surface stacked a third of these particles in
+/// one sheet at the wall, where a grid velocity that vanishes at the wall never moves them off.
+#[test]
+fn particles_that_cross_a_wall_are_reflected_not_stacked_on_it() {
+    let t = tree();
+    let topo = t.topology();
+    let h = topo.voxel_size(2);
+    let mut u = FaceChannel::new("u", topo, 0.0);
+    u.fill(topo, |a, _| if a == 2 { -1.0 } else { 0.0 });
+    let floor = |x: DVec3| x.z - 2.0;
+    let pos = points(
+        30_000,
+        DVec3::new(2.3, 2.3, 2.0),
+        DVec3::new(2.7, 2.7, 2.3),
+        11,
+    );
+    let mut p = Particles::from_positions(pos.clone(), vec![Vec3::ZERO; pos.len()]).unwrap();
+    p.reblock(topo).unwrap();
+    let colliders: [&(dyn Fn(DVec3) -> f64 + Sync); 1] = [&floor];
+    let s = advect(&mut p, topo, &u, 0.1, &colliders, &AdvectOptions::default()).unwrap();
+    assert!(s.projected > 5_000, "{}", s.projected);
+    let heights: Vec<f64> = p.positions().iter().map(|x| floor(x.as_dvec3())).collect();
+    assert!(heights.iter().all(|&z| z >= 0.0));
+    // Each of the three substeps folds what crossed back above the floor (a model of the
+    // same rule in f64 gives 2.7% of the particles within 0.05 voxels of it, and a mean of
+    // 0.0333 m over those below 0.1 m); projection stacks the third that crossed there (33%,
+    // mean 0.025 m).
+    let sheet = heights.iter().filter(|&&z| z < 0.05 * h).count() as f64 / heights.len() as f64;
+    assert!(
+        sheet < 0.05,
+        "{:.1}% within 0.05 voxels of the floor",
+        sheet * 100.0
+    );
+    let low: Vec<f64> = heights.iter().copied().filter(|&z| z < 0.1).collect();
+    let mean = low.iter().sum::<f64>() / low.len() as f64;
+    assert!(
+        (mean - 0.0333).abs() < 0.002,
+        "mean height below 0.1 m: {mean}"
+    );
+}
+
 #[test]
 fn empty_trees_no_particles_nan_and_mismatches_give_errors_or_counted_drops() {
     // Empty tree: everything is outside and dropped; transfers work on nothing.

@@ -391,7 +391,7 @@ fn step_op() -> Op {
         PortSpec::new("density_control", PortType::Float)
             .default_value(0.0)
             .range(0.0, 1e6)
-            .doc("time (s) over which liquid voxels whose particles pack more than 25% above particles_per_voxel are spread by a divergence in the pressure solve (0: off, the default; the main dam break ends within 4% of its volume with 0.05 (−47% off), but the effect is sensitive to the time, and a scene whose particles do not pack gains volume with it: reseeding fills the voxels it spreads)"),
+            .doc("time (s) over which liquid voxels whose particles pack more than 25% above particles_per_voxel are spread by a divergence in the pressure solve (0: off, the default; the effect is sensitive to the time, and a scene whose particles do not pack gains volume with it: reseeding fills the voxels it spreads)"),
     )
     .output(PortSpec::new("liquid", PortType::Engine(EngineKind::Liquid)).doc("the liquid one frame later"))
     .time_dependent();

@@ -161,7 +161,8 @@ fn union(colliders: &[Sdf<'_>], x: DVec3) -> f64 {
 }
 
 /// Moves `x` out of the union of the colliders along the SDF gradient (central differences
-/// at a tenth of the finest voxel), to at least `margin` outside. `None` if `x` is outside.
+/// at a tenth of the finest voxel), reflected: to as far outside as it was inside, and at least
+/// `margin` outside. `None` if `x` is outside.
 pub(crate) fn project_out(x: DVec3, colliders: &[Sdf<'_>], margin: f64, h: f64) -> Option<DVec3> {
     if colliders.is_empty() {
         return None;
@@ -171,6 +172,14 @@ pub(crate) fn project_out(x: DVec3, colliders: &[Sdf<'_>], margin: f64, h: f64) 
         return None;
     }
     let e = 0.1 * h;
+    // Reflected, not projected onto the surface: a particle that went in by `-phi` ends as far
+    // outside. Projection maps the slab the particles entered onto one sheet at the margin,
+    // where the grid's normal velocity vanishes, so they never leave it: after the wave hit the
+    // far wall, the main dam break held 14,761 of its 22,067 particles within 0.05 voxels of
+    // that wall and lost 47% of its level set's volume (docs/liquid-step.md, "Walls").
+    // At most a finest voxel out: a deeper start (a particle seeded or left inside) is no
+    // crossing to mirror.
+    let goal = margin.max((-phi).min(h));
     let mut y = x;
     // Curved or non-Euclidean SDFs may need a few steps.
     for _ in 0..8 {
@@ -183,9 +192,9 @@ pub(crate) fn project_out(x: DVec3, colliders: &[Sdf<'_>], margin: f64, h: f64) 
         if len.is_nan() || len <= 1e-12 {
             break;
         }
-        y += g / len * ((margin - phi).max(0.0) / len.max(0.5));
+        y += g / len * ((goal - phi).max(0.0) / len.max(0.5));
         phi = union(colliders, y);
-        if phi >= margin * 0.5 {
+        if phi >= goal - margin * 0.5 {
             break;
         }
     }
