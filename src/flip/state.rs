@@ -418,6 +418,18 @@ pub(super) fn particle_radii(
     Ok(radii)
 }
 
+/// The redistancing of the step's level sets: `params.redistance_passes` passes to a
+/// thousandth of a voxel. The step reads only the refinement band and the sign (a pass moves
+/// the distance a tile, five voxels, past the interface), so it stops long before the whole
+/// domain holds its distance.
+pub(super) fn narrow_band(params: &LiquidParams) -> RedistanceOptions {
+    RedistanceOptions {
+        max_passes: params.redistance_passes,
+        tolerance: 1e-3,
+        ..RedistanceOptions::default()
+    }
+}
+
 /// The surface level set of the particles into [`LIQUID`]: Zhu & Bridson's averaged spheres
 /// (kernel radius `params.kernel` finest voxels, particle radius `params.radius` voxels of each
 /// particle's leaf), continued through the walls by reflection and redistanced in a narrow
@@ -434,8 +446,7 @@ pub(super) fn surface(
     let finest = tree.topology().voxel_size(tree.spec().levels - 1) as f32;
     let mut opts = ParticleOptions::with_radius(params.radius * finest);
     opts.kernel = params.kernel * finest;
-    opts.redistance.max_passes = params.redistance_passes;
-    opts.redistance.tolerance = 1e-3;
+    opts.redistance = narrow_band(params);
     opts.mirror = Some(*bounds);
     opts.coarse = CoarseSpheres::Volume;
     // Mirror images of the particles within a kernel radius of a wall: the averaged spheres
@@ -567,7 +578,10 @@ impl LiquidState {
         };
         // Refine around the shape's free surface, one level per pass: its exact distance
         // continued through the walls by reflection and redistanced, so that where the shape
-        // meets a wall there is no surface to refine (as in the step's level set).
+        // meets a wall there is no surface to refine (as in the step's level set). The
+        // criterion reads the distance within its band (a few voxels of each level) and the
+        // sign, so the step's narrow band serves: full redistancing (500 passes to 1e-4)
+        // took 75 CPU s of the 64³ bench scene's set-up for the same tree.
         // Where a level has no zero crossing at all (a shape smaller than its voxels),
         // redistancing leaves the far value: the shape's own distance stands there
         // (`LIQUID` holds it meanwhile; `surface` fills it from the particles below).
@@ -578,9 +592,7 @@ impl LiquidState {
             tree.fill(|p| f(p) as f32, FREE_SURFACE)?;
             tree.fill(|p| f(p) as f32, LIQUID)?;
             mirror_through_walls(tree, FREE_SURFACE, &b)
-                .and_then(|()| {
-                    redistance(tree, FREE_SURFACE, &RedistanceOptions::default()).map(|_| ())
-                })
+                .and_then(|()| redistance(tree, FREE_SURFACE, &narrow_band(&params)).map(|_| ()))
                 .map_err(|e| FlipError::stage("source", e))?;
             merge_into(tree, LIQUID, FREE_SURFACE, |x, y| {
                 if x.abs() >= 1e29 {
