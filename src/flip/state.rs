@@ -452,26 +452,40 @@ pub(super) fn surface(
     // Mirror images of the particles within a kernel radius of a wall: the averaged spheres
     // then see liquid continue into the wall, as a wetted wall should, instead of pulling the
     // surface away from it.
-    let mut positions = particles.positions().to_vec();
     let reach = opts.kernel.max(2.0 * opts.radius);
     let (lo, hi) = (bounds.min.as_vec3(), bounds.max.as_vec3());
-    let n = positions.len();
-    for i in 0..n {
-        let p = positions[i];
+    let images = |(&p, &r): (&Vec3, &f32)| {
+        let mut out = [None; 6];
         for a in 0..3 {
             if p[a] - lo[a] < reach {
                 let mut q = p;
                 q[a] = 2.0 * lo[a] - p[a];
-                positions.push(q);
-                radii.push(radii[i]);
+                out[2 * a] = Some((q, r));
             }
             if hi[a] - p[a] < reach {
                 let mut q = p;
                 q[a] = 2.0 * hi[a] - p[a];
-                positions.push(q);
-                radii.push(radii[i]);
+                out[2 * a + 1] = Some((q, r));
             }
         }
+        out.into_iter().flatten()
+    };
+    // In particle order, each particle's images in axis order (rayon's collect keeps the
+    // order, so the spheres and their sums do not depend on the thread count).
+    const CHUNK: usize = 1 << 14;
+    let chunks: Vec<(Vec<Vec3>, Vec<f32>)> = particles
+        .positions()
+        .par_chunks(CHUNK)
+        .zip(radii.par_chunks(CHUNK))
+        .map(|(p, r)| p.iter().zip(r).flat_map(images).unzip())
+        .collect();
+    let extra: usize = chunks.iter().map(|c| c.0.len()).sum();
+    let mut positions = Vec::with_capacity(particles.len() + extra);
+    positions.extend_from_slice(particles.positions());
+    radii.reserve(extra);
+    for (p, r) in &chunks {
+        positions.extend_from_slice(p);
+        radii.extend_from_slice(r);
     }
     particles_to_levelset(tree, FREE_SURFACE, &positions, Some(&radii), &opts)
         .map_err(|e| FlipError::stage("surface", e))?;

@@ -6,6 +6,7 @@ use super::{redistance, LevelSetError, RedistanceOptions};
 use crate::math::{floor_div3, voxel_local, Aabb, I64Vec3, Interp, Vec3, TILE_VOXELS};
 use crate::tree::{Accessor, Block, TileId, TileTree};
 use glam::IVec3;
+use std::borrow::Cow;
 
 use rayon::prelude::*;
 
@@ -128,15 +129,17 @@ pub fn particles_to_levelset(
         // Coarser levels only need the sign and a rough distance (redistancing follows), so
         // their spheres are aggregated per occupied voxel of the level (see
         // [`CoarseSpheres`]). The finest level uses every particle.
-        let (pts, rad): (Vec<Vec3>, Vec<f32>) = if l == finest {
+        let (pts, rad): (Cow<[Vec3]>, Cow<[f32]>) = if l == finest {
             (
-                positions.to_vec(),
-                (0..positions.len())
-                    .map(|i| radii.map_or(opts.radius, |r| r[i]))
-                    .collect(),
+                Cow::Borrowed(positions),
+                match radii {
+                    Some(r) => Cow::Borrowed(r),
+                    None => Cow::Owned(vec![opts.radius; positions.len()]),
+                },
             )
         } else {
-            aggregate(positions, radii, opts.radius, opts.coarse, &spec, l)
+            let (p, r) = aggregate(positions, radii, opts.radius, opts.coarse, &spec, l);
+            (Cow::Owned(p), Cow::Owned(r))
         };
         let erosion = if l == finest { opts.erosion } else { 0.0 };
         let kernel = if l == finest { opts.kernel } else { 0.0 };
@@ -224,7 +227,7 @@ pub fn mirror_through_walls(
     Ok(())
 }
 
-/// One sphere per occupied voxel of `level`, at the mean of its particles (f64 sums in sorted
+/// One sphere per occupied voxel of `level`, at the mean of its particles (f64 sums in index
 /// order), sized by `coarse`.
 fn aggregate(
     positions: &[Vec3],
@@ -235,38 +238,210 @@ fn aggregate(
     level: u8,
 ) -> (Vec<Vec3>, Vec<f32>) {
     let h = spec.voxel_size(level) as f32;
-    let mut keys: Vec<(I64Vec3, u32)> = positions
+    let keys: Vec<Option<I64Vec3>> = positions
         .par_iter()
-        .enumerate()
-        .filter_map(|(i, p)| spec.voxel_coord(level, p.as_dvec3()).map(|v| (v, i as u32)))
+        .map(|p| spec.voxel_coord(level, p.as_dvec3()))
         .collect();
-    keys.par_sort_unstable_by_key(|&(v, i)| (v.z, v.y, v.x, i));
-    let mut pts = Vec::new();
-    let mut rad = Vec::new();
-    let mut start = 0;
-    while start < keys.len() {
-        let key = keys[start].0;
-        let mut end = start;
-        let mut sum = glam::DVec3::ZERO;
-        let (mut volume, mut largest) = (0.0f64, 0.0f32);
-        while end < keys.len() && keys[end].0 == key {
-            let i = keys[end].1 as usize;
-            sum += positions[i].as_dvec3();
-            let r = radii.map_or(radius, |r| r[i]);
-            volume += (r as f64).powi(3);
-            largest = largest.max(r);
-            end += 1;
+    let cells = Cells::new(&keys);
+    drop(keys);
+    let order = &cells.order;
+    cells
+        .groups()
+        .into_par_iter()
+        .map(|g| {
+            let n = g.len();
+            let mut sum = glam::DVec3::ZERO;
+            let (mut volume, mut largest) = (0.0f64, 0.0f32);
+            for &i in &order[g] {
+                let i = i as usize;
+                sum += positions[i].as_dvec3();
+                let r = radii.map_or(radius, |r| r[i]);
+                volume += (r as f64).powi(3);
+                largest = largest.max(r);
+            }
+            let r = match coarse {
+                CoarseSpheres::Cover => (0.87 * h).max(largest),
+                CoarseSpheres::Volume => {
+                    ((0.75 / std::f64::consts::PI * volume).cbrt() as f32).max(largest)
+                }
+            };
+            ((sum / n as f64).as_vec3(), r)
+        })
+        .unzip()
+}
+
+/// Particles grouped by an integer cell (a tile or voxel of one level): for each occupied
+/// cell in (z, y, x) order, the indices of its particles in increasing order. The same
+/// grouping as a sort of `(cell, index)` pairs, by a stable parallel counting sort over the
+/// cells' bounding box where that box is small enough, else by that comparison sort.
+struct Cells {
+    /// Particle indices, grouped by cell.
+    order: Vec<u32>,
+    kind: CellIndex,
+}
+
+enum CellIndex {
+    /// Dense cells of the box `lo + [0, dims)`, in (z, y, x) order: cell `c` holds
+    /// `order[starts[c]..starts[c + 1]]`.
+    Dense {
+        lo: I64Vec3,
+        dims: I64Vec3,
+        starts: Vec<u32>,
+    },
+    /// The cell of every entry of `order` (sorted).
+    Sorted(Vec<I64Vec3>),
+}
+
+/// Particles per chunk of the counting sort (a fixed size, so the grouping and every result
+/// do not depend on the thread count).
+const CELL_CHUNK: usize = 1 << 15;
+
+impl Cells {
+    fn new(keys: &[Option<I64Vec3>]) -> Self {
+        let (lo, hi) = keys
+            .par_iter()
+            .filter_map(|k| *k)
+            .fold(
+                || (I64Vec3::MAX, I64Vec3::MIN),
+                |(lo, hi), k| (lo.min(k), hi.max(k)),
+            )
+            .reduce(
+                || (I64Vec3::MAX, I64Vec3::MIN),
+                |a, b| (a.0.min(b.0), a.1.max(b.1)),
+            );
+        let chunks = keys.len().div_ceil(CELL_CHUNK);
+        if lo.cmple(hi).all() {
+            let dims = hi - lo + I64Vec3::ONE;
+            let cells = (dims.x as u128) * (dims.y as u128) * (dims.z as u128);
+            // One count per cell and chunk: dense only while that stays near the particle
+            // count (a sparse level's box can hold far more cells than particles).
+            let budget = (keys.len() as u128 + (1 << 16)).min(1 << 26);
+            if cells * (chunks as u128) <= budget && keys.len() < u32::MAX as usize {
+                return Self::dense(keys, lo, dims, cells as usize);
+            }
         }
-        pts.push((sum / (end - start) as f64).as_vec3());
-        rad.push(match coarse {
-            CoarseSpheres::Cover => (0.87 * h).max(largest),
-            CoarseSpheres::Volume => {
-                ((0.75 / std::f64::consts::PI * volume).cbrt() as f32).max(largest)
+        Self::sorted(keys)
+    }
+
+    /// The comparison sort of `(cell, index)` pairs (for sparse boxes).
+    fn sorted(keys: &[Option<I64Vec3>]) -> Self {
+        let mut pairs: Vec<(I64Vec3, u32)> = keys
+            .par_iter()
+            .enumerate()
+            .filter_map(|(i, k)| k.map(|k| (k, i as u32)))
+            .collect();
+        pairs.par_sort_unstable_by_key(|&(v, i)| (v.z, v.y, v.x, i));
+        let (cells, order) = pairs.into_par_iter().unzip();
+        Self {
+            order,
+            kind: CellIndex::Sorted(cells),
+        }
+    }
+
+    fn dense(keys: &[Option<I64Vec3>], lo: I64Vec3, dims: I64Vec3, cells: usize) -> Self {
+        let index = |k: I64Vec3| {
+            let d = k - lo;
+            ((d.z * dims.y + d.y) * dims.x + d.x) as usize
+        };
+        // Per chunk: its particles grouped by cell (a serial counting sort) and the cell
+        // starts within the chunk.
+        let local: Vec<(Vec<u32>, Vec<u32>)> = keys
+            .par_chunks(CELL_CHUNK)
+            .enumerate()
+            .map(|(c, chunk)| {
+                let mut starts = vec![0u32; cells + 1];
+                for k in chunk.iter().flatten() {
+                    starts[index(*k) + 1] += 1;
+                }
+                for i in 0..cells {
+                    starts[i + 1] += starts[i];
+                }
+                let mut next = starts.clone();
+                let mut order = vec![0u32; starts[cells] as usize];
+                let base = (c * CELL_CHUNK) as u32;
+                for (j, k) in chunk.iter().enumerate() {
+                    if let Some(k) = k {
+                        let slot = &mut next[index(*k)];
+                        order[*slot as usize] = base + j as u32;
+                        *slot += 1;
+                    }
+                }
+                (order, starts)
+            })
+            .collect();
+        let counts: Vec<u32> = (0..cells)
+            .into_par_iter()
+            .map(|i| local.iter().map(|(_, s)| s[i + 1] - s[i]).sum())
+            .collect();
+        let mut starts = vec![0u32; cells + 1];
+        for i in 0..cells {
+            starts[i + 1] = starts[i] + counts[i];
+        }
+        // Every cell's run is its chunks' runs in chunk order: increasing indices.
+        let mut order = vec![0u32; starts[cells] as usize];
+        let mut runs: Vec<(usize, &mut [u32])> = Vec::with_capacity(cells);
+        let mut rest = order.as_mut_slice();
+        for (i, &n) in counts.iter().enumerate() {
+            let (run, tail) = std::mem::take(&mut rest).split_at_mut(n as usize);
+            if n > 0 {
+                runs.push((i, run));
+            }
+            rest = tail;
+        }
+        runs.into_par_iter().for_each(|(i, run)| {
+            let mut at = 0;
+            for (o, s) in &local {
+                let part = &o[s[i] as usize..s[i + 1] as usize];
+                run[at..at + part.len()].copy_from_slice(part);
+                at += part.len();
             }
         });
-        start = end;
+        Self {
+            order,
+            kind: CellIndex::Dense { lo, dims, starts },
+        }
     }
-    (pts, rad)
+
+    /// The positions in `order` of the particles of cell `k`.
+    fn range(&self, k: I64Vec3) -> std::ops::Range<usize> {
+        match &self.kind {
+            CellIndex::Dense { lo, dims, starts } => {
+                let d = k - *lo;
+                if d.cmplt(I64Vec3::ZERO).any() || d.cmpge(*dims).any() {
+                    return 0..0;
+                }
+                let i = ((d.z * dims.y + d.y) * dims.x + d.x) as usize;
+                starts[i] as usize..starts[i + 1] as usize
+            }
+            CellIndex::Sorted(cells) => {
+                let kk = (k.z, k.y, k.x);
+                let a = cells.partition_point(|b| (b.z, b.y, b.x) < kk);
+                let b = a + cells[a..].partition_point(|&b| b == k);
+                a..b
+            }
+        }
+    }
+
+    /// The occupied cells' ranges in (z, y, x) order.
+    fn groups(&self) -> Vec<std::ops::Range<usize>> {
+        match &self.kind {
+            CellIndex::Dense { starts, .. } => starts
+                .par_windows(2)
+                .filter(|w| w[1] > w[0])
+                .map(|w| w[0] as usize..w[1] as usize)
+                .collect(),
+            CellIndex::Sorted(cells) => {
+                let mut out = Vec::new();
+                let mut a = 0;
+                while a < cells.len() {
+                    let b = a + cells[a..].partition_point(|&c| c == cells[a]);
+                    out.push(a..b);
+                    a = b;
+                }
+                out
+            }
+        }
+    }
 }
 
 /// The eroded union of spheres at every voxel of `level`: `min_i |x − p_i| − r_i`, plus
@@ -288,20 +463,18 @@ fn union_of_spheres(
     // Averaged spheres read only the kernel; the union of spheres its band and count radius.
     let reach_of = |r: f32| if kernel > 0.0 { kernel } else { 2.0 * r + band };
     let reach = reach_of(rmax);
-    // Bin by tile of this level, sorted (no allocation per particle).
-    let mut bins: Vec<(I64Vec3, u32)> = pts
+    // Bin by tile of this level (no allocation per particle).
+    let keys: Vec<Option<I64Vec3>> = pts
         .par_iter()
-        .enumerate()
-        .filter_map(|(i, p)| {
-            spec.voxel_coord(l, p.as_dvec3())
-                .map(|v| (floor_div3(v, 5), i as u32))
-        })
+        .map(|p| spec.voxel_coord(l, p.as_dvec3()).map(|v| floor_div3(v, 5)))
         .collect();
-    bins.par_sort_unstable_by_key(|&(t, i)| (t.z, t.y, t.x, i));
+    let bins = Cells::new(&keys);
+    drop(keys);
     // The spheres in bin order, contiguous: every tile streams through its neighbours' bins.
     let sorted: Vec<(Vec3, f32)> = bins
+        .order
         .par_iter()
-        .map(|&(_, i)| (pts[i as usize], rad[i as usize]))
+        .map(|&i| (pts[i as usize], rad[i as usize]))
         .collect();
     let k = (reach / (5.0 * h)).ceil() as i64;
     let topo = tree.topology();
@@ -333,12 +506,7 @@ fn union_of_spheres(
                 for dy in -k..=k {
                     for dx in -k..=k {
                         let key = t + I64Vec3::new(dx, dy, dz);
-                        let kk = (key.z, key.y, key.x);
-                        let lo = bins.partition_point(|(b, _)| (b.z, b.y, b.x) < kk);
-                        for (&(b, _), &(p, r)) in bins[lo..].iter().zip(&sorted[lo..]) {
-                            if b != key {
-                                break;
-                            }
+                        for &(p, r) in &sorted[bins.range(key)] {
                             // Only the voxels of this tile within reach of the particle: the
                             // voxel range floor(lo)..=floor(hi) clamped to 0..=4, tested before
                             // any rounding (floor > 4 ⇔ ≥ 5, floor < 0 ⇔ < 0) and rounded by
@@ -360,14 +528,24 @@ fn union_of_spheres(
                                     e * e
                                 })
                             });
-                            for z in a.z..=c.z {
-                                for y in a.y..=c.y {
-                                    for x in a.x..=c.x {
-                                        let v = ((z * 5 + y) * 5 + x) as usize;
-                                        let d2 = sq[0][x as usize]
-                                            + sq[1][y as usize]
-                                            + sq[2][z as usize];
-                                        if kernel > 0.0 {
+                            if kernel > 0.0 {
+                                // d² = (x² + y²) + z² is at least y² + z² and z² in f32 too
+                                // (rounding is monotonic), so rows and planes whose lower
+                                // bound is past the kernel hold no weight.
+                                let outside = |d2: f32| 1.0 - d2 * inv_k2 <= 0.0;
+                                for z in a.z..=c.z {
+                                    let sz = sq[2][z as usize];
+                                    if outside(sz) {
+                                        continue;
+                                    }
+                                    for y in a.y..=c.y {
+                                        let sy = sq[1][y as usize];
+                                        if outside(sy + sz) {
+                                            continue;
+                                        }
+                                        for x in a.x..=c.x {
+                                            let v = ((z * 5 + y) * 5 + x) as usize;
+                                            let d2 = sq[0][x as usize] + sy + sz;
                                             let s = 1.0 - d2 * inv_k2;
                                             if s > 0.0 {
                                                 let w = s * s * s;
@@ -378,11 +556,21 @@ fn union_of_spheres(
                                                 e[3] += w * p.z;
                                                 e[4] += w * r;
                                             }
-                                        } else {
-                                            let d = d2.sqrt();
-                                            out[v] = out[v].min(d - r);
-                                            count[v] += (d < 2.0 * r) as u32;
                                         }
+                                    }
+                                }
+                                continue;
+                            }
+                            for z in a.z..=c.z {
+                                for y in a.y..=c.y {
+                                    for x in a.x..=c.x {
+                                        let v = ((z * 5 + y) * 5 + x) as usize;
+                                        let d2 = sq[0][x as usize]
+                                            + sq[1][y as usize]
+                                            + sq[2][z as usize];
+                                        let d = d2.sqrt();
+                                        out[v] = out[v].min(d - r);
+                                        count[v] += (d < 2.0 * r) as u32;
                                     }
                                 }
                             }
@@ -408,4 +596,50 @@ fn union_of_spheres(
         })
         .collect::<Result<_, crate::tree::TreeError>>()?;
     Ok(blocks)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The counting sort groups exactly as the comparison sort of `(cell, index)` pairs, over
+    /// several chunks, with cells left empty and particles outside every cell.
+    #[test]
+    fn counting_sort_groups_as_the_comparison_sort() {
+        let n = 3 * CELL_CHUNK + 17;
+        let mut x = 12345u64;
+        let keys: Vec<Option<I64Vec3>> = (0..n)
+            .map(|_| {
+                x = x
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let r = (x >> 33) as i64;
+                (r % 11 != 0).then(|| I64Vec3::new(r % 7 - 3, (r / 7) % 5 - 9, (r / 35) % 4 + 2))
+            })
+            .collect();
+        let dense = Cells::new(&keys);
+        assert!(matches!(dense.kind, CellIndex::Dense { .. }));
+        let sorted = Cells::sorted(&keys);
+        assert_eq!(dense.order, sorted.order);
+        let groups = dense.groups();
+        assert_eq!(groups, sorted.groups());
+        assert!(groups.len() > 100);
+        for g in &groups {
+            let k = keys[dense.order[g.start] as usize].unwrap();
+            assert_eq!(dense.range(k), *g);
+            assert_eq!(sorted.range(k), *g);
+            assert!(dense.order[g.clone()].windows(2).all(|w| w[0] < w[1]));
+            assert!(dense.order[g.clone()]
+                .iter()
+                .all(|&i| keys[i as usize] == Some(k)));
+        }
+        let outside = I64Vec3::new(100, 0, 0);
+        assert_eq!(dense.range(outside), 0..0);
+        assert_eq!(sorted.range(outside), 0..0);
+        // A box far larger than the particle count falls back to the comparison sort.
+        let sparse = vec![Some(I64Vec3::ZERO), Some(I64Vec3::splat(1 << 20)), None];
+        let c = Cells::new(&sparse);
+        assert!(matches!(c.kind, CellIndex::Sorted(_)));
+        assert_eq!(c.order, vec![0, 1]);
+    }
 }

@@ -598,10 +598,9 @@ fn sweep_level(
     // Only tiles whose haloed neighbourhood changed in the last pass are swept again (the
     // other levels are fixed while this level is swept).
     let mut active = vec![true; tiles];
-    let neighbours: Vec<[u32; 27]> = tree
-        .topology()
-        .level_tiles(l)
-        .map(|id| tree.topology().neighbors(id).copied())
+    let neighbours: Vec<[u32; 27]> = (0..tiles as u32)
+        .into_par_iter()
+        .map(|i| tree.topology().neighbors(TileId::new(l, i)).copied())
         .collect::<Result<_, _>>()?;
     while passes < opts.max_passes {
         let changes: Vec<f32> = {
@@ -627,7 +626,10 @@ fn sweep_level(
         };
         {
             let (_, b, a) = tree.split_pair::<f32, f32>(b_name, a_name)?;
-            a.level_mut(l).copy_from_slice(b.level(l));
+            a.level_mut(l)
+                .par_iter_mut()
+                .zip(b.level(l).par_iter())
+                .for_each(|(x, y)| *x = *y);
         }
         passes += 1;
         let change = changes.iter().fold(0.0f32, |m, &c| m.max(c));
