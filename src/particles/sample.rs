@@ -90,6 +90,22 @@ pub struct FaceSampler<'a> {
     tiles: [[(I64Vec3, u32); 8]; MAX_LEVELS],
 }
 
+/// The lower corner of the 8 faces of component `axis` around `x` (level-voxel units; faces
+/// of axis `axis` sit at integer coordinates along it and at half voxels across it) and the
+/// fractions of `x` between them: the one staggered lattice both samplers read.
+#[inline(always)]
+fn face_cell(axis: usize, x: DVec3) -> (I64Vec3, DVec3) {
+    let mut base = I64Vec3::ZERO;
+    let mut t = DVec3::ZERO;
+    for d in 0..3 {
+        let y = if d == axis { x[d] } else { x[d] - 0.5 };
+        let f = floor_i64(y);
+        base[d] = f;
+        t[d] = y - f as f64;
+    }
+    (base, t)
+}
+
 impl FaceSampler<'_> {
     #[inline]
     fn tile(&mut self, level: u8, tc: I64Vec3) -> Option<u32> {
@@ -180,14 +196,7 @@ impl FaceSampler<'_> {
     /// level-`s` voxel units from the origin); with `grad`, also its gradient in those units.
     #[inline]
     fn component(&mut self, s: u8, axis: usize, x: DVec3, grad: Option<&mut DVec3>) -> f64 {
-        let mut base = I64Vec3::ZERO;
-        let mut t = DVec3::ZERO;
-        for d in 0..3 {
-            let y = if d == axis { x[d] } else { x[d] - 0.5 };
-            let f = floor_i64(y);
-            base[d] = f;
-            t[d] = y - f as f64;
-        }
+        let (base, t) = face_cell(axis, x);
         // Fast path: all 8 faces in one existing tile (about 2 stencils in 3), read directly.
         let tc = floor_div3(base, TILE);
         let local = base - tc * TILE;
@@ -522,14 +531,7 @@ impl TileCache {
         let n = self.n;
         let n3 = (n * n * n) as usize;
         for axis in 0..3 {
-            let mut base = I64Vec3::ZERO;
-            let mut t = DVec3::ZERO;
-            for d in 0..3 {
-                let y = if d == axis { x[d] } else { x[d] - 0.5 };
-                let f = floor_i64(y);
-                base[d] = f;
-                t[d] = y - f as f64;
-            }
+            let (base, t) = face_cell(axis, x);
             let b = base - self.lo;
             let i0 = ((b.z * n + b.y) * n + b.x) as usize;
             let (sy, sz) = (n as usize, (n * n) as usize);
