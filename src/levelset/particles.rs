@@ -292,6 +292,12 @@ enum CellIndex {
     Sorted(Vec<I64Vec3>),
 }
 
+/// The (z, y, x)-order index of cell offset `d` in a dense box of `dims` cells.
+#[inline(always)]
+fn dense_index(d: I64Vec3, dims: I64Vec3) -> usize {
+    ((d.z * dims.y + d.y) * dims.x + d.x) as usize
+}
+
 /// Particles per chunk of the counting sort (a fixed size, so the grouping and every result
 /// do not depend on the thread count).
 const CELL_CHUNK: usize = 1 << 15;
@@ -339,10 +345,7 @@ impl Cells {
     }
 
     fn dense(keys: &[Option<I64Vec3>], lo: I64Vec3, dims: I64Vec3, cells: usize) -> Self {
-        let index = |k: I64Vec3| {
-            let d = k - lo;
-            ((d.z * dims.y + d.y) * dims.x + d.x) as usize
-        };
+        let index = |k: I64Vec3| dense_index(k - lo, dims);
         // Per chunk: its particles grouped by cell (a serial counting sort) and the cell
         // starts within the chunk.
         let local: Vec<(Vec<u32>, Vec<u32>)> = keys
@@ -410,7 +413,7 @@ impl Cells {
                 if d.cmplt(I64Vec3::ZERO).any() || d.cmpge(*dims).any() {
                     return 0..0;
                 }
-                let i = ((d.z * dims.y + d.y) * dims.x + d.x) as usize;
+                let i = dense_index(d, *dims);
                 starts[i] as usize..starts[i + 1] as usize
             }
             CellIndex::Sorted(cells) => {

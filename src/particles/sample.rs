@@ -363,6 +363,16 @@ fn blend(t: DVec3, vals: &[f64; 8], grad: Option<&mut DVec3>) -> f64 {
     val
 }
 
+/// The same-level tile holding tile-relative lattice point `c` (a tile's neighbour list
+/// `nb`, `c` within one tile of it) and `c` local to that tile; `None` where that tile is
+/// missing.
+#[inline(always)]
+fn neighbour_local(nb: &[u32; 27], c: I64Vec3) -> Option<(usize, I64Vec3)> {
+    let d = floor_div3(c, TILE);
+    let m = nb[crate::tree::neighbor_slot(d)];
+    (m != NONE).then(|| (m as usize, c - d * TILE))
+}
+
 /// Most fields one [`TileCache`] holds (G2P's new, old and PIC-weight fields).
 pub(crate) const CACHE_FIELDS: usize = 3;
 
@@ -376,7 +386,7 @@ pub(crate) const CACHE_FIELDS: usize = 3;
 /// is read from the next tile's slot 0, equal where the mirrors are in sync, as after
 /// [`FaceChannel::restrict`], and as the uncached sampler's two stencil paths already assume),
 /// and the blend is the same code ([`blend`]). Points whose sampling level would differ, or
-/// whose stencil leaves the box, are answered by `None` (the caller asks the sampler).
+/// whose stencil leaves the box, are answered by `false` (the caller asks the sampler).
 pub(crate) struct TileCache {
     level: u8,
     /// Lattice points per dimension (`6 + 2r`).
@@ -454,11 +464,8 @@ impl TileCache {
                     for y in 0..n {
                         for x in 0..n {
                             let c = I64Vec3::new(x, y, z) - I64Vec3::splat(r);
-                            let d = floor_div3(c, TILE);
-                            let m = nb[crate::tree::neighbor_slot(d)];
-                            out[k] = if m != NONE {
-                                let lc = c - d * TILE;
-                                blocks[m as usize][face_index(axis, lc.x, lc.y, lc.z)] as f64
+                            out[k] = if let Some((m, lc)) = neighbour_local(nb, c) {
+                                blocks[m][face_index(axis, lc.x, lc.y, lc.z)] as f64
                             } else {
                                 // Interpolated coarse values are not f32: keep all their bits.
                                 s.face_value(id.level, axis, tile_origin + c)
@@ -476,13 +483,10 @@ impl TileCache {
             for y in 0..nv {
                 for x in 0..nv {
                     let c = I64Vec3::new(x, y, z) - I64Vec3::splat(r);
-                    let d = floor_div3(c, TILE);
-                    let m = nb[crate::tree::neighbor_slot(d)];
-                    let ok = m != NONE && {
-                        let lc = c - d * TILE;
+                    let ok = neighbour_local(nb, c).is_some_and(|(m, lc)| {
                         let v = crate::math::voxel_index(lc.x, lc.y, lc.z);
-                        (level.child_mask[m as usize] | level.near_finer[m as usize]) >> v & 1 == 0
-                    };
+                        (level.child_mask[m] | level.near_finer[m]) >> v & 1 == 0
+                    });
                     self.raw.push(ok);
                 }
             }

@@ -356,18 +356,9 @@ pub fn g2p_with_pic(
                             let p = pos[i].as_dvec3();
                             let k = i - r0;
                             if cached && cache.sample_in(&new_field, id, v as u8, p, &mut out) {
-                                let u = out[0];
-                                vs[k] = if so.is_some() {
-                                    let flip = vs[k].as_dvec3() + u - out[1];
-                                    let r = if sc.is_some() {
-                                        (DVec3::ONE - out[2].clamp(DVec3::ZERO, DVec3::ONE)) * ratio
-                                    } else {
-                                        DVec3::splat(ratio)
-                                    };
-                                    (flip * r + u * (DVec3::ONE - r)).as_vec3()
-                                } else {
-                                    u.as_vec3()
-                                };
+                                let old = so.is_some().then_some(out[1]);
+                                let pic = sc.is_some().then_some(out[2]);
+                                vs[k] = flip_update(vs[k], out[0], old, pic, ratio);
                             } else if apic {
                                 let mut g = [DVec3::ZERO; 3];
                                 let u = sn.sample_in(id, v as u8, p, Some(&mut g));
@@ -376,22 +367,13 @@ pub fn g2p_with_pic(
                                     [u.as_vec3(), g[0].as_vec3(), g[1].as_vec3(), g[2].as_vec3()];
                             } else {
                                 let u = sn.sample_in(id, v as u8, p, None);
-                                vs[k] = match so {
-                                    Some(so) => {
-                                        let u0 = so.sample_in(id, v as u8, p, None);
-                                        let flip = vs[k].as_dvec3() + u - u0;
-                                        let r = match sc {
-                                            Some(sc) => {
-                                                let c = sc.sample_in(id, v as u8, p, None);
-                                                (DVec3::ONE - c.clamp(DVec3::ZERO, DVec3::ONE))
-                                                    * ratio
-                                            }
-                                            None => DVec3::splat(ratio),
-                                        };
-                                        (flip * r + u * (DVec3::ONE - r)).as_vec3()
-                                    }
-                                    None => u.as_vec3(),
+                                let old = so.as_mut().map(|so| so.sample_in(id, v as u8, p, None));
+                                // The PIC weight matters only to FLIP's blend.
+                                let pic = match (&old, sc.as_mut()) {
+                                    (Some(_), Some(sc)) => Some(sc.sample_in(id, v as u8, p, None)),
+                                    _ => None,
                                 };
+                                vs[k] = flip_update(vs[k], u, old, pic, ratio);
                             }
                         }
                     }
@@ -408,6 +390,25 @@ pub fn g2p_with_pic(
         }
     }
     Ok(())
+}
+
+/// G2P's update of one particle velocity `v` from the new field's `u`: with the old field's
+/// `old`, FLIP `v + u − old` blended with PIC's `u` at `ratio` per axis, leaning to PIC by the
+/// PIC weight `pic` (clamped to [0, 1]); without it, PIC. The one place both the cached and
+/// the sampler path write it, so they give the same bits.
+#[inline(always)]
+fn flip_update(v: Vec3, u: DVec3, old: Option<DVec3>, pic: Option<DVec3>, ratio: f64) -> Vec3 {
+    match old {
+        Some(u0) => {
+            let flip = v.as_dvec3() + u - u0;
+            let r = match pic {
+                Some(c) => (DVec3::ONE - c.clamp(DVec3::ZERO, DVec3::ONE)) * ratio,
+                None => DVec3::splat(ratio),
+            };
+            (flip * r + u * (DVec3::ONE - r)).as_vec3()
+        }
+        None => u.as_vec3(),
+    }
 }
 
 /// The largest face speed of a face channel: the length of the vector of per-axis maxima of
