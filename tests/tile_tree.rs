@@ -299,6 +299,60 @@ fn sampling_is_continuous_across_resolution_jumps() {
     );
 }
 
+/// Sampling a point known to lie in a leaf voxel (`sample_linear_in`, the reseeding's
+/// candidates) equals `sample` bit for bit: inside tiles, at tile borders, next to resolution
+/// jumps (where it defers to `sample`) and with the point's voxel given wrongly.
+#[test]
+fn sampling_in_a_known_leaf_voxel_equals_sampling_bit_for_bit() {
+    let mut tree = random_tree(11, 8, 3);
+    add_f32(&mut tree, "r", Interp::Linear);
+    tree.fill(|p| (p.x * 1.3).sin() as f32 + (p.y * p.z * 0.2) as f32, "r")
+        .unwrap();
+    let spec = *tree.spec();
+    let topo = tree.topology().clone();
+    let mut acc = tree.accessor::<f32>("r").unwrap();
+    let mut rng = Rng(17);
+    assert_eq!(
+        levels_with_tiles(&tree),
+        4,
+        "the tree must have resolution jumps"
+    );
+    let (mut checked, mut wrong) = (0usize, 0usize);
+    for l in 0..3u8 {
+        for t in topo.level_tiles(l) {
+            let mask = topo.child_mask(t).unwrap();
+            let o = topo.tile_origin_voxel(t).unwrap();
+            let h = spec.voxel_size(l);
+            for v in 0..125usize {
+                if mask >> v & 1 == 1 {
+                    continue;
+                }
+                let lo =
+                    spec.voxel_centre(l, o + floe::math::voxel_local(v)) - DVec3::splat(0.5 * h);
+                for k in 0..4 {
+                    // Corners and faces of the voxel too (k = 0), where rounding decides.
+                    let u = if k == 0 {
+                        DVec3::new(0.0, rng.next(), 1.0 - 1e-12)
+                    } else {
+                        DVec3::new(rng.next(), rng.next(), rng.next())
+                    };
+                    let p = lo + u * h;
+                    let want = acc.sample(p, Interp::Linear);
+                    let got = acc.sample_linear_in(t, v as u8, p);
+                    assert_eq!(got.to_bits(), want.to_bits(), "{t:?} voxel {v} at {p}");
+                    checked += 1;
+                }
+                // The wrong voxel for the point: still the sample at the point.
+                let p = lo + DVec3::splat(0.5 * h) + DVec3::new(2.0 * h, 0.0, 0.0);
+                let got = acc.sample_linear_in(t, v as u8, p);
+                assert_eq!(got.to_bits(), acc.sample(p, Interp::Linear).to_bits());
+                wrong += 1;
+            }
+        }
+    }
+    assert!(checked > 20000 && wrong > 5000, "{checked} {wrong}");
+}
+
 #[test]
 fn haloed_tiles_equal_direct_evaluation_of_the_tree() {
     let mut tree = random_tree(5, 6, 3);

@@ -5,7 +5,7 @@ use super::advect::Sdf;
 use super::sample::FaceField;
 use super::storage::{split_lengths, Blocking, Column, Particles, AFFINE, MAX_PARTICLES};
 use super::ParticleError;
-use crate::math::{voxel_local, DVec3, Interp, Vec3, TILE_VOXELS};
+use crate::math::{voxel_local, DVec3, Vec3, TILE_VOXELS};
 use crate::tree::face::FaceChannel;
 use crate::tree::{Accessor, TileId, TileTree, Topology};
 use rayon::prelude::*;
@@ -262,22 +262,25 @@ pub fn reseed(
                             for _ in 0..opts.attempts {
                                 let u = DVec3::new(rng.unit(), rng.unit(), rng.unit());
                                 let x = (corner + u * (0.5 * h)).as_vec3().as_dvec3();
-                                let wet = match (liquid, acc.as_mut()) {
-                                    (Liquid::Everywhere, _) => true,
-                                    (Liquid::Sdf(f), _) => f(x) < 0.0,
-                                    (
-                                        Liquid::Channel { .. } | Liquid::ChannelInset { .. },
-                                        Some(a),
-                                    ) => a.sample(x, Interp::Linear) < 0.0,
-                                    (
-                                        Liquid::Channel { .. } | Liquid::ChannelInset { .. },
-                                        None,
-                                    ) => false,
-                                };
                                 // Rounding to f32 must not move the point out of its voxel.
                                 let inside =
                                     x.cmpge(lo).all() && x.cmplt(lo + DVec3::splat(h)).all();
-                                if wet && inside && solids.iter().all(|sdf| sdf(x) >= 0.0) {
+                                // Only a candidate inside leaf voxel `v` is tested, so the
+                                // channel is sampled through the tile's neighbour table.
+                                let wet = inside
+                                    && match (liquid, acc.as_mut()) {
+                                        (Liquid::Everywhere, _) => true,
+                                        (Liquid::Sdf(f), _) => f(x) < 0.0,
+                                        (
+                                            Liquid::Channel { .. } | Liquid::ChannelInset { .. },
+                                            Some(a),
+                                        ) => a.sample_linear_in(id, v as u8, x) < 0.0,
+                                        (
+                                            Liquid::Channel { .. } | Liquid::ChannelInset { .. },
+                                            None,
+                                        ) => false,
+                                    };
+                                if wet && solids.iter().all(|sdf| sdf(x) >= 0.0) {
                                     placed = Some(x);
                                     break;
                                 }

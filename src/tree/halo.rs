@@ -334,6 +334,80 @@ impl<'a, T: Value> Accessor<'a, T> {
             }
         }
     }
+
+    /// `sample(p, Interp::Linear)`, bit for bit, for a point the caller knows to lie in leaf
+    /// voxel `voxel` of tile `id` (a reseeding's candidates, many per tile): where the point's
+    /// voxel is that leaf, no 26-neighbour is refined and the stencil lies in same-level tiles,
+    /// the values come straight from the tile's neighbour table, without locating the point
+    /// or looking tiles up. Anywhere else it is `sample` itself.
+    pub fn sample_linear_in(&mut self, id: TileId, voxel: u8, p: DVec3) -> T {
+        let Some(lv) = self.topo.levels.get(id.level as usize) else {
+            return self.sample(p, Interp::Linear);
+        };
+        let t = id.index as usize;
+        let (Some(&finer), Some(&children), Some(nb), Some(&tc)) = (
+            lv.near_finer.get(t),
+            lv.child_mask.get(t),
+            lv.neighbors.get(t),
+            lv.coords.get(t),
+        ) else {
+            return self.sample(p, Interp::Linear);
+        };
+        let spec = self.topo.spec;
+        let s = id.level;
+        let bit = 1u128 << (voxel as u32 & 127);
+        let Some(f) = spec.finest_coord(p) else {
+            return self.background;
+        };
+        let origin = tc * TILE;
+        let c = floor_div3(f, pow5((MAX_LEVELS - 1 - s as usize) as u32));
+        if finer & bit != 0
+            || children & bit != 0
+            || c - origin != crate::math::voxel_local(voxel as usize)
+            || s as usize >= self.data.len()
+        {
+            return self.sample(p, Interp::Linear);
+        }
+        // The same weights as `sample`'s linear branch, in the same order.
+        let g = (p - spec.origin) / spec.voxel_size(s);
+        let frac = (g - c.as_dvec3()).clamp(DVec3::ZERO, DVec3::ONE);
+        let mut base = c - origin;
+        let mut u = [0.0f64; 3];
+        for a in 0..3 {
+            let t = frac[a] - 0.5;
+            if t < 0.0 {
+                base[a] -= 1;
+                u[a] = t + 1.0;
+            } else {
+                u[a] = t;
+            }
+        }
+        let w = [
+            crate::math::linear_weights(u[0]),
+            crate::math::linear_weights(u[1]),
+            crate::math::linear_weights(u[2]),
+        ];
+        let blocks = &self.data[s as usize];
+        let mut items = [(0.0f32, self.background); 8];
+        let mut n = 0;
+        for k in 0..2 {
+            for j in 0..2 {
+                for i in 0..2 {
+                    let wt = (w[2][k] * w[1][j] * w[0][i]) as f32;
+                    let q = base + I64Vec3::new(i as i64, j as i64, k as i64);
+                    let tq = floor_div3(q, TILE);
+                    let m = nb[neighbor_slot(tq)];
+                    if m == NONE {
+                        return self.sample(p, Interp::Linear);
+                    }
+                    let l = q - tq * TILE;
+                    items[n] = (wt, blocks[m as usize][voxel_index(l.x, l.y, l.z)]);
+                    n += 1;
+                }
+            }
+        }
+        T::blend(&items)
+    }
 }
 
 /// Gathers the 3³ level-(l−1) values around the parent voxel of tile `tile` (level ≥ 1) into
