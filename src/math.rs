@@ -40,6 +40,23 @@ pub fn pow5(l: u32) -> i64 {
     5i64.pow(l)
 }
 
+/// `floor_div3(a, pow5(k))`: the coordinate `k` levels coarser. Each `k` of the tree's
+/// range divides by a constant, which compiles to a multiplication instead of a division
+/// (point location does three of these per level).
+#[inline]
+pub fn floor_div3_pow5(a: I64Vec3, k: u32) -> I64Vec3 {
+    match k {
+        0 => a,
+        1 => floor_div3(a, 5),
+        2 => floor_div3(a, 25),
+        3 => floor_div3(a, 125),
+        4 => floor_div3(a, 625),
+        5 => floor_div3(a, 3125),
+        6 => floor_div3(a, 15625),
+        _ => floor_div3(a, pow5(k)),
+    }
+}
+
 /// Local voxel index inside a tile, x fastest: `(z * 5 + y) * 5 + x`.
 #[inline]
 pub const fn voxel_index(x: i64, y: i64, z: i64) -> usize {

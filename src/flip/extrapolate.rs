@@ -500,10 +500,11 @@ fn extrapolate_level(
             });
     }
     let (mut filled, mut done) = (0usize, 0u32);
-    // Per tile: whether it holds a known face, and whether its `next` buffers differ from
-    // `cur` (after the swap, exactly the tiles the layer filled faces in): only those are
-    // copied, so a layer costs the tiles at the front, not the whole level.
-    let mut any_known: Vec<bool> = cur_k
+    // Per tile: whether it holds a known face (the first layer's front), and whether its
+    // `next` buffers differ from `cur` (after the swap, exactly the tiles the layer filled
+    // faces in): only those are copied, and only their neighbourhoods are visited again, so
+    // a layer costs the tiles at the front, not the whole level.
+    let any_known: Vec<bool> = cur_k
         .par_iter()
         .map(|b| b.iter().any(|&k| k >= 1.0))
         .collect();
@@ -518,10 +519,22 @@ fn extrapolate_level(
                     nv.copy_from_slice(&cur_v[t * nf..(t + 1) * nf]);
                     *nk = cur_k[t];
                 }
-                let active = at_jump[t]
-                    || level.neighbors[t]
-                        .iter()
-                        .any(|&m| m != NONE && any_known[m as usize]);
+                // A tile fills a face only from its own and its 26 neighbours' faces (and the
+                // fixed coarse values past a jump). After the first layer, a tile none of
+                // whose neighbourhood filled anything in the last layer sees what it saw
+                // then, and it filled nothing then: it is skipped (interior tiles, the
+                // settled parts of the front).
+                let active = if layer == 1 {
+                    at_jump[t]
+                        || level.neighbors[t]
+                            .iter()
+                            .any(|&m| m != NONE && any_known[m as usize])
+                } else {
+                    stale[t]
+                        || level.neighbors[t]
+                            .iter()
+                            .any(|&m| m != NONE && stale[m as usize])
+                };
                 if !active {
                     return 0;
                 }
@@ -614,9 +627,8 @@ fn extrapolate_level(
         if count == 0 {
             break;
         }
-        for ((s, k), &f) in stale.iter_mut().zip(any_known.iter_mut()).zip(&per_tile) {
+        for (s, &f) in stale.iter_mut().zip(&per_tile) {
             *s = f > 0;
-            *k |= f > 0;
         }
         filled += count;
         done = layer;

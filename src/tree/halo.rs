@@ -9,8 +9,8 @@
 use super::topology::{child_of, neighbor_slot, Level, Topology, MAX_LEVELS};
 use super::{Block, Channel, TileId, TreeError, Value, NONE};
 use crate::math::{
-    floor_div3, pow5, prolongation_weights, quadratic_bspline_weights, voxel_index, DVec3, I64Vec3,
-    Interp, HALO, HALO_VOXELS, TILE,
+    floor_div3, floor_div3_pow5, prolongation_weights, quadratic_bspline_weights, voxel_index,
+    DVec3, I64Vec3, Interp, HALO, HALO_VOXELS, TILE,
 };
 
 /// A 7×7×7 block: one tile plus a one-voxel ring, x fastest; local coordinates −1..=5.
@@ -201,7 +201,7 @@ impl<'a, T: Value> Accessor<'a, T> {
     pub fn locate(&mut self, p: DVec3) -> Option<(TileId, u8)> {
         let f = self.topo.spec.finest_coord(p)?;
         let mut level = 0u8;
-        let v0 = floor_div3(f, pow5((MAX_LEVELS - 1) as u32));
+        let v0 = floor_div3_pow5(f, (MAX_LEVELS - 1) as u32);
         let tc = floor_div3(v0, TILE);
         let mut idx = self.tile(0, tc)?;
         let mut v = v0 - tc * TILE;
@@ -212,7 +212,7 @@ impl<'a, T: Value> Accessor<'a, T> {
                 Some(c) => {
                     level += 1;
                     idx = c;
-                    let g = floor_div3(f, pow5((MAX_LEVELS - 1 - level as usize) as u32));
+                    let g = floor_div3_pow5(f, (MAX_LEVELS - 1 - level as usize) as u32);
                     v = g - self.topo.levels[level as usize].coords[c as usize] * TILE;
                 }
                 None => return Some((TileId::new(level, idx), vi)),
@@ -245,7 +245,7 @@ impl<'a, T: Value> Accessor<'a, T> {
         let Some(f) = spec.finest_coord(p) else {
             return self.background;
         };
-        let mut c = floor_div3(f, pow5((MAX_LEVELS - 1 - s as usize) as u32));
+        let mut c = floor_div3_pow5(f, (MAX_LEVELS - 1 - s as usize) as u32);
         if s > tile.level {
             // The finer level only matters if a stored finer voxel lies in the stencil; the
             // value is the same at either level, the coarser one is cheaper.
@@ -264,7 +264,7 @@ impl<'a, T: Value> Accessor<'a, T> {
             }
             if !any {
                 s = tile.level;
-                c = floor_div3(f, pow5((MAX_LEVELS - 1 - s as usize) as u32));
+                c = floor_div3_pow5(f, (MAX_LEVELS - 1 - s as usize) as u32);
             }
         }
         let g = (p - spec.origin) / spec.voxel_size(s);
@@ -360,7 +360,7 @@ impl<'a, T: Value> Accessor<'a, T> {
             return self.background;
         };
         let origin = tc * TILE;
-        let c = floor_div3(f, pow5((MAX_LEVELS - 1 - s as usize) as u32));
+        let c = floor_div3_pow5(f, (MAX_LEVELS - 1 - s as usize) as u32);
         if finer & bit != 0
             || children & bit != 0
             || c - origin != crate::math::voxel_local(voxel as usize)

@@ -1,7 +1,9 @@
 //! Tile topology: levels of contiguous tiles, parent/child links, neighbour tables, grading.
 
 use super::{TileId, TreeError, NONE};
-use crate::math::{floor_div3, pow5, voxel_index, voxel_local, DVec3, I64Vec3, TILE};
+use crate::math::{
+    floor_div3, floor_div3_pow5, pow5, voxel_index, voxel_local, DVec3, I64Vec3, TILE,
+};
 use rayon::prelude::*;
 use std::collections::{HashMap, HashSet};
 use std::hash::{BuildHasherDefault, Hasher};
@@ -101,10 +103,7 @@ impl TreeSpec {
     #[inline]
     pub fn voxel_coord(&self, level: u8, p: DVec3) -> Option<I64Vec3> {
         let f = self.finest_coord(p)?;
-        Some(floor_div3(
-            f,
-            pow5((MAX_LEVELS - 1 - level as usize) as u32),
-        ))
+        Some(floor_div3_pow5(f, (MAX_LEVELS - 1 - level as usize) as u32))
     }
 }
 
@@ -528,7 +527,7 @@ impl Topology {
         let f = self.spec.finest_coord(p)?;
         let mut level = 0u8;
         let l0 = &self.levels[0];
-        let v0 = floor_div3(f, pow5((MAX_LEVELS - 1) as u32));
+        let v0 = floor_div3_pow5(f, (MAX_LEVELS - 1) as u32);
         let tc = floor_div3(v0, TILE);
         let mut idx = *l0.map.get(&tc)?;
         let mut v = v0 - tc * TILE;
@@ -539,7 +538,7 @@ impl Topology {
                 Some(c) => {
                     level += 1;
                     idx = c;
-                    let g = floor_div3(f, pow5((MAX_LEVELS - 1 - level as usize) as u32));
+                    let g = floor_div3_pow5(f, (MAX_LEVELS - 1 - level as usize) as u32);
                     v = g - lv.coords_child(c, &self.levels[level as usize]) * TILE;
                 }
                 None => return Some((TileId::new(level, idx), vi)),
