@@ -265,9 +265,13 @@ pub fn reseed(
                                 // Rounding to f32 must not move the point out of its voxel.
                                 let inside =
                                     x.cmpge(lo).all() && x.cmplt(lo + DVec3::splat(h)).all();
-                                // Only a candidate inside leaf voxel `v` is tested, so the
-                                // channel is sampled through the tile's neighbour table.
+                                // Only a candidate inside leaf voxel `v` and outside the
+                                // solids is sampled (through the tile's neighbour table): the
+                                // solids are cheap, and they reject every candidate of the
+                                // voxels past the walls that the mirrored level set calls
+                                // liquid (tens of thousands of sub-cells a step).
                                 let wet = inside
+                                    && solids.iter().all(|sdf| sdf(x) >= 0.0)
                                     && match (liquid, acc.as_mut()) {
                                         (Liquid::Everywhere, _) => true,
                                         (Liquid::Sdf(f), _) => f(x) < 0.0,
@@ -280,7 +284,7 @@ pub fn reseed(
                                             None,
                                         ) => false,
                                     };
-                                if wet && solids.iter().all(|sdf| sdf(x) >= 0.0) {
+                                if wet {
                                     placed = Some(x);
                                     break;
                                 }
