@@ -176,7 +176,13 @@ pub fn render_slice(
             for x in 0..w {
                 let p = point(x, y);
                 let mut leaf_size = spec.h0;
-                if let Some((tile, voxel)) = topo.locate(p) {
+                // The accessor's location remembers the last tile per level (neighbouring
+                // pixels share tiles); the same leaf as the topology's.
+                let leaf = match acc.as_mut() {
+                    Some(a) => a.locate(p),
+                    None => topo.locate(p),
+                };
+                if let Some((tile, voxel)) = leaf {
                     let g = topo.tile_origin_voxel(tile).unwrap_or(I64Vec3::ZERO)
                         + crate::math::voxel_local(voxel as usize);
                     level[x] = tile.level;
@@ -188,7 +194,10 @@ pub fn render_slice(
                     // the background; hold the edge value instead (constant extrapolation).
                     let half = DVec3::splat(0.5 * leaf_size);
                     let q = p.clamp(box_lo + half, (box_hi - half).max(box_lo + half));
-                    phi[x] = a.sample(q, Interp::Linear);
+                    phi[x] = match leaf {
+                        Some((tile, voxel)) if q == p => a.sample_linear_in(tile, voxel, q),
+                        _ => a.sample(q, Interp::Linear),
+                    };
                 }
                 solid[x] = solids.iter().map(|s| s(p)).fold(f64::INFINITY, f64::min) as f32;
             }
