@@ -359,6 +359,63 @@ fn p2g_then_g2p_reproduces_constant_and_linear_fields_across_jumps() {
     }
 }
 
+/// P2G on a uniform tree of eight tiles equals the sum over all particles of the definition:
+/// every face's weight is Σ hat · (1 / particles in the particle's voxel) and its velocity the
+/// weighted mean, whichever tile the particle lives in (its own, a face, edge or corner
+/// neighbour of the face's tile, or where the domain ends).
+#[test]
+fn p2g_equals_the_direct_sum_over_all_particles() {
+    let spec = TreeSpec::new(DVec3::ZERO, 1.0, 1).unwrap();
+    let roots: Vec<I64Vec3> = (0..8)
+        .map(|i| I64Vec3::new(i & 1, i >> 1 & 1, i >> 2))
+        .collect();
+    let t = TileTree::build(spec, &roots, |_| false).unwrap();
+    let topo = t.topology();
+    let pos = points(6000, DVec3::splat(0.02), DVec3::splat(9.98), 5);
+    let vel: Vec<Vec3> = points(6000, DVec3::splat(-1.0), DVec3::splat(1.0), 6);
+    let mut p = Particles::from_positions(pos.clone(), vel).unwrap();
+    p.reblock(topo).unwrap();
+    let (pos, vel) = (p.positions().to_vec(), p.velocities().to_vec());
+    let mut count = std::collections::HashMap::new();
+    for x in &pos {
+        *count.entry(x.floor().as_i64vec3()).or_insert(0usize) += 1;
+    }
+    let grid = p2g(&p, topo, false).unwrap();
+    let mut checked = 0;
+    for axis in 0..3 {
+        for z in 0..10 + (axis == 2) as i64 {
+            for y in 0..10 + (axis == 1) as i64 {
+                for x in 0..10 + (axis == 0) as i64 {
+                    let g = I64Vec3::new(x, y, z);
+                    let mut f = g.as_dvec3() + DVec3::splat(0.5);
+                    f[axis] -= 0.5;
+                    let (mut w, mut wu) = (0.0f64, 0.0f64);
+                    for (xp, vp) in pos.iter().zip(&vel) {
+                        let d = (xp.as_dvec3() - f).abs();
+                        let hat = (1.0 - d).max(DVec3::ZERO);
+                        let vol = 1.0 / count[&xp.floor().as_i64vec3()] as f64;
+                        let k = hat.x * hat.y * hat.z * vol;
+                        w += k;
+                        wu += k * vp[axis] as f64;
+                    }
+                    let gw = grid.weight.value(topo, 0, axis, g).unwrap() as f64;
+                    let gu = grid.velocity.value(topo, 0, axis, g).unwrap() as f64;
+                    assert!(
+                        (gw - w).abs() < 1e-5 * (1.0 + w),
+                        "weight {axis} {g}: {gw} vs {w}"
+                    );
+                    if w > 1e-3 {
+                        let u = wu / w;
+                        assert!((gu - u).abs() < 1e-4, "velocity {axis} {g}: {gu} vs {u}");
+                        checked += 1;
+                    }
+                }
+            }
+        }
+    }
+    assert!(checked > 3000, "{checked}");
+}
+
 /// The blend tests' fields: particles at (5, 0, 0), P2G's field (0, 1, 0) and the new one
 /// (0, 3, 0), and the particles away from the domain edge, where the fields fall to zero
 /// within half a voxel.

@@ -77,6 +77,10 @@ pub fn p2g(particles: &Particles, topo: &Topology, affine: bool) -> Result<Grid,
     let spec = *topo.spec();
     for l in 0..topo.num_levels() {
         let h = spec.voxel_size(l);
+        let windows: Vec<Window> = (0..topo.tiles_at(l) as u32)
+            .into_par_iter()
+            .map(|i| scatter_tile(particles, aff, b, topo, TileId::new(l, i), h))
+            .collect();
         velocity
             .level_mut(l)
             .par_iter_mut()
@@ -84,12 +88,96 @@ pub fn p2g(particles: &Particles, topo: &Topology, affine: bool) -> Result<Grid,
             .enumerate()
             .for_each(|(i, (vb, wb))| {
                 let id = TileId::new(l, i as u32);
-                gather_tile(particles, aff, b, topo, id, h, vb, wb);
+                gather_tile(particles, aff, b, topo, &windows, id, h, vb, wb);
             });
     }
     velocity.restrict(topo);
     weight.restrict(topo);
     Ok(Grid { velocity, weight })
+}
+
+/// Face slots of one axis in a tile's scatter window: local face coordinates −1..=6 per
+/// dimension (a particle of the tile reaches −1..=5, and one rounded onto the tile's upper
+/// boundary the node at 6 with weight ~0).
+const WINDOW: usize = 8 * 8 * 8;
+
+/// The hat-weighted sums `[Σ w·u, Σ w]` that the particles in one tile's own leaf voxels give
+/// the faces of their level around the tile, per axis (index [`window_index`]); empty for a
+/// tile without such particles.
+type Window = Vec<[f64; 2]>;
+
+#[inline]
+fn window_index(axis: usize, q: I64Vec3) -> usize {
+    axis * WINDOW + (((q.z + 1) * 8 + (q.y + 1)) * 8 + (q.x + 1)) as usize
+}
+
+/// Scatters the particles of the leaf voxels of tile `id` over the level's faces their hats
+/// reach: each particle once, where the gather would visit it once per tile whose ring it
+/// lies in (up to eight).
+fn scatter_tile(
+    particles: &Particles,
+    aff: Option<[&[Vec3]; 3]>,
+    b: &Blocking,
+    topo: &Topology,
+    id: TileId,
+    h: f64,
+) -> Window {
+    let mask = topo.child_mask(id).unwrap_or(FULL);
+    let origin_voxel = topo.tile_origin_voxel(id).unwrap_or(I64Vec3::ZERO);
+    let base = topo.spec().origin + origin_voxel.as_dvec3() * h;
+    let pos = &particles.positions;
+    let vel = &particles.velocities;
+    let mut out: Window = Vec::new();
+    for v in 0..TILE_VOXELS {
+        let r = b.voxel(id, v);
+        if mask >> v & 1 == 1 || r.is_empty() {
+            continue;
+        }
+        if out.is_empty() {
+            out = vec![[0.0; 2]; 3 * WINDOW];
+        }
+        let vol = 1.0 / r.len() as f64;
+        for i in r {
+            let x = (pos[i].as_dvec3() - base) / h;
+            for axis in 0..3 {
+                let mut nodes = [[(0i64, 0.0f64); 2]; 3];
+                let mut count = [0usize; 3];
+                for d in 0..3 {
+                    let y = if d == axis { x[d] } else { x[d] - 0.5 };
+                    let lo = floor_i64(y);
+                    let t = y - lo as f64;
+                    for (k, w) in [(lo, 1.0 - t), (lo + 1, t)] {
+                        // A particle outside its voxel by more than rounding reaches past the
+                        // window: it is left out rather than written out of bounds.
+                        if (-1..=6).contains(&k) && w != 0.0 {
+                            nodes[d][count[d]] = (k, w);
+                            count[d] += 1;
+                        }
+                    }
+                }
+                let va = vel[i][axis] as f64;
+                let c = aff.map(|a| a[axis][i].as_dvec3());
+                for &(z, wz) in &nodes[2][..count[2]] {
+                    for &(y, wy) in &nodes[1][..count[1]] {
+                        for &(xx, wx) in &nodes[0][..count[0]] {
+                            let w = wx * wy * wz * vol;
+                            let mut u = va;
+                            if let Some(c) = c {
+                                let mut fp =
+                                    DVec3::new(xx as f64, y as f64, z as f64) + DVec3::splat(0.5);
+                                fp[axis] -= 0.5;
+                                u += c.dot((fp - x) * h);
+                            }
+                            let a = &mut out[window_index(axis, I64Vec3::new(xx, y, z))];
+                            a[0] += w * u;
+                            a[1] += w;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    out
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -98,6 +186,7 @@ fn gather_tile(
     aff: Option<[&[Vec3]; 3]>,
     b: &Blocking,
     topo: &Topology,
+    windows: &[Window],
     id: TileId,
     h: f64,
     vb: &mut FaceBlock,
@@ -158,6 +247,36 @@ fn gather_tile(
     let mut acc = [[0.0f64; 2]; FACE_BLOCK];
     let pos = &particles.positions;
     let vel = &particles.velocities;
+    // The same-level neighbours' own leaves (and this tile's): their scattered windows, where
+    // they overlap this tile's faces (the face at local `c` here is at `c − 5d` there).
+    for (s, &n) in nb.iter().enumerate() {
+        if n == NONE {
+            continue;
+        }
+        let d = slot_offset(s);
+        let win = &windows[n as usize];
+        if !win.is_empty() {
+            for axis in 0..3 {
+                let (mut lo, mut hi) = ([0i64; 3], [0i64; 3]);
+                for k in 0..3 {
+                    let top = if k == axis { 5 } else { 4 };
+                    lo[k] = (-1 + 5 * d[k]).max(0);
+                    hi[k] = (6 + 5 * d[k]).min(top);
+                }
+                for z in lo[2]..=hi[2] {
+                    for y in lo[1]..=hi[1] {
+                        for x in lo[0]..=hi[0] {
+                            let c = I64Vec3::new(x, y, z);
+                            let [wu, w] = win[window_index(axis, c - d * TILE)];
+                            let a = &mut acc[face_index(axis, x, y, z)];
+                            a[0] += wu;
+                            a[1] += w;
+                        }
+                    }
+                }
+            }
+        }
+    }
     // A particle stands for an equal share of its leaf voxel's volume (in level-l voxels), so
     // the 125× denser particles of a finer neighbour do not outweigh coarse ones: the weighted
     // mean is a quadrature of the velocity over the hat, whatever the levels it covers.
@@ -216,15 +335,18 @@ fn gather_tile(
         let d = slot_offset(s);
         if n != NONE {
             let nid = TileId::new(id.level, n);
+            if masks[s] == 0 {
+                continue;
+            }
             for v in 0..TILE_VOXELS {
                 let q = d * TILE + voxel_local(v);
                 if q.min_element() < -1 || q.max_element() > 5 || !reach[ring_index(q)] {
                     continue;
                 }
-                if masks[s] >> v & 1 == 0 {
-                    add(b.voxel(nid, v), id.level);
-                } else if let Ok(Some(c)) = topo.child(nid, v as u8) {
-                    subtree(topo, b, c, &mut add);
+                if masks[s] >> v & 1 == 1 {
+                    if let Ok(Some(c)) = topo.child(nid, v as u8) {
+                        subtree(topo, b, c, &mut add);
+                    }
                 }
             }
         } else if id.level > 0 {
