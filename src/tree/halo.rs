@@ -9,8 +9,8 @@
 use super::topology::{child_of, neighbor_slot, Level, Topology, MAX_LEVELS};
 use super::{Block, Channel, TileId, TreeError, Value, NONE};
 use crate::math::{
-    floor_div3, pow5, prolongation_weights, quadratic_bspline_weights, voxel_index, DVec3, I64Vec3,
-    Interp, HALO, HALO_VOXELS, TILE,
+    floor_div3, floor_div3_pow5, prolongation_weights, quadratic_bspline_weights, voxel_index,
+    DVec3, I64Vec3, Interp, HALO, HALO_VOXELS, TILE,
 };
 
 /// A 7×7×7 block: one tile plus a one-voxel ring, x fastest; local coordinates −1..=5.
@@ -201,7 +201,7 @@ impl<'a, T: Value> Accessor<'a, T> {
     pub fn locate(&mut self, p: DVec3) -> Option<(TileId, u8)> {
         let f = self.topo.spec.finest_coord(p)?;
         let mut level = 0u8;
-        let v0 = floor_div3(f, pow5((MAX_LEVELS - 1) as u32));
+        let v0 = floor_div3_pow5(f, (MAX_LEVELS - 1) as u32);
         let tc = floor_div3(v0, TILE);
         let mut idx = self.tile(0, tc)?;
         let mut v = v0 - tc * TILE;
@@ -212,7 +212,7 @@ impl<'a, T: Value> Accessor<'a, T> {
                 Some(c) => {
                     level += 1;
                     idx = c;
-                    let g = floor_div3(f, pow5((MAX_LEVELS - 1 - level as usize) as u32));
+                    let g = floor_div3_pow5(f, (MAX_LEVELS - 1 - level as usize) as u32);
                     v = g - self.topo.levels[level as usize].coords[c as usize] * TILE;
                 }
                 None => return Some((TileId::new(level, idx), vi)),
@@ -245,7 +245,7 @@ impl<'a, T: Value> Accessor<'a, T> {
         let Some(f) = spec.finest_coord(p) else {
             return self.background;
         };
-        let mut c = floor_div3(f, pow5((MAX_LEVELS - 1 - s as usize) as u32));
+        let mut c = floor_div3_pow5(f, (MAX_LEVELS - 1 - s as usize) as u32);
         if s > tile.level {
             // The finer level only matters if a stored finer voxel lies in the stencil; the
             // value is the same at either level, the coarser one is cheaper.
@@ -264,7 +264,7 @@ impl<'a, T: Value> Accessor<'a, T> {
             }
             if !any {
                 s = tile.level;
-                c = floor_div3(f, pow5((MAX_LEVELS - 1 - s as usize) as u32));
+                c = floor_div3_pow5(f, (MAX_LEVELS - 1 - s as usize) as u32);
             }
         }
         let g = (p - spec.origin) / spec.voxel_size(s);
@@ -333,6 +333,80 @@ impl<'a, T: Value> Accessor<'a, T> {
                 T::blend(&items)
             }
         }
+    }
+
+    /// `sample(p, Interp::Linear)`, bit for bit, for a point the caller knows to lie in leaf
+    /// voxel `voxel` of tile `id` (a reseeding's candidates, many per tile): where the point's
+    /// voxel is that leaf, no 26-neighbour is refined and the stencil lies in same-level tiles,
+    /// the values come straight from the tile's neighbour table, without locating the point
+    /// or looking tiles up. Anywhere else it is `sample` itself.
+    pub fn sample_linear_in(&mut self, id: TileId, voxel: u8, p: DVec3) -> T {
+        let Some(lv) = self.topo.levels.get(id.level as usize) else {
+            return self.sample(p, Interp::Linear);
+        };
+        let t = id.index as usize;
+        let (Some(&finer), Some(&children), Some(nb), Some(&tc)) = (
+            lv.near_finer.get(t),
+            lv.child_mask.get(t),
+            lv.neighbors.get(t),
+            lv.coords.get(t),
+        ) else {
+            return self.sample(p, Interp::Linear);
+        };
+        let spec = self.topo.spec;
+        let s = id.level;
+        let bit = 1u128 << (voxel as u32 & 127);
+        let Some(f) = spec.finest_coord(p) else {
+            return self.background;
+        };
+        let origin = tc * TILE;
+        let c = floor_div3_pow5(f, (MAX_LEVELS - 1 - s as usize) as u32);
+        if finer & bit != 0
+            || children & bit != 0
+            || c - origin != crate::math::voxel_local(voxel as usize)
+            || s as usize >= self.data.len()
+        {
+            return self.sample(p, Interp::Linear);
+        }
+        // The same weights as `sample`'s linear branch, in the same order.
+        let g = (p - spec.origin) / spec.voxel_size(s);
+        let frac = (g - c.as_dvec3()).clamp(DVec3::ZERO, DVec3::ONE);
+        let mut base = c - origin;
+        let mut u = [0.0f64; 3];
+        for a in 0..3 {
+            let t = frac[a] - 0.5;
+            if t < 0.0 {
+                base[a] -= 1;
+                u[a] = t + 1.0;
+            } else {
+                u[a] = t;
+            }
+        }
+        let w = [
+            crate::math::linear_weights(u[0]),
+            crate::math::linear_weights(u[1]),
+            crate::math::linear_weights(u[2]),
+        ];
+        let blocks = &self.data[s as usize];
+        let mut items = [(0.0f32, self.background); 8];
+        let mut n = 0;
+        for k in 0..2 {
+            for j in 0..2 {
+                for i in 0..2 {
+                    let wt = (w[2][k] * w[1][j] * w[0][i]) as f32;
+                    let q = base + I64Vec3::new(i as i64, j as i64, k as i64);
+                    let tq = floor_div3(q, TILE);
+                    let m = nb[neighbor_slot(tq)];
+                    if m == NONE {
+                        return self.sample(p, Interp::Linear);
+                    }
+                    let l = q - tq * TILE;
+                    items[n] = (wt, blocks[m as usize][voxel_index(l.x, l.y, l.z)]);
+                    n += 1;
+                }
+            }
+        }
+        T::blend(&items)
     }
 }
 
