@@ -12,7 +12,7 @@ use floe::pde::{
 };
 use floe::sparse::SparseError;
 use floe::tree::face::FaceChannel;
-use floe::tree::{ChannelSpec, Restriction, TileTree, TreeSpec, VoxelInfo};
+use floe::tree::{Accessor, ChannelSpec, Restriction, TileTree, TreeSpec, VoxelInfo};
 
 fn roots(n: [i64; 3]) -> Vec<I64Vec3> {
     let mut r = Vec::new();
@@ -835,6 +835,57 @@ fn hydrostatic_tanks_stay_still_where_jumps_meet_the_walls() {
                 "{name}, surface {surface}: divergence {div} 1/s"
             );
         }
+    }
+}
+
+/// The open fraction of a face from 2×2 samples of the solid level set, as the assembly
+/// defines it (`Ctx::fraction`), sampled here for every face.
+fn sampled_fraction(t: &TileTree, row: &floe::pde::FaceRow) -> f64 {
+    let topo = t.topology();
+    let mut acc = Accessor::new(topo, t.channel::<f32>("solid").unwrap());
+    let (centre, axis) = (row.centre(topo), row.axis());
+    let h = topo.voxel_size(row.tile.level);
+    let (b1, b2) = ((axis + 1) % 3, (axis + 2) % 3);
+    let mut f = 0.0;
+    for (s1, s2) in [(-1.0, -1.0), (1.0, -1.0), (-1.0, 1.0), (1.0, 1.0)] {
+        let mut p = centre;
+        p[b1] += s1 * 0.25 * h;
+        p[b2] += s2 * 0.25 * h;
+        f += (0.5 + 2.0 * acc.sample(p, Interp::Linear) as f64 / h).clamp(0.0, 1.0);
+    }
+    f / 4.0
+}
+
+#[test]
+fn open_fractions_are_the_sampled_ones_also_beside_jumps_and_walls() {
+    // The assembly takes the faces far from every solid as fully open without sampling
+    // (`SolidHalo`): every fraction must still be the sampled one, bit for bit, where a jump
+    // meets a collider or the walls, and some must be partial.
+    let mut trees = vec![pool_with_collider(DVec3::ZERO).0];
+    for (_, refine) in wall_jumps() {
+        trees.push(walled_tank(refine, 0.45, TankPhi::Clipped));
+    }
+    for (n, t) in trees.iter().enumerate() {
+        let system =
+            PressureSystem::assemble(&problem(t, true, None), &PressureOptions::default()).unwrap();
+        let (mut open, mut partial) = (0, 0);
+        for row in system.faces().iter().filter(|r| r.kind != FaceKind::Closed) {
+            let f = sampled_fraction(t, row);
+            assert_eq!(
+                row.fraction.to_bits(),
+                f.to_bits(),
+                "tree {n}, face {row:?}"
+            );
+            if f == 1.0 {
+                open += 1;
+            } else {
+                partial += 1;
+            }
+        }
+        assert!(
+            open > 100 && partial > 10,
+            "tree {n}: {open} open, {partial} partial"
+        );
     }
 }
 

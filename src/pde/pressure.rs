@@ -15,13 +15,13 @@
 use super::cells::{cover, voxel_coord, voxel_near, Cover};
 use super::error::{check_faces, PdeError};
 use super::rows::{Col, RowMajor};
-use crate::math::{floor_div, DVec3, I64Vec3, Interp, TILE_VOXELS};
+use crate::math::{floor_div, floor_div3, voxel_index, DVec3, I64Vec3, Interp, TILE, TILE_VOXELS};
 use crate::sparse::{
     pcg, AmgOptions, AmgPreconditioner, BlockPartition, Jacobi, PcgOptions, SegmentedMatrix,
     SolveReport, TreePartition,
 };
 use crate::tree::face::{face_centre, face_index, face_local, owns_upper, FaceChannel};
-use crate::tree::{Accessor, Channel, TileId, TileTree, Topology};
+use crate::tree::{neighbor_slot, Accessor, Channel, TileId, TileTree, Topology, NONE};
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -217,6 +217,92 @@ impl Side {
     fn push(&mut self, unknown: Col, w: f64) {
         self.stencil[self.len as usize] = (unknown, w);
         self.len += 1;
+    }
+}
+
+/// Edge of the haloed block of [`SolidHalo`]: a tile's 5 voxels and one of each neighbour.
+const HALO: usize = 7;
+
+/// The solid level set on the 7³ voxels around one tile at its level (its own and a one-voxel
+/// layer of its same-level neighbours), gathered once per tile, so that the faces far from
+/// every solid skip the open fraction's four interpolated samples, which are most of the
+/// assembly's time (docs/liquid-step.md "Speed").
+///
+/// A face whose two sides are same-level leaves with no refined 26-neighbour is sampled by
+/// [`Accessor::sample`] at this level, from the 2×3×3 voxels around it (the two sides times
+/// their lateral neighbours): the sample is their blend with non-negative weights summing to
+/// 1, so when all of them are at least `3h/8` (`h/4` would do; the margin covers the blend's
+/// rounding) every quarter's `1/2 + φ/(h/2)` exceeds 1 and the fraction is exactly 1, the
+/// value the samples would give.
+struct SolidHalo {
+    /// φ of the solid per halo voxel; NaN where the neighbour tile is absent at this level
+    /// (so that no comparison passes there).
+    phi: [f32; HALO * HALO * HALO],
+    /// Halo voxels that are leaves sampled at this level: present, with no refined
+    /// 26-neighbour.
+    flat: [bool; HALO * HALO * HALO],
+    /// Every halo voxel is flat and open by at least `3h/8`: every face of the tile is open.
+    all_open: bool,
+    /// `3h/8`.
+    open: f64,
+}
+
+impl SolidHalo {
+    fn new(topo: &Topology, solid: &Channel<f32>, tile: TileId) -> Option<Self> {
+        let nb = topo.neighbors(tile).ok()?;
+        let data = solid.level(tile.level);
+        let open = 0.375 * topo.voxel_size(tile.level);
+        let mut halo = Self {
+            phi: [f32::NAN; HALO * HALO * HALO],
+            flat: [false; HALO * HALO * HALO],
+            all_open: true,
+            open,
+        };
+        for (h, (phi, flat)) in halo.phi.iter_mut().zip(halo.flat.iter_mut()).enumerate() {
+            let q = I64Vec3::new(
+                (h % HALO) as i64 - 1,
+                (h / HALO % HALO) as i64 - 1,
+                (h / (HALO * HALO)) as i64 - 1,
+            );
+            let tq = floor_div3(q, TILE);
+            let n = nb[neighbor_slot(tq)];
+            if n != NONE {
+                let t = TileId::new(tile.level, n);
+                let l = q - tq * TILE;
+                let v = voxel_index(l.x, l.y, l.z);
+                *phi = data[n as usize][v];
+                *flat = topo.near_finer(t).unwrap_or(u128::MAX) >> v & 1 == 0;
+            }
+            halo.all_open &= *flat && *phi as f64 >= open;
+        }
+        Some(halo)
+    }
+
+    fn index(c: I64Vec3) -> usize {
+        ((c.z + 1) as usize * HALO + (c.y + 1) as usize) * HALO + (c.x + 1) as usize
+    }
+
+    /// Whether the face below tile-local voxel `c` along `axis` is known to be fully open.
+    fn open(&self, c: I64Vec3, axis: usize) -> bool {
+        if self.all_open {
+            return true;
+        }
+        let mut lo = c;
+        lo[axis] -= 1;
+        if !self.flat[Self::index(lo)] || !self.flat[Self::index(c)] {
+            return false;
+        }
+        let (b1, b2) = ((axis + 1) % 3, (axis + 2) % 3);
+        [lo, c].into_iter().all(|side| {
+            (-1..=1).all(|d2| {
+                (-1..=1).all(|d1| {
+                    let mut q = side;
+                    q[b1] += d1;
+                    q[b2] += d2;
+                    self.phi[Self::index(q)] as f64 >= self.open
+                })
+            })
+        })
     }
 }
 
@@ -454,6 +540,7 @@ impl Ctx<'_> {
             return out;
         }
         let mut acc = self.solid.map(|s| Accessor::new(topo, s));
+        let halo = self.solid.and_then(|s| SolidHalo::new(topo, s, tile));
         for axis in 0..3 {
             let owns = owns_upper(topo, tile, axis).unwrap_or(false);
             let (b1, b2) = ((axis + 1) % 3, (axis + 2) % 3);
@@ -489,8 +576,16 @@ impl Ctx<'_> {
                             coefficient: 0.0,
                         };
                         if lo.kind != SideKind::Closed && up.kind != SideKind::Closed {
-                            let centre = face_centre(topo.spec(), l, axis, g_up);
-                            let f = self.fraction(&mut acc, centre, axis, h);
+                            // Two open sides that are not coarse are same-level leaves.
+                            let known_open = !lo.coarse
+                                && !up.coarse
+                                && halo.as_ref().is_some_and(|s| s.open(c, axis));
+                            let f = if known_open {
+                                1.0
+                            } else {
+                                let centre = face_centre(topo.spec(), l, axis, g_up);
+                                self.fraction(&mut acc, centre, axis, h)
+                            };
                             if f > 0.0 {
                                 let d = if lo.coarse || up.coarse { 3.0 * h } else { h };
                                 row.fraction = f;
