@@ -177,14 +177,16 @@ pub struct PressureSystem {
 /// owned upper boundary faces of all axes (slot 5, at most 75).
 const FACE_BLOCKS_PER_TILE: usize = 4;
 
-/// Entries of one face's stencil before assembly.
-const MAX_STENCIL: usize = 8;
-
-#[derive(Clone, Copy)]
-struct RowBuild {
-    row: FaceRow,
-    len: u8,
-    stencil: [(Col, f64); MAX_STENCIL],
+/// The face rows of one tile in the order of its face blocks, with their stencils packed
+/// (a fixed-size stencil per row made the rows of a 128³ block 140 MB to write and copy).
+#[derive(Default)]
+struct TileRows {
+    rows: Vec<FaceRow>,
+    /// Rows per face block.
+    counts: [usize; FACE_BLOCKS_PER_TILE],
+    /// Stencil entries per row; the entries of all rows, in row order.
+    lens: Vec<u8>,
+    stencils: Vec<(Col, f64)>,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq)]
@@ -526,9 +528,10 @@ impl Ctx<'_> {
         f / 4.0
     }
 
-    /// The face rows of one tile, in its four face blocks.
-    fn tile_rows(&self, tile: TileId) -> [Vec<RowBuild>; FACE_BLOCKS_PER_TILE] {
-        let mut out: [Vec<RowBuild>; FACE_BLOCKS_PER_TILE] = Default::default();
+    /// The face rows of one tile, block by block: the lower faces of each axis, then the
+    /// owned upper boundary faces of all axes.
+    fn tile_rows(&self, tile: TileId) -> TileRows {
+        let mut out = TileRows::default();
         let topo = self.topo;
         let l = tile.level;
         let h = topo.voxel_size(l);
@@ -541,14 +544,14 @@ impl Ctx<'_> {
         }
         let mut acc = self.solid.map(|s| Accessor::new(topo, s));
         let halo = self.solid.and_then(|s| SolidHalo::new(topo, s, tile));
-        for axis in 0..3 {
-            let owns = owns_upper(topo, tile, axis).unwrap_or(false);
+        let owns = [0, 1, 2].map(|axis| owns_upper(topo, tile, axis).unwrap_or(false));
+        let planes = (0..3)
+            .flat_map(|axis| (0..5i64).map(move |k| (axis, k)))
+            .chain((0..3).filter(|&axis| owns[axis]).map(|axis| (axis, 5i64)));
+        for (axis, k) in planes {
             let (b1, b2) = ((axis + 1) % 3, (axis + 2) % 3);
-            for k in 0..=5i64 {
-                if k == 5 && !owns {
-                    continue;
-                }
-                let block = if k == 5 { 3 } else { axis };
+            let block = if k == 5 { 3 } else { axis };
+            {
                 for j in 0..5 {
                     for i in 0..5 {
                         let mut c = I64Vec3::ZERO;
@@ -603,18 +606,14 @@ impl Ctx<'_> {
                                 }
                             }
                         }
-                        let mut rb = RowBuild {
-                            row,
-                            len: 0,
-                            stencil: [((0, 0), 0.0); MAX_STENCIL],
-                        };
                         for (side, sign) in [(&lo, 1.0), (&up, -1.0)] {
                             for &(u, w) in &side.stencil[..side.len as usize] {
-                                rb.stencil[rb.len as usize] = (u, sign * w);
-                                rb.len += 1;
+                                out.stencils.push((u, sign * w));
                             }
                         }
-                        out[block].push(rb);
+                        out.lens.push(lo.len + up.len);
+                        out.rows.push(row);
+                        out.counts[block] += 1;
                     }
                 }
             }
@@ -736,29 +735,23 @@ impl PressureSystem {
             jump_interpolation: options.jump_interpolation,
         };
         let tiles = partition.num_blocks();
-        let built: Vec<[Vec<RowBuild>; FACE_BLOCKS_PER_TILE]> = (0..tiles)
+        let built: Vec<TileRows> = (0..tiles)
             .into_par_iter()
             .map(|b| match partition.tile(b) {
                 Some(t) => ctx.tile_rows(t),
-                None => Default::default(),
+                None => TileRows::default(),
             })
             .collect();
-        let sizes: Vec<usize> = built.iter().flat_map(|t| t.iter().map(Vec::len)).collect();
+        let sizes: Vec<usize> = built.iter().flat_map(|t| t.counts).collect();
         let faces = BlockPartition::from_sizes(&sizes).map_err(PdeError::Assembly)?;
-        let rows: Vec<FaceRow> = built
-            .iter()
-            .flat_map(|t| t.iter().flat_map(|b| b.iter().map(|r| r.row)))
-            .collect();
+        let rows: Vec<FaceRow> = built.iter().flat_map(|t| t.rows.iter().copied()).collect();
         // B's rows in row-major order (the tiles' face stencils, concatenated) and the face
         // weights A_f F_f c_f; B is written block by block from them, and A = Bᵀ W B is formed
         // per block row from Bᵀ and these rows.
-        let entries: usize = built
-            .iter()
-            .flat_map(|t| t.iter().flat_map(|b| b.iter().map(|r| r.len as usize)))
-            .sum();
+        let entries: usize = built.iter().map(|t| t.stencils.len()).sum();
         let mut stencils = RowMajor::with_capacity(rows.len(), entries);
-        for rb in built.iter().flat_map(|t| t.iter().flatten()) {
-            stencils.push_pairs(&rb.stencil[..rb.len as usize]);
+        for t in &built {
+            stencils.push_rows(&t.lens, &t.stencils);
         }
         drop(built);
         let weights: Vec<f64> = rows

@@ -72,13 +72,16 @@ impl RowMajor {
         self.ptr.push(self.cols.len());
     }
 
-    /// Appends one row from (column, value) pairs.
-    pub fn push_pairs(&mut self, entries: &[(Col, f64)]) {
-        for &(c, v) in entries {
-            self.cols.push(c);
-            self.vals.push(v);
-        }
-        self.ptr.push(self.cols.len());
+    /// Appends rows of `lens[r]` entries each from the (column, value) pairs of all of them,
+    /// in row order.
+    pub fn push_rows(&mut self, lens: &[u8], entries: &[(Col, f64)]) {
+        self.cols.extend(entries.iter().map(|e| e.0));
+        self.vals.extend(entries.iter().map(|e| e.1));
+        let mut end = *self.ptr.last().unwrap_or(&0);
+        self.ptr.extend(lens.iter().map(|&n| {
+            end += n as usize;
+            end
+        }));
     }
 
     /// Number of rows.
@@ -452,7 +455,7 @@ mod tests {
             if n > 2 {
                 e.push(e[0]); // a duplicate column
             }
-            b.push_pairs(&e);
+            b.push_rows(&[e.len() as u8], &e);
         }
         let w = (0..rows.len()).map(|r| 0.5 + (r % 7) as f64).collect();
         (b, rows, cols, w)
