@@ -15,13 +15,13 @@
 use super::cells::{cover, voxel_coord, voxel_near, Cover};
 use super::error::{check_faces, PdeError};
 use super::rows::{Col, RowMajor};
-use crate::math::{floor_div, DVec3, I64Vec3, Interp, TILE_VOXELS};
+use crate::math::{floor_div, floor_div3, voxel_index, DVec3, I64Vec3, Interp, TILE, TILE_VOXELS};
 use crate::sparse::{
     pcg, AmgOptions, AmgPreconditioner, BlockPartition, Jacobi, PcgOptions, SegmentedMatrix,
     SolveReport, TreePartition,
 };
 use crate::tree::face::{face_centre, face_index, face_local, owns_upper, FaceChannel};
-use crate::tree::{Accessor, Channel, TileId, TileTree, Topology};
+use crate::tree::{neighbor_slot, Accessor, Channel, TileId, TileTree, Topology, NONE};
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -177,14 +177,16 @@ pub struct PressureSystem {
 /// owned upper boundary faces of all axes (slot 5, at most 75).
 const FACE_BLOCKS_PER_TILE: usize = 4;
 
-/// Entries of one face's stencil before assembly.
-const MAX_STENCIL: usize = 8;
-
-#[derive(Clone, Copy)]
-struct RowBuild {
-    row: FaceRow,
-    len: u8,
-    stencil: [(Col, f64); MAX_STENCIL],
+/// The face rows of one tile in the order of its face blocks, with their stencils packed
+/// (a fixed-size stencil per row made the rows of a 128³ block 140 MB to write and copy).
+#[derive(Default)]
+struct TileRows {
+    rows: Vec<FaceRow>,
+    /// Rows per face block.
+    counts: [usize; FACE_BLOCKS_PER_TILE],
+    /// Stencil entries per row; the entries of all rows, in row order.
+    lens: Vec<u8>,
+    stencils: Vec<(Col, f64)>,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq)]
@@ -217,6 +219,92 @@ impl Side {
     fn push(&mut self, unknown: Col, w: f64) {
         self.stencil[self.len as usize] = (unknown, w);
         self.len += 1;
+    }
+}
+
+/// Edge of the haloed block of [`SolidHalo`]: a tile's 5 voxels and one of each neighbour.
+const HALO: usize = 7;
+
+/// The solid level set on the 7³ voxels around one tile at its level (its own and a one-voxel
+/// layer of its same-level neighbours), gathered once per tile, so that the faces far from
+/// every solid skip the open fraction's four interpolated samples, which are most of the
+/// assembly's time (docs/liquid-step.md "Speed").
+///
+/// A face whose two sides are same-level leaves with no refined 26-neighbour is sampled by
+/// [`Accessor::sample`] at this level, from the 2×3×3 voxels around it (the two sides times
+/// their lateral neighbours): the sample is their blend with non-negative weights summing to
+/// 1, so when all of them are at least `3h/8` (`h/4` would do; the margin covers the blend's
+/// rounding) every quarter's `1/2 + φ/(h/2)` exceeds 1 and the fraction is exactly 1, the
+/// value the samples would give.
+struct SolidHalo {
+    /// φ of the solid per halo voxel; NaN where the neighbour tile is absent at this level
+    /// (so that no comparison passes there).
+    phi: [f32; HALO * HALO * HALO],
+    /// Halo voxels that are leaves sampled at this level: present, with no refined
+    /// 26-neighbour.
+    flat: [bool; HALO * HALO * HALO],
+    /// Every halo voxel is flat and open by at least `3h/8`: every face of the tile is open.
+    all_open: bool,
+    /// `3h/8`.
+    open: f64,
+}
+
+impl SolidHalo {
+    fn new(topo: &Topology, solid: &Channel<f32>, tile: TileId) -> Option<Self> {
+        let nb = topo.neighbors(tile).ok()?;
+        let data = solid.level(tile.level);
+        let open = 0.375 * topo.voxel_size(tile.level);
+        let mut halo = Self {
+            phi: [f32::NAN; HALO * HALO * HALO],
+            flat: [false; HALO * HALO * HALO],
+            all_open: true,
+            open,
+        };
+        for (h, (phi, flat)) in halo.phi.iter_mut().zip(halo.flat.iter_mut()).enumerate() {
+            let q = I64Vec3::new(
+                (h % HALO) as i64 - 1,
+                (h / HALO % HALO) as i64 - 1,
+                (h / (HALO * HALO)) as i64 - 1,
+            );
+            let tq = floor_div3(q, TILE);
+            let n = nb[neighbor_slot(tq)];
+            if n != NONE {
+                let t = TileId::new(tile.level, n);
+                let l = q - tq * TILE;
+                let v = voxel_index(l.x, l.y, l.z);
+                *phi = data[n as usize][v];
+                *flat = topo.near_finer(t).unwrap_or(u128::MAX) >> v & 1 == 0;
+            }
+            halo.all_open &= *flat && *phi as f64 >= open;
+        }
+        Some(halo)
+    }
+
+    fn index(c: I64Vec3) -> usize {
+        ((c.z + 1) as usize * HALO + (c.y + 1) as usize) * HALO + (c.x + 1) as usize
+    }
+
+    /// Whether the face below tile-local voxel `c` along `axis` is known to be fully open.
+    fn open(&self, c: I64Vec3, axis: usize) -> bool {
+        if self.all_open {
+            return true;
+        }
+        let mut lo = c;
+        lo[axis] -= 1;
+        if !self.flat[Self::index(lo)] || !self.flat[Self::index(c)] {
+            return false;
+        }
+        let (b1, b2) = ((axis + 1) % 3, (axis + 2) % 3);
+        [lo, c].into_iter().all(|side| {
+            (-1..=1).all(|d2| {
+                (-1..=1).all(|d1| {
+                    let mut q = side;
+                    q[b1] += d1;
+                    q[b2] += d2;
+                    self.phi[Self::index(q)] as f64 >= self.open
+                })
+            })
+        })
     }
 }
 
@@ -440,9 +528,10 @@ impl Ctx<'_> {
         f / 4.0
     }
 
-    /// The face rows of one tile, in its four face blocks.
-    fn tile_rows(&self, tile: TileId) -> [Vec<RowBuild>; FACE_BLOCKS_PER_TILE] {
-        let mut out: [Vec<RowBuild>; FACE_BLOCKS_PER_TILE] = Default::default();
+    /// The face rows of one tile, block by block: the lower faces of each axis, then the
+    /// owned upper boundary faces of all axes.
+    fn tile_rows(&self, tile: TileId) -> TileRows {
+        let mut out = TileRows::default();
         let topo = self.topo;
         let l = tile.level;
         let h = topo.voxel_size(l);
@@ -454,14 +543,15 @@ impl Ctx<'_> {
             return out;
         }
         let mut acc = self.solid.map(|s| Accessor::new(topo, s));
-        for axis in 0..3 {
-            let owns = owns_upper(topo, tile, axis).unwrap_or(false);
+        let halo = self.solid.and_then(|s| SolidHalo::new(topo, s, tile));
+        let owns = [0, 1, 2].map(|axis| owns_upper(topo, tile, axis).unwrap_or(false));
+        let planes = (0..3)
+            .flat_map(|axis| (0..5i64).map(move |k| (axis, k)))
+            .chain((0..3).filter(|&axis| owns[axis]).map(|axis| (axis, 5i64)));
+        for (axis, k) in planes {
             let (b1, b2) = ((axis + 1) % 3, (axis + 2) % 3);
-            for k in 0..=5i64 {
-                if k == 5 && !owns {
-                    continue;
-                }
-                let block = if k == 5 { 3 } else { axis };
+            let block = if k == 5 { 3 } else { axis };
+            {
                 for j in 0..5 {
                     for i in 0..5 {
                         let mut c = I64Vec3::ZERO;
@@ -489,8 +579,16 @@ impl Ctx<'_> {
                             coefficient: 0.0,
                         };
                         if lo.kind != SideKind::Closed && up.kind != SideKind::Closed {
-                            let centre = face_centre(topo.spec(), l, axis, g_up);
-                            let f = self.fraction(&mut acc, centre, axis, h);
+                            // Two open sides that are not coarse are same-level leaves.
+                            let known_open = !lo.coarse
+                                && !up.coarse
+                                && halo.as_ref().is_some_and(|s| s.open(c, axis));
+                            let f = if known_open {
+                                1.0
+                            } else {
+                                let centre = face_centre(topo.spec(), l, axis, g_up);
+                                self.fraction(&mut acc, centre, axis, h)
+                            };
                             if f > 0.0 {
                                 let d = if lo.coarse || up.coarse { 3.0 * h } else { h };
                                 row.fraction = f;
@@ -508,18 +606,14 @@ impl Ctx<'_> {
                                 }
                             }
                         }
-                        let mut rb = RowBuild {
-                            row,
-                            len: 0,
-                            stencil: [((0, 0), 0.0); MAX_STENCIL],
-                        };
                         for (side, sign) in [(&lo, 1.0), (&up, -1.0)] {
                             for &(u, w) in &side.stencil[..side.len as usize] {
-                                rb.stencil[rb.len as usize] = (u, sign * w);
-                                rb.len += 1;
+                                out.stencils.push((u, sign * w));
                             }
                         }
-                        out[block].push(rb);
+                        out.lens.push(lo.len + up.len);
+                        out.rows.push(row);
+                        out.counts[block] += 1;
                     }
                 }
             }
@@ -641,29 +735,23 @@ impl PressureSystem {
             jump_interpolation: options.jump_interpolation,
         };
         let tiles = partition.num_blocks();
-        let built: Vec<[Vec<RowBuild>; FACE_BLOCKS_PER_TILE]> = (0..tiles)
+        let built: Vec<TileRows> = (0..tiles)
             .into_par_iter()
             .map(|b| match partition.tile(b) {
                 Some(t) => ctx.tile_rows(t),
-                None => Default::default(),
+                None => TileRows::default(),
             })
             .collect();
-        let sizes: Vec<usize> = built.iter().flat_map(|t| t.iter().map(Vec::len)).collect();
+        let sizes: Vec<usize> = built.iter().flat_map(|t| t.counts).collect();
         let faces = BlockPartition::from_sizes(&sizes).map_err(PdeError::Assembly)?;
-        let rows: Vec<FaceRow> = built
-            .iter()
-            .flat_map(|t| t.iter().flat_map(|b| b.iter().map(|r| r.row)))
-            .collect();
+        let rows: Vec<FaceRow> = built.iter().flat_map(|t| t.rows.iter().copied()).collect();
         // B's rows in row-major order (the tiles' face stencils, concatenated) and the face
         // weights A_f F_f c_f; B is written block by block from them, and A = Bᵀ W B is formed
         // per block row from Bᵀ and these rows.
-        let entries: usize = built
-            .iter()
-            .flat_map(|t| t.iter().flat_map(|b| b.iter().map(|r| r.len as usize)))
-            .sum();
+        let entries: usize = built.iter().map(|t| t.stencils.len()).sum();
         let mut stencils = RowMajor::with_capacity(rows.len(), entries);
-        for rb in built.iter().flat_map(|t| t.iter().flatten()) {
-            stencils.push_pairs(&rb.stencil[..rb.len as usize]);
+        for t in &built {
+            stencils.push_rows(&t.lens, &t.stencils);
         }
         drop(built);
         let weights: Vec<f64> = rows
