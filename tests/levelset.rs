@@ -919,3 +919,96 @@ fn particles_of_a_dense_sphere_give_its_radius() {
     )
     .is_err());
 }
+
+/// Jittered particles, two per axis per voxel of size `h`, filling the slab box
+/// `[0.2, 0.8]² × [0.2, 0.7]` less a ball of radius `hole` at its centre, and a sheet one voxel
+/// thick above it (z in `[0.75, 0.775]`, x and y in `[0.3, 0.7]`).
+fn blob_with_hole_and_sheet(h: f64, hole: f64) -> Vec<floe::math::Vec3> {
+    let s = 0.5 * h;
+    let n = (1.0 / s) as i64;
+    let centre = DVec3::new(0.5, 0.5, 0.45);
+    let mut pts = Vec::new();
+    for z in 0..n {
+        for y in 0..n {
+            for x in 0..n {
+                let i = DVec3::new(x as f64, y as f64, z as f64);
+                let j = DVec3::new(
+                    noise(i),
+                    noise(DVec3::new(i.y, i.z, i.x + 0.5)),
+                    noise(DVec3::new(i.z, i.x, i.y + 0.25)),
+                );
+                let p = (i + DVec3::splat(0.5) + 0.9 * j) * s;
+                let in_box = p.x > 0.2 && p.x < 0.8 && p.y > 0.2 && p.y < 0.8 && p.z > 0.2;
+                let blob = in_box && p.z < 0.7 && (p - centre).length() > hole;
+                let sheet = p.x > 0.3 && p.x < 0.7 && p.y > 0.3 && p.y < 0.7;
+                if blob || sheet && p.z > 0.75 && p.z < 0.775 {
+                    pts.push(p.as_vec3());
+                }
+            }
+        }
+    }
+    pts
+}
+
+/// The averaged spheres' interior shortcut changes no value the redistancing keeps: on a
+/// one-level tree the redistanced level set is bit for bit the full evaluation's, with a
+/// cavity (large and small: the classification must not skip around it) and a thin sheet;
+/// on a two-level tree (the coarse level restricted from the finest, which the skipped
+/// voxels shift) every sign is the same and the finest values agree closely.
+#[test]
+fn averaged_spheres_skip_the_interior_exactly() {
+    use floe::levelset::{particles_to_levelset, ParticleOptions};
+    let h = 1.0 / 40.0;
+    for (levels, hole) in [(1u8, 0.1), (1, 0.04), (2, 0.1)] {
+        let spec = TreeSpec::new(DVec3::ZERO, h * 5f64.powi(levels as i32 - 1), levels).unwrap();
+        let n = (8 + 5i64.pow(levels as u32 - 1) - 1) / 5i64.pow(levels as u32 - 1);
+        let roots: Vec<I64Vec3> = (0..n * n * n)
+            .map(|i| I64Vec3::new(i % n, i / n % n, i / (n * n)))
+            .collect();
+        let pts = blob_with_hole_and_sheet(h, hole);
+        let phi = |skip: bool| {
+            let mut tree = TileTree::build(spec, &roots, |_| true).unwrap();
+            tree.add_channel(ChannelSpec::new(
+                "phi",
+                1e3f32,
+                Restriction::Mean,
+                Interp::Linear,
+            ))
+            .unwrap();
+            let mut opts = ParticleOptions::with_radius(0.5 * h as f32);
+            opts.kernel = 2.0 * h as f32;
+            opts.skip_interior = skip;
+            particles_to_levelset(&mut tree, "phi", &pts, None, &opts).unwrap();
+            let ch = tree.channel::<f32>("phi").unwrap();
+            (0..levels)
+                .map(|l| ch.level(l).to_vec())
+                .collect::<Vec<_>>()
+        };
+        let (full, skipped) = (phi(false), phi(true));
+        let finest = levels as usize - 1;
+        let (mut worst, mut inside) = (0.0f32, 0usize);
+        for l in 0..levels as usize {
+            for (a, b) in full[l].iter().zip(&skipped[l]) {
+                for (x, y) in a.iter().zip(b) {
+                    assert_eq!(*x < 0.0, *y < 0.0, "level {l}: sign of {x} became {y}");
+                    if l == finest {
+                        worst = worst.max((x - y).abs());
+                        inside += (*x < -3.0 * h as f32) as usize;
+                    }
+                }
+            }
+        }
+        println!(
+            "{levels} levels, hole {hole}: {} particles, {inside} finest voxels 3 h inside, \
+             worst finest difference {:.2e} h",
+            pts.len(),
+            worst / h as f32
+        );
+        assert!(inside > 1000, "{inside}");
+        if levels == 1 {
+            assert_eq!(full, skipped, "hole {hole}");
+        } else {
+            assert!(worst < 0.01 * h as f32, "{worst}");
+        }
+    }
+}

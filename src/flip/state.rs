@@ -485,6 +485,7 @@ pub(super) fn surface(
     let finest = tree.topology().voxel_size(tree.spec().levels - 1) as f32;
     let mut opts = ParticleOptions::with_radius(params.radius * finest);
     opts.kernel = params.kernel * finest;
+    opts.skip_interior = true;
     opts.redistance = narrow_band(params);
     opts.mirror = Some(*bounds);
     opts.coarse = CoarseSpheres::Volume;

@@ -3,7 +3,9 @@
 //! little where they are sparse), then adaptive redistancing.
 
 use super::{redistance, LevelSetError, RedistanceOptions};
-use crate::math::{floor_div3, voxel_local, Aabb, I64Vec3, Interp, Vec3, TILE, TILE_VOXELS};
+use crate::math::{
+    floor_div3, voxel_index, voxel_local, Aabb, I64Vec3, Interp, Vec3, TILE, TILE_VOXELS,
+};
 use crate::tree::{Accessor, Block, TileId, TileTree};
 use glam::IVec3;
 use std::borrow::Cow;
@@ -27,6 +29,15 @@ pub struct ParticleOptions {
     /// units; about twice the particle spacing). Inside a dense region `x̄ ≈ x`, so jittered
     /// particles leave no holes; near the surface `x̄` moves inward. Erosion is not applied.
     pub kernel: f32,
+    /// With `kernel > 0`: voxels deep inside, whose every voxel within `⌈R/h − ½⌉ + 1` voxels
+    /// (the kernel's reach and one more) holds a particle, are not averaged but take minus the
+    /// mean radius of their own particles (the value the averaged spheres approach there, where
+    /// `x̄ ≈ x`), so only the voxels near the surface pay for the kernel. Such a voxel and its
+    /// face neighbours lie inside with all their kernel's particles around them, so they are
+    /// neither interface voxels nor read by one: the finest level redistances to the same
+    /// distances. Coarser levels hold the restriction of the finest values, which the skipped
+    /// voxels shift slightly (by `|x − x̄|`, a few hundredths of a voxel).
+    pub skip_interior: bool,
     /// Mirror walls (a closed box the liquid cannot leave): before redistancing, every voxel
     /// centred outside the box takes the value of its mirror image inside it, so the level set
     /// continues through the walls as the reflection of the liquid and has no zero set along
@@ -66,6 +77,7 @@ impl ParticleOptions {
             erosion: 0.5 * radius,
             full_count: 8,
             kernel: 0.0,
+            skip_interior: false,
             mirror: None,
             coarse: CoarseSpheres::Cover,
             redistance: RedistanceOptions::default(),
@@ -143,7 +155,8 @@ pub fn particles_to_levelset(
         };
         let erosion = if l == finest { opts.erosion } else { 0.0 };
         let kernel = if l == finest { opts.kernel } else { 0.0 };
-        let blocks = union_of_spheres(tree, l, &pts, &rad, erosion, opts.full_count, kernel)?;
+        let skip = opts.skip_interior && l == finest;
+        let blocks = union_of_spheres(tree, l, &pts, &rad, erosion, opts.full_count, kernel, skip)?;
         tree.channel_mut::<f32>(name)?
             .level_mut(l)
             .copy_from_slice(&blocks);
@@ -449,7 +462,10 @@ impl Cells {
 
 /// The eroded union of spheres at every voxel of `level`: `min_i |x − p_i| − r_i`, plus
 /// `erosion · min(1, count/full_count)` where `count` is the number of particles within two
-/// radii, clamped to a band of three voxels outside.
+/// radii, clamped to a band of three voxels outside. With `kernel > 0` the averaged spheres
+/// instead, and with `skip_interior` those only off the interior (see
+/// [`ParticleOptions::skip_interior`]).
+#[allow(clippy::too_many_arguments)]
 fn union_of_spheres(
     tree: &TileTree,
     l: u8,
@@ -458,6 +474,7 @@ fn union_of_spheres(
     erosion: f32,
     full_count: u32,
     kernel: f32,
+    skip_interior: bool,
 ) -> Result<Vec<Block<f32>>, LevelSetError> {
     let spec = *tree.spec();
     let h = spec.voxel_size(l) as f32;
@@ -467,11 +484,34 @@ fn union_of_spheres(
     let reach_of = |r: f32| if kernel > 0.0 { kernel } else { 2.0 * r + band };
     let reach = reach_of(rmax);
     // Bin by tile of this level (no allocation per particle).
-    let keys: Vec<Option<I64Vec3>> = pts
+    let voxels: Vec<Option<I64Vec3>> = pts
         .par_iter()
-        .map(|p| spec.voxel_coord(l, p.as_dvec3()).map(|v| floor_div3(v, 5)))
+        .map(|p| spec.voxel_coord(l, p.as_dvec3()))
+        .collect();
+    let keys: Vec<Option<I64Vec3>> = voxels
+        .par_iter()
+        .map(|v| v.map(|v| floor_div3(v, 5)))
         .collect();
     let bins = Cells::new(&keys);
+    // The interior test reads the occupancy up to `depth` voxels around a voxel: the kernel's
+    // reach in voxels (a particle within R of a centre lies in a voxel at most ⌈R/h − ½⌉
+    // away) and one more, within the tile's 26 neighbours.
+    let depth = ((kernel / h - 0.5).ceil().max(0.0) as usize + 1).min(TILE as usize + 1);
+    let interior = skip_interior && kernel > 0.0 && depth <= TILE as usize;
+    // Per particle in bin order, its voxel within its tile; per tile, its occupied voxels.
+    let local: Vec<u8> = if interior {
+        bins.order
+            .par_iter()
+            .map(|&i| {
+                let v = voxels[i as usize].unwrap_or_default();
+                let q = v - floor_div3(v, 5) * TILE;
+                voxel_index(q.x, q.y, q.z) as u8
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    drop(voxels);
     // The spheres in bin order, contiguous: every tile streams through its neighbours' bins.
     let sorted: Vec<(Vec3, f32)> = bins
         .order
@@ -519,6 +559,16 @@ fn union_of_spheres(
     drop(keys);
     let topo = tree.topology();
     let ids: Vec<TileId> = topo.level_tiles(l).collect();
+    let occupied: Vec<u128> = if interior {
+        ids.par_iter()
+            .map(|&id| {
+                let range = bins.range(topo.tile_coord(id)?);
+                Ok(local[range].iter().fold(0u128, |m, &v| m | 1 << v))
+            })
+            .collect::<Result<_, crate::tree::TreeError>>()?
+    } else {
+        Vec::new()
+    };
     let blocks = ids
         .par_iter()
         .map(|&id| {
@@ -542,9 +592,44 @@ fn union_of_spheres(
                 0.0
             };
             let lo_corner = lo_corner_of(t);
+            // Per row (y, z) of the tile, the voxels that are averaged (bit x).
+            let mut rows = [0x1fu8; 25];
+            let mut mean_radius = [0.0f32; TILE_VOXELS];
+            if interior {
+                let nb = topo.neighbors(id)?;
+                let deep = interior_voxels(
+                    &std::array::from_fn(|s| match nb[s] {
+                        crate::tree::NONE => 0,
+                        n => occupied[n as usize],
+                    }),
+                    depth,
+                );
+                for (r, row) in rows.iter_mut().enumerate() {
+                    *row = !(deep >> (5 * r)) as u8 & 0x1f;
+                }
+                if deep != 0 {
+                    // Their own particles' mean radius (f64 sums in index order).
+                    let range = bins.range(t);
+                    let mut sum = [(0.0f64, 0u32); TILE_VOXELS];
+                    for (&v, &(_, r)) in local[range.clone()].iter().zip(&sorted[range]) {
+                        let e = &mut sum[v as usize];
+                        e.0 += r as f64;
+                        e.1 += 1;
+                    }
+                    for (m, (s, n)) in mean_radius.iter_mut().zip(sum) {
+                        if n > 0 {
+                            *m = (s / n as f64) as f32;
+                        }
+                    }
+                }
+            }
+            let live = rows.iter().any(|&r| r != 0);
             for dz in -k..=k {
                 for dy in -k..=k {
                     for dx in -k..=k {
+                        if !live {
+                            continue;
+                        }
                         let key = t + I64Vec3::new(dx, dy, dz);
                         let range = bins.range(key);
                         // This tile is at offset -d from the bin.
@@ -589,7 +674,7 @@ fn union_of_spheres(
                                     }
                                     for y in a.y..=c.y {
                                         let sy = sq[1][y as usize];
-                                        if outside(sy + sz) {
+                                        if rows[(z * 5 + y) as usize] == 0 || outside(sy + sz) {
                                             continue;
                                         }
                                         for x in a.x..=c.x {
@@ -630,7 +715,9 @@ fn union_of_spheres(
             if kernel > 0.0 {
                 for v in 0..TILE_VOXELS {
                     let e = acc[v];
-                    if e[0] > 0.0 {
+                    if rows[v / 5] >> (v % 5) & 1 == 0 {
+                        out[v] = (-mean_radius[v]).min(band);
+                    } else if e[0] > 0.0 {
                         let mean = Vec3::new(e[1], e[2], e[3]) / e[0];
                         out[v] = ((centres[v] - mean).length() - e[4] / e[0]).min(band);
                     }
@@ -647,9 +734,127 @@ fn union_of_spheres(
     Ok(blocks)
 }
 
+/// The voxels of a tile whose every voxel within `depth ≤ 5` voxels (a cube) is occupied,
+/// from the occupied voxels of the tile and its 26 neighbours (by neighbour slot; a missing
+/// tile is empty): bit `voxel_index(x, y, z)`.
+fn interior_voxels(occupied: &[u128; 27], depth: usize) -> u128 {
+    let d = depth as i64;
+    // Per row (y, z) of the 15 voxels across the three tiles in x, the window test along x:
+    // bit x set if voxels x − d..=x + d of the tile's range are all occupied.
+    let span = 5 + 2 * d;
+    let mut along_x = [0u8; 15 * 15];
+    for zz in -d..5 + d {
+        for yy in -d..5 + d {
+            let (ty, tz) = (yy.div_euclid(5), zz.div_euclid(5));
+            let (ly, lz) = (yy - 5 * ty, zz - 5 * tz);
+            let mut row = 0u32;
+            for tx in -1..=1 {
+                let m = occupied[crate::tree::neighbor_slot(I64Vec3::new(tx, ty, tz))];
+                let bits = (m >> (5 * (lz * 5 + ly))) as u32 & 0x1f;
+                row |= bits << (5 * (tx + 1));
+            }
+            let mut w = 0x1fu32;
+            for j in -d..=d {
+                w &= row >> (5 + j);
+            }
+            along_x[((zz + d) * span + yy + d) as usize] = w as u8 & 0x1f;
+        }
+    }
+    let mut out = 0u128;
+    for z in 0..5 {
+        for y in 0..5 {
+            let mut w = 0x1fu8;
+            for zz in z..=z + 2 * d {
+                for yy in y..=y + 2 * d {
+                    w &= along_x[(zz * span + yy) as usize];
+                }
+            }
+            out |= (w as u128) << (5 * (z * 5 + y));
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The interior shortcut replaces exactly the voxels whose every voxel within the kernel's
+    /// reach and one more holds a particle (brute force here), by minus the particle radius,
+    /// close to and of the sign of their full value, and leaves every other voxel bit for bit.
+    #[test]
+    fn interior_shortcut_replaces_exactly_the_surrounded_voxels() {
+        use crate::math::DVec3;
+        use crate::tree::TreeSpec;
+        use std::collections::HashSet;
+        let h = 0.05f64;
+        let spec = TreeSpec::new(DVec3::ZERO, h, 1).unwrap();
+        let roots: Vec<I64Vec3> = (0..64)
+            .map(|i| I64Vec3::new(i % 4, i / 4 % 4, i / 16))
+            .collect();
+        let tree = TileTree::new(spec, &roots).unwrap();
+        // Two jittered particles per axis per voxel in a box with a one-voxel gap at x = 0.5
+        // (a cut the shortcut must see around) and a pocket missing one voxel's particles.
+        let mut x = 7u64;
+        let mut rnd = || {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        let s = 0.5 * h as f32;
+        let mut pts = Vec::new();
+        for k in 0..40 {
+            for j in 0..40 {
+                for i in 0..40 {
+                    let q = Vec3::new(i as f32, j as f32, k as f32);
+                    let p = (q + Vec3::splat(0.5) + 0.9 * Vec3::new(rnd(), rnd(), rnd())) * s;
+                    let inside = p.cmpgt(Vec3::splat(0.1)).all() && p.cmplt(Vec3::splat(0.9)).all();
+                    let cut = (p.x - 0.525).abs() < 0.025;
+                    let pocket = (p / h as f32).floor() == Vec3::new(6.0, 12.0, 13.0);
+                    if inside && !cut && !pocket {
+                        pts.push(p);
+                    }
+                }
+            }
+        }
+        let r = 0.5 * h as f32;
+        let rad = vec![r; pts.len()];
+        let kernel = 2.0 * h as f32;
+        let full = union_of_spheres(&tree, 0, &pts, &rad, 0.0, 8, kernel, false).unwrap();
+        let skipped = union_of_spheres(&tree, 0, &pts, &rad, 0.0, 8, kernel, true).unwrap();
+        let occupied: HashSet<I64Vec3> = pts
+            .iter()
+            .filter_map(|p| spec.voxel_coord(0, p.as_dvec3()))
+            .collect();
+        let depth = 3;
+        let topo = tree.topology();
+        let mut replaced = 0;
+        for (id, (a, b)) in topo.level_tiles(0).zip(full.iter().zip(&skipped)) {
+            let o = topo.tile_origin_voxel(id).unwrap();
+            for v in 0..TILE_VOXELS {
+                let c = o + voxel_local(v);
+                let surrounded = (-depth..=depth).all(|dz| {
+                    (-depth..=depth).all(|dy| {
+                        (-depth..=depth)
+                            .all(|dx| occupied.contains(&(c + I64Vec3::new(dx, dy, dz))))
+                    })
+                });
+                if surrounded {
+                    assert_eq!(b[v], -r, "voxel {c}");
+                    assert!(
+                        a[v] < 0.0 && (a[v] - b[v]).abs() < 0.1 * h as f32,
+                        "{}",
+                        a[v]
+                    );
+                    replaced += 1;
+                } else {
+                    assert_eq!(a[v].to_bits(), b[v].to_bits(), "voxel {c}");
+                }
+            }
+        }
+        assert!(replaced > 200, "{replaced}");
+    }
 
     /// The counting sort groups exactly as the comparison sort of `(cell, index)` pairs, over
     /// several chunks, with cells left empty and particles outside every cell.
