@@ -4,7 +4,7 @@
 
 use super::{redistance, LevelSetError, RedistanceOptions};
 use crate::math::{
-    floor_div3, voxel_index, voxel_local, Aabb, I64Vec3, Interp, Vec3, TILE, TILE_VOXELS,
+    floor_div3, voxel_index, voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE, TILE_VOXELS,
 };
 use crate::tree::{Accessor, Block, TileId, TileTree};
 use glam::IVec3;
@@ -156,7 +156,17 @@ pub fn particles_to_levelset(
         let erosion = if l == finest { opts.erosion } else { 0.0 };
         let kernel = if l == finest { opts.kernel } else { 0.0 };
         let skip = opts.skip_interior && l == finest;
-        let blocks = union_of_spheres(tree, l, &pts, &rad, erosion, opts.full_count, kernel, skip)?;
+        let blocks = union_of_spheres(
+            tree,
+            l,
+            &pts,
+            &rad,
+            erosion,
+            opts.full_count,
+            kernel,
+            skip,
+            opts.mirror.as_ref(),
+        )?;
         tree.channel_mut::<f32>(name)?
             .level_mut(l)
             .copy_from_slice(&blocks);
@@ -189,8 +199,6 @@ pub fn mirror_through_walls(
     let spec = *tree.spec();
     let levels = tree.topology().num_levels();
     for l in 0..levels {
-        let h = spec.voxel_size(l);
-        let (lo, hi) = (b.min + 0.5 * h, b.max - 0.5 * h);
         let topo = tree.topology();
         let ch = tree.channel::<f32>(name)?;
         let ids: Vec<TileId> = topo.level_tiles(l).collect();
@@ -204,24 +212,7 @@ pub fn mirror_through_walls(
                     let mut changed = false;
                     for (v, x) in out.iter_mut().enumerate() {
                         let c = spec.voxel_centre(l, o + voxel_local(v));
-                        if b.contains(c) {
-                            continue;
-                        }
-                        let mut m = c;
-                        for a in 0..3 {
-                            if m[a] < b.min[a] {
-                                m[a] = 2.0 * b.min[a] - m[a];
-                            } else if m[a] > b.max[a] {
-                                m[a] = 2.0 * b.max[a] - m[a];
-                            }
-                            // A box thinner than a voxel of this level has no centre inside.
-                            m[a] = if lo[a] <= hi[a] {
-                                m[a].clamp(lo[a], hi[a])
-                            } else {
-                                0.5 * (b.min[a] + b.max[a])
-                            };
-                        }
-                        if let Some(mv) = spec.voxel_coord(l, m) {
+                        if let Some(mv) = mirror_source(&spec, l, b, c) {
                             *x = acc.value_at(l, mv, Interp::Linear);
                             changed = true;
                         }
@@ -238,6 +229,32 @@ pub fn mirror_through_walls(
         }
     }
     Ok(())
+}
+
+/// The voxel of level `l` whose value [`mirror_through_walls`] gives the voxel centred at `c`:
+/// `c`'s mirror image across the nearest walls of `b`, clamped to the box's voxel centres.
+/// `None` for a voxel centred inside (it keeps its value).
+fn mirror_source(spec: &crate::tree::TreeSpec, l: u8, b: &Aabb, c: DVec3) -> Option<I64Vec3> {
+    if b.contains(c) {
+        return None;
+    }
+    let h = spec.voxel_size(l);
+    let (lo, hi) = (b.min + 0.5 * h, b.max - 0.5 * h);
+    let mut m = c;
+    for a in 0..3 {
+        if m[a] < b.min[a] {
+            m[a] = 2.0 * b.min[a] - m[a];
+        } else if m[a] > b.max[a] {
+            m[a] = 2.0 * b.max[a] - m[a];
+        }
+        // A box thinner than a voxel of this level has no centre inside.
+        m[a] = if lo[a] <= hi[a] {
+            m[a].clamp(lo[a], hi[a])
+        } else {
+            0.5 * (b.min[a] + b.max[a])
+        };
+    }
+    spec.voxel_coord(l, m)
 }
 
 /// One sphere per occupied voxel of `level`, at the mean of its particles (f64 sums in index
@@ -464,7 +481,9 @@ impl Cells {
 /// `erosion · min(1, count/full_count)` where `count` is the number of particles within two
 /// radii, clamped to a band of three voxels outside. With `kernel > 0` the averaged spheres
 /// instead, and with `skip_interior` those only off the interior (see
-/// [`ParticleOptions::skip_interior`]).
+/// [`ParticleOptions::skip_interior`]). With `mirror`, the voxels that
+/// [`mirror_through_walls`] overwrites from a voxel inside the box are left at the band (their
+/// value is never read).
 #[allow(clippy::too_many_arguments)]
 fn union_of_spheres(
     tree: &TileTree,
@@ -475,6 +494,7 @@ fn union_of_spheres(
     full_count: u32,
     kernel: f32,
     skip_interior: bool,
+    mirror: Option<&Aabb>,
 ) -> Result<Vec<Block<f32>>, LevelSetError> {
     let spec = *tree.spec();
     let h = spec.voxel_size(l) as f32;
@@ -623,7 +643,27 @@ fn union_of_spheres(
                     }
                 }
             }
-            let live = rows.iter().any(|&r| r != 0);
+            if let Some(b) = mirror {
+                for v in 0..TILE_VOXELS {
+                    let src = mirror_source(&spec, l, b, spec.voxel_centre(l, o + voxel_local(v)));
+                    // Read from a voxel that itself keeps its value (in a box at least a voxel
+                    // wide, always).
+                    if src.is_some_and(|s| b.contains(spec.voxel_centre(l, s))) {
+                        rows[v / 5] &= !(1 << (v % 5));
+                    }
+                }
+            }
+            // The evaluated voxels' bounding box: a sphere reaching none of it is skipped.
+            let (mut live_lo, mut live_hi) = (IVec3::splat(5), IVec3::splat(-1));
+            for (r, &row) in rows.iter().enumerate() {
+                if row != 0 {
+                    let (y, z) = ((r % 5) as i32, (r / 5) as i32);
+                    let (x0, x1) = (row.trailing_zeros() as i32, 7 - row.leading_zeros() as i32);
+                    live_lo = live_lo.min(IVec3::new(x0, y, z));
+                    live_hi = live_hi.max(IVec3::new(x1, y, z));
+                }
+            }
+            let live = live_lo.cmple(live_hi).all();
             for dz in -k..=k {
                 for dy in -k..=k {
                     for dx in -k..=k {
@@ -651,8 +691,11 @@ fn union_of_spheres(
                             if a.max_element() >= 5.0 || c.min_element() < 0.0 {
                                 continue;
                             }
-                            let a = a.max(Vec3::ZERO).as_ivec3();
-                            let c = c.as_ivec3().min(IVec3::splat(4));
+                            let a = a.max(Vec3::ZERO).as_ivec3().max(live_lo);
+                            let c = c.as_ivec3().min(live_hi);
+                            if a.cmpgt(c).any() {
+                                continue;
+                            }
                             // Squared offsets per axis (a centre coordinate depends on its own
                             // axis only); summed in length_squared's order, x + y + z.
                             let sq: [[f32; 5]; 3] = std::array::from_fn(|d| {
@@ -697,6 +740,9 @@ fn union_of_spheres(
                             }
                             for z in a.z..=c.z {
                                 for y in a.y..=c.y {
+                                    if rows[(z * 5 + y) as usize] == 0 {
+                                        continue;
+                                    }
                                     for x in a.x..=c.x {
                                         let v = ((z * 5 + y) * 5 + x) as usize;
                                         let d2 = sq[0][x as usize]
@@ -784,7 +830,6 @@ mod tests {
     /// close to and of the sign of their full value, and leaves every other voxel bit for bit.
     #[test]
     fn interior_shortcut_replaces_exactly_the_surrounded_voxels() {
-        use crate::math::DVec3;
         use crate::tree::TreeSpec;
         use std::collections::HashSet;
         let h = 0.05f64;
@@ -821,8 +866,8 @@ mod tests {
         let r = 0.5 * h as f32;
         let rad = vec![r; pts.len()];
         let kernel = 2.0 * h as f32;
-        let full = union_of_spheres(&tree, 0, &pts, &rad, 0.0, 8, kernel, false).unwrap();
-        let skipped = union_of_spheres(&tree, 0, &pts, &rad, 0.0, 8, kernel, true).unwrap();
+        let full = union_of_spheres(&tree, 0, &pts, &rad, 0.0, 8, kernel, false, None).unwrap();
+        let skipped = union_of_spheres(&tree, 0, &pts, &rad, 0.0, 8, kernel, true, None).unwrap();
         let occupied: HashSet<I64Vec3> = pts
             .iter()
             .filter_map(|p| spec.voxel_coord(0, p.as_dvec3()))
