@@ -503,15 +503,19 @@ fn union_of_spheres(
     // Averaged spheres read only the kernel; the union of spheres its band and count radius.
     let reach_of = |r: f32| if kernel > 0.0 { kernel } else { 2.0 * r + band };
     let reach = reach_of(rmax);
-    // Bin by tile of this level (no allocation per particle).
-    let voxels: Vec<Option<I64Vec3>> = pts
+    // Bin by tile of this level (no allocation per particle), keeping each particle's voxel
+    // within its tile.
+    let (keys, within): (Vec<Option<I64Vec3>>, Vec<u8>) = pts
         .par_iter()
-        .map(|p| spec.voxel_coord(l, p.as_dvec3()))
-        .collect();
-    let keys: Vec<Option<I64Vec3>> = voxels
-        .par_iter()
-        .map(|v| v.map(|v| floor_div3(v, 5)))
-        .collect();
+        .map(|p| match spec.voxel_coord(l, p.as_dvec3()) {
+            Some(v) => {
+                let t = floor_div3(v, 5);
+                let q = v - t * TILE;
+                (Some(t), voxel_index(q.x, q.y, q.z) as u8)
+            }
+            None => (None, 0),
+        })
+        .unzip();
     let bins = Cells::new(&keys);
     // The interior test reads the occupancy up to `depth` voxels around a voxel: the kernel's
     // reach in voxels (a particle within R of a centre lies in a voxel at most ⌈R/h − ½⌉
@@ -520,18 +524,11 @@ fn union_of_spheres(
     let interior = skip_interior && kernel > 0.0 && depth <= TILE as usize;
     // Per particle in bin order, its voxel within its tile; per tile, its occupied voxels.
     let local: Vec<u8> = if interior {
-        bins.order
-            .par_iter()
-            .map(|&i| {
-                let v = voxels[i as usize].unwrap_or_default();
-                let q = v - floor_div3(v, 5) * TILE;
-                voxel_index(q.x, q.y, q.z) as u8
-            })
-            .collect()
+        bins.order.par_iter().map(|&i| within[i as usize]).collect()
     } else {
         Vec::new()
     };
-    drop(voxels);
+    drop(within);
     // The spheres in bin order, contiguous: every tile streams through its neighbours' bins.
     let sorted: Vec<(Vec3, f32)> = bins
         .order
