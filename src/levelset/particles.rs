@@ -3,7 +3,9 @@
 //! little where they are sparse), then adaptive redistancing.
 
 use super::{redistance, LevelSetError, RedistanceOptions};
-use crate::math::{floor_div3, voxel_local, Aabb, I64Vec3, Interp, Vec3, TILE, TILE_VOXELS};
+use crate::math::{
+    floor_div3, voxel_index, voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE, TILE_VOXELS,
+};
 use crate::tree::{Accessor, Block, TileId, TileTree};
 use glam::IVec3;
 use std::borrow::Cow;
@@ -27,6 +29,15 @@ pub struct ParticleOptions {
     /// units; about twice the particle spacing). Inside a dense region `x̄ ≈ x`, so jittered
     /// particles leave no holes; near the surface `x̄` moves inward. Erosion is not applied.
     pub kernel: f32,
+    /// With `kernel > 0`: voxels deep inside, whose every voxel within `⌈R/h − ½⌉ + 1` voxels
+    /// (the kernel's reach and one more) holds a particle, are not averaged but take minus the
+    /// mean radius of their own particles (the value the averaged spheres approach there, where
+    /// `x̄ ≈ x`), so only the voxels near the surface pay for the kernel. Such a voxel and its
+    /// face neighbours lie inside with all their kernel's particles around them, so they are
+    /// neither interface voxels nor read by one: the finest level redistances to the same
+    /// distances. Coarser levels hold the restriction of the finest values, which the skipped
+    /// voxels shift slightly (by `|x − x̄|`, a few hundredths of a voxel).
+    pub skip_interior: bool,
     /// Mirror walls (a closed box the liquid cannot leave): before redistancing, every voxel
     /// centred outside the box takes the value of its mirror image inside it, so the level set
     /// continues through the walls as the reflection of the liquid and has no zero set along
@@ -66,6 +77,7 @@ impl ParticleOptions {
             erosion: 0.5 * radius,
             full_count: 8,
             kernel: 0.0,
+            skip_interior: false,
             mirror: None,
             coarse: CoarseSpheres::Cover,
             redistance: RedistanceOptions::default(),
@@ -143,7 +155,18 @@ pub fn particles_to_levelset(
         };
         let erosion = if l == finest { opts.erosion } else { 0.0 };
         let kernel = if l == finest { opts.kernel } else { 0.0 };
-        let blocks = union_of_spheres(tree, l, &pts, &rad, erosion, opts.full_count, kernel)?;
+        let skip = opts.skip_interior && l == finest;
+        let blocks = union_of_spheres(
+            tree,
+            l,
+            &pts,
+            &rad,
+            erosion,
+            opts.full_count,
+            kernel,
+            skip,
+            opts.mirror.as_ref(),
+        )?;
         tree.channel_mut::<f32>(name)?
             .level_mut(l)
             .copy_from_slice(&blocks);
@@ -176,8 +199,6 @@ pub fn mirror_through_walls(
     let spec = *tree.spec();
     let levels = tree.topology().num_levels();
     for l in 0..levels {
-        let h = spec.voxel_size(l);
-        let (lo, hi) = (b.min + 0.5 * h, b.max - 0.5 * h);
         let topo = tree.topology();
         let ch = tree.channel::<f32>(name)?;
         let ids: Vec<TileId> = topo.level_tiles(l).collect();
@@ -191,24 +212,7 @@ pub fn mirror_through_walls(
                     let mut changed = false;
                     for (v, x) in out.iter_mut().enumerate() {
                         let c = spec.voxel_centre(l, o + voxel_local(v));
-                        if b.contains(c) {
-                            continue;
-                        }
-                        let mut m = c;
-                        for a in 0..3 {
-                            if m[a] < b.min[a] {
-                                m[a] = 2.0 * b.min[a] - m[a];
-                            } else if m[a] > b.max[a] {
-                                m[a] = 2.0 * b.max[a] - m[a];
-                            }
-                            // A box thinner than a voxel of this level has no centre inside.
-                            m[a] = if lo[a] <= hi[a] {
-                                m[a].clamp(lo[a], hi[a])
-                            } else {
-                                0.5 * (b.min[a] + b.max[a])
-                            };
-                        }
-                        if let Some(mv) = spec.voxel_coord(l, m) {
+                        if let Some(mv) = mirror_source(&spec, l, b, c) {
                             *x = acc.value_at(l, mv, Interp::Linear);
                             changed = true;
                         }
@@ -225,6 +229,32 @@ pub fn mirror_through_walls(
         }
     }
     Ok(())
+}
+
+/// The voxel of level `l` whose value [`mirror_through_walls`] gives the voxel centred at `c`:
+/// `c`'s mirror image across the nearest walls of `b`, clamped to the box's voxel centres.
+/// `None` for a voxel centred inside (it keeps its value).
+fn mirror_source(spec: &crate::tree::TreeSpec, l: u8, b: &Aabb, c: DVec3) -> Option<I64Vec3> {
+    if b.contains(c) {
+        return None;
+    }
+    let h = spec.voxel_size(l);
+    let (lo, hi) = (b.min + 0.5 * h, b.max - 0.5 * h);
+    let mut m = c;
+    for a in 0..3 {
+        if m[a] < b.min[a] {
+            m[a] = 2.0 * b.min[a] - m[a];
+        } else if m[a] > b.max[a] {
+            m[a] = 2.0 * b.max[a] - m[a];
+        }
+        // A box thinner than a voxel of this level has no centre inside.
+        m[a] = if lo[a] <= hi[a] {
+            m[a].clamp(lo[a], hi[a])
+        } else {
+            0.5 * (b.min[a] + b.max[a])
+        };
+    }
+    spec.voxel_coord(l, m)
 }
 
 /// One sphere per occupied voxel of `level`, at the mean of its particles (f64 sums in index
@@ -449,7 +479,12 @@ impl Cells {
 
 /// The eroded union of spheres at every voxel of `level`: `min_i |x − p_i| − r_i`, plus
 /// `erosion · min(1, count/full_count)` where `count` is the number of particles within two
-/// radii, clamped to a band of three voxels outside.
+/// radii, clamped to a band of three voxels outside. With `kernel > 0` the averaged spheres
+/// instead, and with `skip_interior` those only off the interior (see
+/// [`ParticleOptions::skip_interior`]). With `mirror`, the voxels that
+/// [`mirror_through_walls`] overwrites from a voxel inside the box are left at the band (their
+/// value is never read).
+#[allow(clippy::too_many_arguments)]
 fn union_of_spheres(
     tree: &TileTree,
     l: u8,
@@ -458,6 +493,8 @@ fn union_of_spheres(
     erosion: f32,
     full_count: u32,
     kernel: f32,
+    skip_interior: bool,
+    mirror: Option<&Aabb>,
 ) -> Result<Vec<Block<f32>>, LevelSetError> {
     let spec = *tree.spec();
     let h = spec.voxel_size(l) as f32;
@@ -466,12 +503,32 @@ fn union_of_spheres(
     // Averaged spheres read only the kernel; the union of spheres its band and count radius.
     let reach_of = |r: f32| if kernel > 0.0 { kernel } else { 2.0 * r + band };
     let reach = reach_of(rmax);
-    // Bin by tile of this level (no allocation per particle).
-    let keys: Vec<Option<I64Vec3>> = pts
+    // Bin by tile of this level (no allocation per particle), keeping each particle's voxel
+    // within its tile.
+    let (keys, within): (Vec<Option<I64Vec3>>, Vec<u8>) = pts
         .par_iter()
-        .map(|p| spec.voxel_coord(l, p.as_dvec3()).map(|v| floor_div3(v, 5)))
-        .collect();
+        .map(|p| match spec.voxel_coord(l, p.as_dvec3()) {
+            Some(v) => {
+                let t = floor_div3(v, 5);
+                let q = v - t * TILE;
+                (Some(t), voxel_index(q.x, q.y, q.z) as u8)
+            }
+            None => (None, 0),
+        })
+        .unzip();
     let bins = Cells::new(&keys);
+    // The interior test reads the occupancy up to `depth` voxels around a voxel: the kernel's
+    // reach in voxels (a particle within R of a centre lies in a voxel at most ⌈R/h − ½⌉
+    // away) and one more, within the tile's 26 neighbours.
+    let depth = ((kernel / h - 0.5).ceil().max(0.0) as usize + 1).min(TILE as usize + 1);
+    let interior = skip_interior && kernel > 0.0 && depth <= TILE as usize;
+    // Per particle in bin order, its voxel within its tile; per tile, its occupied voxels.
+    let local: Vec<u8> = if interior {
+        bins.order.par_iter().map(|&i| within[i as usize]).collect()
+    } else {
+        Vec::new()
+    };
+    drop(within);
     // The spheres in bin order, contiguous: every tile streams through its neighbours' bins.
     let sorted: Vec<(Vec3, f32)> = bins
         .order
@@ -519,6 +576,16 @@ fn union_of_spheres(
     drop(keys);
     let topo = tree.topology();
     let ids: Vec<TileId> = topo.level_tiles(l).collect();
+    let occupied: Vec<u128> = if interior {
+        ids.par_iter()
+            .map(|&id| {
+                let range = bins.range(topo.tile_coord(id)?);
+                Ok(local[range].iter().fold(0u128, |m, &v| m | 1 << v))
+            })
+            .collect::<Result<_, crate::tree::TreeError>>()?
+    } else {
+        Vec::new()
+    };
     let blocks = ids
         .par_iter()
         .map(|&id| {
@@ -542,9 +609,64 @@ fn union_of_spheres(
                 0.0
             };
             let lo_corner = lo_corner_of(t);
+            // Per row (y, z) of the tile, the voxels that are averaged (bit x).
+            let mut rows = [0x1fu8; 25];
+            let mut mean_radius = [0.0f32; TILE_VOXELS];
+            if interior {
+                let nb = topo.neighbors(id)?;
+                let deep = interior_voxels(
+                    &std::array::from_fn(|s| match nb[s] {
+                        crate::tree::NONE => 0,
+                        n => occupied[n as usize],
+                    }),
+                    depth,
+                );
+                for (r, row) in rows.iter_mut().enumerate() {
+                    *row = !(deep >> (5 * r)) as u8 & 0x1f;
+                }
+                if deep != 0 {
+                    // Their own particles' mean radius (f64 sums in index order).
+                    let range = bins.range(t);
+                    let mut sum = [(0.0f64, 0u32); TILE_VOXELS];
+                    for (&v, &(_, r)) in local[range.clone()].iter().zip(&sorted[range]) {
+                        let e = &mut sum[v as usize];
+                        e.0 += r as f64;
+                        e.1 += 1;
+                    }
+                    for (m, (s, n)) in mean_radius.iter_mut().zip(sum) {
+                        if n > 0 {
+                            *m = (s / n as f64) as f32;
+                        }
+                    }
+                }
+            }
+            if let Some(b) = mirror {
+                for v in 0..TILE_VOXELS {
+                    let src = mirror_source(&spec, l, b, spec.voxel_centre(l, o + voxel_local(v)));
+                    // Read from a voxel that itself keeps its value (in a box at least a voxel
+                    // wide, always).
+                    if src.is_some_and(|s| b.contains(spec.voxel_centre(l, s))) {
+                        rows[v / 5] &= !(1 << (v % 5));
+                    }
+                }
+            }
+            // The evaluated voxels' bounding box: a sphere reaching none of it is skipped.
+            let (mut live_lo, mut live_hi) = (IVec3::splat(5), IVec3::splat(-1));
+            for (r, &row) in rows.iter().enumerate() {
+                if row != 0 {
+                    let (y, z) = ((r % 5) as i32, (r / 5) as i32);
+                    let (x0, x1) = (row.trailing_zeros() as i32, 7 - row.leading_zeros() as i32);
+                    live_lo = live_lo.min(IVec3::new(x0, y, z));
+                    live_hi = live_hi.max(IVec3::new(x1, y, z));
+                }
+            }
+            let live = live_lo.cmple(live_hi).all();
             for dz in -k..=k {
                 for dy in -k..=k {
                     for dx in -k..=k {
+                        if !live {
+                            continue;
+                        }
                         let key = t + I64Vec3::new(dx, dy, dz);
                         let range = bins.range(key);
                         // This tile is at offset -d from the bin.
@@ -566,8 +688,11 @@ fn union_of_spheres(
                             if a.max_element() >= 5.0 || c.min_element() < 0.0 {
                                 continue;
                             }
-                            let a = a.max(Vec3::ZERO).as_ivec3();
-                            let c = c.as_ivec3().min(IVec3::splat(4));
+                            let a = a.max(Vec3::ZERO).as_ivec3().max(live_lo);
+                            let c = c.as_ivec3().min(live_hi);
+                            if a.cmpgt(c).any() {
+                                continue;
+                            }
                             // Squared offsets per axis (a centre coordinate depends on its own
                             // axis only); summed in length_squared's order, x + y + z.
                             let sq: [[f32; 5]; 3] = std::array::from_fn(|d| {
@@ -589,7 +714,7 @@ fn union_of_spheres(
                                     }
                                     for y in a.y..=c.y {
                                         let sy = sq[1][y as usize];
-                                        if outside(sy + sz) {
+                                        if rows[(z * 5 + y) as usize] == 0 || outside(sy + sz) {
                                             continue;
                                         }
                                         for x in a.x..=c.x {
@@ -612,6 +737,9 @@ fn union_of_spheres(
                             }
                             for z in a.z..=c.z {
                                 for y in a.y..=c.y {
+                                    if rows[(z * 5 + y) as usize] == 0 {
+                                        continue;
+                                    }
                                     for x in a.x..=c.x {
                                         let v = ((z * 5 + y) * 5 + x) as usize;
                                         let d2 = sq[0][x as usize]
@@ -630,7 +758,9 @@ fn union_of_spheres(
             if kernel > 0.0 {
                 for v in 0..TILE_VOXELS {
                     let e = acc[v];
-                    if e[0] > 0.0 {
+                    if rows[v / 5] >> (v % 5) & 1 == 0 {
+                        out[v] = (-mean_radius[v]).min(band);
+                    } else if e[0] > 0.0 {
                         let mean = Vec3::new(e[1], e[2], e[3]) / e[0];
                         out[v] = ((centres[v] - mean).length() - e[4] / e[0]).min(band);
                     }
@@ -647,9 +777,126 @@ fn union_of_spheres(
     Ok(blocks)
 }
 
+/// The voxels of a tile whose every voxel within `depth ≤ 5` voxels (a cube) is occupied,
+/// from the occupied voxels of the tile and its 26 neighbours (by neighbour slot; a missing
+/// tile is empty): bit `voxel_index(x, y, z)`.
+fn interior_voxels(occupied: &[u128; 27], depth: usize) -> u128 {
+    let d = depth as i64;
+    // Per row (y, z) of the 15 voxels across the three tiles in x, the window test along x:
+    // bit x set if voxels x − d..=x + d of the tile's range are all occupied.
+    let span = 5 + 2 * d;
+    let mut along_x = [0u8; 15 * 15];
+    for zz in -d..5 + d {
+        for yy in -d..5 + d {
+            let (ty, tz) = (yy.div_euclid(5), zz.div_euclid(5));
+            let (ly, lz) = (yy - 5 * ty, zz - 5 * tz);
+            let mut row = 0u32;
+            for tx in -1..=1 {
+                let m = occupied[crate::tree::neighbor_slot(I64Vec3::new(tx, ty, tz))];
+                let bits = (m >> (5 * (lz * 5 + ly))) as u32 & 0x1f;
+                row |= bits << (5 * (tx + 1));
+            }
+            let mut w = 0x1fu32;
+            for j in -d..=d {
+                w &= row >> (5 + j);
+            }
+            along_x[((zz + d) * span + yy + d) as usize] = w as u8 & 0x1f;
+        }
+    }
+    let mut out = 0u128;
+    for z in 0..5 {
+        for y in 0..5 {
+            let mut w = 0x1fu8;
+            for zz in z..=z + 2 * d {
+                for yy in y..=y + 2 * d {
+                    w &= along_x[(zz * span + yy) as usize];
+                }
+            }
+            out |= (w as u128) << (5 * (z * 5 + y));
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The interior shortcut replaces exactly the voxels whose every voxel within the kernel's
+    /// reach and one more holds a particle (brute force here), by minus the particle radius,
+    /// close to and of the sign of their full value, and leaves every other voxel bit for bit.
+    #[test]
+    fn interior_shortcut_replaces_exactly_the_surrounded_voxels() {
+        use crate::tree::TreeSpec;
+        use std::collections::HashSet;
+        let h = 0.05f64;
+        let spec = TreeSpec::new(DVec3::ZERO, h, 1).unwrap();
+        let roots: Vec<I64Vec3> = (0..64)
+            .map(|i| I64Vec3::new(i % 4, i / 4 % 4, i / 16))
+            .collect();
+        let tree = TileTree::new(spec, &roots).unwrap();
+        // Two jittered particles per axis per voxel in a box with a one-voxel gap at x = 0.5
+        // (a cut the shortcut must see around) and a pocket missing one voxel's particles.
+        let mut x = 7u64;
+        let mut rnd = || {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        let s = 0.5 * h as f32;
+        let mut pts = Vec::new();
+        for k in 0..40 {
+            for j in 0..40 {
+                for i in 0..40 {
+                    let q = Vec3::new(i as f32, j as f32, k as f32);
+                    let p = (q + Vec3::splat(0.5) + 0.9 * Vec3::new(rnd(), rnd(), rnd())) * s;
+                    let inside = p.cmpgt(Vec3::splat(0.1)).all() && p.cmplt(Vec3::splat(0.9)).all();
+                    let cut = (p.x - 0.525).abs() < 0.025;
+                    let pocket = (p / h as f32).floor() == Vec3::new(6.0, 12.0, 13.0);
+                    if inside && !cut && !pocket {
+                        pts.push(p);
+                    }
+                }
+            }
+        }
+        let r = 0.5 * h as f32;
+        let rad = vec![r; pts.len()];
+        let kernel = 2.0 * h as f32;
+        let full = union_of_spheres(&tree, 0, &pts, &rad, 0.0, 8, kernel, false, None).unwrap();
+        let skipped = union_of_spheres(&tree, 0, &pts, &rad, 0.0, 8, kernel, true, None).unwrap();
+        let occupied: HashSet<I64Vec3> = pts
+            .iter()
+            .filter_map(|p| spec.voxel_coord(0, p.as_dvec3()))
+            .collect();
+        let depth = 3;
+        let topo = tree.topology();
+        let mut replaced = 0;
+        for (id, (a, b)) in topo.level_tiles(0).zip(full.iter().zip(&skipped)) {
+            let o = topo.tile_origin_voxel(id).unwrap();
+            for v in 0..TILE_VOXELS {
+                let c = o + voxel_local(v);
+                let surrounded = (-depth..=depth).all(|dz| {
+                    (-depth..=depth).all(|dy| {
+                        (-depth..=depth)
+                            .all(|dx| occupied.contains(&(c + I64Vec3::new(dx, dy, dz))))
+                    })
+                });
+                if surrounded {
+                    assert_eq!(b[v], -r, "voxel {c}");
+                    assert!(
+                        a[v] < 0.0 && (a[v] - b[v]).abs() < 0.1 * h as f32,
+                        "{}",
+                        a[v]
+                    );
+                    replaced += 1;
+                } else {
+                    assert_eq!(a[v].to_bits(), b[v].to_bits(), "voxel {c}");
+                }
+            }
+        }
+        assert!(replaced > 200, "{replaced}");
+    }
 
     /// The counting sort groups exactly as the comparison sort of `(cell, index)` pairs, over
     /// several chunks, with cells left empty and particles outside every cell.
