@@ -111,6 +111,51 @@ fn window_index(axis: usize, q: I64Vec3) -> usize {
     axis * WINDOW + (((q.z + 1) * 8 + (q.y + 1)) * 8 + (q.x + 1)) as usize
 }
 
+/// One particle's part in the faces of `axis` (lattice coordinates `x`, voxels of size `h`):
+/// `f(node, weight, value)` for each node within `range` per dimension where its trilinear hat
+/// is non-zero, the weight scaled by `vol`, the value `va` plus APIC's `c · (x_f − x_p)`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn hat(
+    x: DVec3,
+    h: f64,
+    axis: usize,
+    range: [(i64, i64); 3],
+    va: f64,
+    c: Option<DVec3>,
+    vol: f64,
+    mut f: impl FnMut(I64Vec3, f64, f64),
+) {
+    // Per dimension, the (up to) two stencil nodes inside the range.
+    let mut nodes = [[(0i64, 0.0f64); 2]; 3];
+    let mut count = [0usize; 3];
+    for d in 0..3 {
+        let y = if d == axis { x[d] } else { x[d] - 0.5 };
+        let lo = floor_i64(y);
+        let t = y - lo as f64;
+        for (k, w) in [(lo, 1.0 - t), (lo + 1, t)] {
+            if (range[d].0..=range[d].1).contains(&k) && w != 0.0 {
+                nodes[d][count[d]] = (k, w);
+                count[d] += 1;
+            }
+        }
+    }
+    for &(z, wz) in &nodes[2][..count[2]] {
+        for &(y, wy) in &nodes[1][..count[1]] {
+            for &(xx, wx) in &nodes[0][..count[0]] {
+                let w = wx * wy * wz * vol;
+                let mut u = va;
+                if let Some(c) = c {
+                    let mut fp = DVec3::new(xx as f64, y as f64, z as f64) + DVec3::splat(0.5);
+                    fp[axis] -= 0.5;
+                    u += c.dot((fp - x) * h);
+                }
+                f(I64Vec3::new(xx, y, z), w, u);
+            }
+        }
+    }
+}
+
 /// Scatters the particles of the leaf voxels of tile `id` over the level's faces their hats
 /// reach: each particle once, where the gather would visit it once per tile whose ring it
 /// lies in (up to eight).
@@ -140,40 +185,14 @@ fn scatter_tile(
         for i in r {
             let x = (pos[i].as_dvec3() - base) / h;
             for axis in 0..3 {
-                let mut nodes = [[(0i64, 0.0f64); 2]; 3];
-                let mut count = [0usize; 3];
-                for d in 0..3 {
-                    let y = if d == axis { x[d] } else { x[d] - 0.5 };
-                    let lo = floor_i64(y);
-                    let t = y - lo as f64;
-                    for (k, w) in [(lo, 1.0 - t), (lo + 1, t)] {
-                        // A particle outside its voxel by more than rounding reaches past the
-                        // window: it is left out rather than written out of bounds.
-                        if (-1..=6).contains(&k) && w != 0.0 {
-                            nodes[d][count[d]] = (k, w);
-                            count[d] += 1;
-                        }
-                    }
-                }
-                let va = vel[i][axis] as f64;
-                let c = aff.map(|a| a[axis][i].as_dvec3());
-                for &(z, wz) in &nodes[2][..count[2]] {
-                    for &(y, wy) in &nodes[1][..count[1]] {
-                        for &(xx, wx) in &nodes[0][..count[0]] {
-                            let w = wx * wy * wz * vol;
-                            let mut u = va;
-                            if let Some(c) = c {
-                                let mut fp =
-                                    DVec3::new(xx as f64, y as f64, z as f64) + DVec3::splat(0.5);
-                                fp[axis] -= 0.5;
-                                u += c.dot((fp - x) * h);
-                            }
-                            let a = &mut out[window_index(axis, I64Vec3::new(xx, y, z))];
-                            a[0] += w * u;
-                            a[1] += w;
-                        }
-                    }
-                }
+                // A particle outside its voxel by more than rounding reaches past the window:
+                // it is left out rather than written out of bounds.
+                let (va, c) = (vel[i][axis] as f64, aff.map(|a| a[axis][i].as_dvec3()));
+                hat(x, h, axis, [(-1, 6); 3], va, c, vol, |q, w, u| {
+                    let a = &mut out[window_index(axis, q)];
+                    a[0] += w * u;
+                    a[1] += w;
+                });
             }
         }
     }
@@ -291,43 +310,14 @@ fn gather_tile(
                 continue;
             }
             for axis in 0..3 {
-                // Per dimension, the (up to) two stencil nodes inside the tile's face range.
-                let mut nodes = [[(0i64, 0.0f64); 2]; 3];
-                let mut count = [0usize; 3];
-                for d in 0..3 {
-                    let (y, top) = if d == axis {
-                        (x[d], 5)
-                    } else {
-                        (x[d] - 0.5, 4)
-                    };
-                    let lo = floor_i64(y);
-                    let t = y - lo as f64;
-                    for (k, w) in [(lo, 1.0 - t), (lo + 1, t)] {
-                        if (0..=top).contains(&k) && w != 0.0 {
-                            nodes[d][count[d]] = (k, w);
-                            count[d] += 1;
-                        }
-                    }
-                }
-                let va = vel[i][axis] as f64;
-                let c = aff.map(|a| a[axis][i].as_dvec3());
-                for &(z, wz) in &nodes[2][..count[2]] {
-                    for &(y, wy) in &nodes[1][..count[1]] {
-                        for &(xx, wx) in &nodes[0][..count[0]] {
-                            let w = wx * wy * wz * vol;
-                            let mut u = va;
-                            if let Some(c) = c {
-                                let mut fp =
-                                    DVec3::new(xx as f64, y as f64, z as f64) + DVec3::splat(0.5);
-                                fp[axis] -= 0.5;
-                                u += c.dot((fp - x) * h);
-                            }
-                            let a = &mut acc[face_index(axis, xx, y, z)];
-                            a[0] += w * u;
-                            a[1] += w;
-                        }
-                    }
-                }
+                let mut range = [(0, 4); 3];
+                range[axis] = (0, 5);
+                let (va, c) = (vel[i][axis] as f64, aff.map(|a| a[axis][i].as_dvec3()));
+                hat(x, h, axis, range, va, c, vol, |q, w, u| {
+                    let a = &mut acc[face_index(axis, q.x, q.y, q.z)];
+                    a[0] += w * u;
+                    a[1] += w;
+                });
             }
         }
     };

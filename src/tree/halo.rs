@@ -282,22 +282,7 @@ impl<'a, T: Value> Accessor<'a, T> {
         }
         match kind {
             Interp::Linear => {
-                let mut base = c;
-                let mut u = [0.0f64; 3];
-                for a in 0..3 {
-                    let t = frac[a] - 0.5;
-                    if t < 0.0 {
-                        base[a] -= 1;
-                        u[a] = t + 1.0;
-                    } else {
-                        u[a] = t;
-                    }
-                }
-                let w = [
-                    crate::math::linear_weights(u[0]),
-                    crate::math::linear_weights(u[1]),
-                    crate::math::linear_weights(u[2]),
-                ];
+                let (base, w) = linear_stencil(c, frac);
                 let mut items = [(0.0f32, self.background); 8];
                 let mut n = 0;
                 for k in 0..2 {
@@ -371,22 +356,7 @@ impl<'a, T: Value> Accessor<'a, T> {
         // The same weights as `sample`'s linear branch, in the same order.
         let g = (p - spec.origin) / spec.voxel_size(s);
         let frac = (g - c.as_dvec3()).clamp(DVec3::ZERO, DVec3::ONE);
-        let mut base = c - origin;
-        let mut u = [0.0f64; 3];
-        for a in 0..3 {
-            let t = frac[a] - 0.5;
-            if t < 0.0 {
-                base[a] -= 1;
-                u[a] = t + 1.0;
-            } else {
-                u[a] = t;
-            }
-        }
-        let w = [
-            crate::math::linear_weights(u[0]),
-            crate::math::linear_weights(u[1]),
-            crate::math::linear_weights(u[2]),
-        ];
+        let (base, w) = linear_stencil(c - origin, frac);
         let blocks = &self.data[s as usize];
         let mut items = [(0.0f32, self.background); 8];
         let mut n = 0;
@@ -408,6 +378,31 @@ impl<'a, T: Value> Accessor<'a, T> {
         }
         T::blend(&items)
     }
+}
+
+/// The trilinear stencil of a point at fraction `frac` of voxel `c`: the lowest of the 2³
+/// voxel centres around it and the weights per axis.
+#[inline]
+fn linear_stencil(c: I64Vec3, frac: DVec3) -> (I64Vec3, [[f64; 2]; 3]) {
+    let mut base = c;
+    let mut u = [0.0f64; 3];
+    for a in 0..3 {
+        let t = frac[a] - 0.5;
+        if t < 0.0 {
+            base[a] -= 1;
+            u[a] = t + 1.0;
+        } else {
+            u[a] = t;
+        }
+    }
+    (
+        base,
+        [
+            crate::math::linear_weights(u[0]),
+            crate::math::linear_weights(u[1]),
+            crate::math::linear_weights(u[2]),
+        ],
+    )
 }
 
 /// Gathers the 3³ level-(l−1) values around the parent voxel of tile `tile` (level ≥ 1) into
