@@ -1,5 +1,7 @@
-//! Particle → grid (P2G) as a lock-free gather per destination tile, and grid → particle
-//! (G2P) updates: PIC, FLIP with a blend ratio, APIC.
+//! Particle → grid (P2G): each tile scatters its own leaves' particles into a window of its
+//! own, then each destination tile gathers its neighbours' windows (and, at resolution jumps,
+//! the finer and coarser particles directly), lock-free; and grid → particle (G2P) updates:
+//! PIC, FLIP with a blend ratio, APIC.
 
 use super::reblock::floor_i64;
 use super::sample::{check_faces, FaceField, TileCache, CACHE_FIELDS};
@@ -67,8 +69,9 @@ fn subtree(topo: &Topology, b: &Blocking, id: TileId, f: &mut impl FnMut(Range<u
 /// from the [`AFFINE`] columns (missing columns count as zero). Faces touching a refined voxel
 /// are then filled by [`FaceChannel::restrict`] (the mean of the 25 fine faces).
 ///
-/// Each destination tile accumulates into its own buffer, so no locks and no atomics; the
-/// particle order is fixed by the blocking, so the result is independent of the thread count.
+/// Each source tile scatters into its own window and each destination tile sums into its own
+/// buffer, in a fixed order of tiles and particles (the blocking's), so there are no locks or
+/// atomics and the result is independent of the thread count.
 pub fn p2g(particles: &Particles, topo: &Topology, affine: bool) -> Result<Grid, ParticleError> {
     let b = particles.blocking_for(topo)?;
     let aff = if affine { particles.affine() } else { None };
