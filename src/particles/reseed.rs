@@ -270,7 +270,7 @@ pub fn reseed(
                                 // solids are cheap, and they reject every candidate of the
                                 // voxels past the walls that the mirrored level set calls
                                 // liquid (tens of thousands of sub-cells a step).
-                                let wet = inside
+                                let accepted = inside
                                     && solids.iter().all(|sdf| sdf(x) >= 0.0)
                                     && match (liquid, acc.as_mut()) {
                                         (Liquid::Everywhere, _) => true,
@@ -284,7 +284,7 @@ pub fn reseed(
                                             None,
                                         ) => false,
                                     };
-                                if wet {
+                                if accepted {
                                     placed = Some(x);
                                     break;
                                 }
