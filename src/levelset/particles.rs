@@ -661,12 +661,10 @@ fn union_of_spheres(
                 }
             }
             let live = live_lo.cmple(live_hi).all();
-            for dz in -k..=k {
+            // No voxel left to evaluate: no bin is streamed.
+            for dz in (-k..=k).filter(|_| live) {
                 for dy in -k..=k {
                     for dx in -k..=k {
-                        if !live {
-                            continue;
-                        }
                         let key = t + I64Vec3::new(dx, dy, dz);
                         let range = bins.range(key);
                         // This tile is at offset -d from the bin.

@@ -15,7 +15,10 @@
 use super::cells::{cover, voxel_coord, voxel_near, Cover};
 use super::error::{check_faces, PdeError};
 use super::rows::{Col, RowMajor};
-use crate::math::{floor_div, floor_div3, voxel_index, DVec3, I64Vec3, Interp, TILE, TILE_VOXELS};
+use crate::math::{
+    floor_div, floor_div3, voxel_index, DVec3, I64Vec3, Interp, HALO, HALO_VOXELS, TILE,
+    TILE_VOXELS,
+};
 use crate::sparse::{
     pcg, AmgOptions, AmgPreconditioner, BlockPartition, Jacobi, PcgOptions, SegmentedMatrix,
     SolveReport, TreePartition,
@@ -222,9 +225,6 @@ impl Side {
     }
 }
 
-/// Edge of the haloed block of [`SolidHalo`]: a tile's 5 voxels and one of each neighbour.
-const HALO: usize = 7;
-
 /// The solid level set on the 7³ voxels around one tile at its level (its own and a one-voxel
 /// layer of its same-level neighbours), gathered once per tile, so that the faces far from
 /// every solid skip the open fraction's four interpolated samples, which are most of the
@@ -239,10 +239,10 @@ const HALO: usize = 7;
 struct SolidHalo {
     /// φ of the solid per halo voxel; NaN where the neighbour tile is absent at this level
     /// (so that no comparison passes there).
-    phi: [f32; HALO * HALO * HALO],
+    phi: [f32; HALO_VOXELS],
     /// Halo voxels that are leaves sampled at this level: present, with no refined
     /// 26-neighbour.
-    flat: [bool; HALO * HALO * HALO],
+    flat: [bool; HALO_VOXELS],
     /// Every halo voxel is flat and open by at least `3h/8`: every face of the tile is open.
     all_open: bool,
     /// `3h/8`.
@@ -255,8 +255,8 @@ impl SolidHalo {
         let data = solid.level(tile.level);
         let open = 0.375 * topo.voxel_size(tile.level);
         let mut halo = Self {
-            phi: [f32::NAN; HALO * HALO * HALO],
-            flat: [false; HALO * HALO * HALO],
+            phi: [f32::NAN; HALO_VOXELS],
+            flat: [false; HALO_VOXELS],
             all_open: true,
             open,
         };
@@ -551,70 +551,68 @@ impl Ctx<'_> {
         for (axis, k) in planes {
             let (b1, b2) = ((axis + 1) % 3, (axis + 2) % 3);
             let block = if k == 5 { 3 } else { axis };
-            {
-                for j in 0..5 {
-                    for i in 0..5 {
-                        let mut c = I64Vec3::ZERO;
-                        c[axis] = k;
-                        c[b1] = i;
-                        c[b2] = j;
-                        let slot = face_index(axis, c.x, c.y, c.z) as u16;
-                        let g_up = origin + c;
-                        let mut g_lo = g_up;
-                        g_lo[axis] -= 1;
-                        let (Some(lo), Some(up)) =
-                            (self.side(tile, g_lo, axis), self.side(tile, g_up, axis))
-                        else {
-                            continue;
-                        };
-                        if lo.kind != SideKind::Liquid && up.kind != SideKind::Liquid {
-                            continue;
-                        }
-                        let mut row = FaceRow {
-                            tile,
-                            slot,
-                            kind: FaceKind::Closed,
-                            area: h * h,
-                            fraction: 0.0,
-                            coefficient: 0.0,
-                        };
-                        if lo.kind != SideKind::Closed && up.kind != SideKind::Closed {
-                            // Two open sides that are not coarse are same-level leaves.
-                            let known_open = !lo.coarse
-                                && !up.coarse
-                                && halo.as_ref().is_some_and(|s| s.open(c, axis));
-                            let f = if known_open {
-                                1.0
-                            } else {
-                                let centre = face_centre(topo.spec(), l, axis, g_up);
-                                self.fraction(&mut acc, centre, axis, h)
-                            };
-                            if f > 0.0 {
-                                let d = if lo.coarse || up.coarse { 3.0 * h } else { h };
-                                row.fraction = f;
-                                if lo.kind == SideKind::Liquid && up.kind == SideKind::Liquid {
-                                    row.kind = FaceKind::Liquid;
-                                    row.coefficient = 1.0 / d;
-                                } else {
-                                    let theta = if lo.kind == SideKind::Liquid {
-                                        self.theta(lo.phi, up.phi)
-                                    } else {
-                                        self.theta(up.phi, lo.phi)
-                                    };
-                                    row.kind = FaceKind::Surface;
-                                    row.coefficient = 1.0 / (theta * d);
-                                }
-                            }
-                        }
-                        for (side, sign) in [(&lo, 1.0), (&up, -1.0)] {
-                            for &(u, w) in &side.stencil[..side.len as usize] {
-                                out.stencils.push((u, sign * w));
-                            }
-                        }
-                        out.lens.push(lo.len + up.len);
-                        out.rows.push(row);
-                        out.counts[block] += 1;
+            for j in 0..5 {
+                for i in 0..5 {
+                    let mut c = I64Vec3::ZERO;
+                    c[axis] = k;
+                    c[b1] = i;
+                    c[b2] = j;
+                    let slot = face_index(axis, c.x, c.y, c.z) as u16;
+                    let g_up = origin + c;
+                    let mut g_lo = g_up;
+                    g_lo[axis] -= 1;
+                    let (Some(lo), Some(up)) =
+                        (self.side(tile, g_lo, axis), self.side(tile, g_up, axis))
+                    else {
+                        continue;
+                    };
+                    if lo.kind != SideKind::Liquid && up.kind != SideKind::Liquid {
+                        continue;
                     }
+                    let mut row = FaceRow {
+                        tile,
+                        slot,
+                        kind: FaceKind::Closed,
+                        area: h * h,
+                        fraction: 0.0,
+                        coefficient: 0.0,
+                    };
+                    if lo.kind != SideKind::Closed && up.kind != SideKind::Closed {
+                        // Two open sides that are not coarse are same-level leaves.
+                        let known_open = !lo.coarse
+                            && !up.coarse
+                            && halo.as_ref().is_some_and(|s| s.open(c, axis));
+                        let f = if known_open {
+                            1.0
+                        } else {
+                            let centre = face_centre(topo.spec(), l, axis, g_up);
+                            self.fraction(&mut acc, centre, axis, h)
+                        };
+                        if f > 0.0 {
+                            let d = if lo.coarse || up.coarse { 3.0 * h } else { h };
+                            row.fraction = f;
+                            if lo.kind == SideKind::Liquid && up.kind == SideKind::Liquid {
+                                row.kind = FaceKind::Liquid;
+                                row.coefficient = 1.0 / d;
+                            } else {
+                                let theta = if lo.kind == SideKind::Liquid {
+                                    self.theta(lo.phi, up.phi)
+                                } else {
+                                    self.theta(up.phi, lo.phi)
+                                };
+                                row.kind = FaceKind::Surface;
+                                row.coefficient = 1.0 / (theta * d);
+                            }
+                        }
+                    }
+                    for (side, sign) in [(&lo, 1.0), (&up, -1.0)] {
+                        for &(u, w) in &side.stencil[..side.len as usize] {
+                            out.stencils.push((u, sign * w));
+                        }
+                    }
+                    out.lens.push(lo.len + up.len);
+                    out.rows.push(row);
+                    out.counts[block] += 1;
                 }
             }
         }
