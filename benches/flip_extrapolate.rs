@@ -2,8 +2,14 @@
 //! sphere's surface refined to level 2, level 1 in a band around it, level 0 elsewhere.
 //! Throughput counts the owned faces of all levels. `FLOE_BENCH_RADIUS` (default 2.6, in
 //! level-0 voxels) scales the sphere and so the number of fine leaf voxels.
+//!
+//! `dam`: the bench dam break's first step at 64³ (a 1 m box of level-1 voxels of 1/64 m, the
+//! level-0 tiles reaching past it, water in x < 0.25, y < 0.5), two fields at once as the
+//! liquid step extrapolates them (most of the level is air far from the water or water inside
+//! it, which is where a per-level cost shows).
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
+use floe::flip::extrapolate::extrapolate_faces_many;
 use floe::flip::{extrapolate_faces, known_faces, ExtrapolateOptions};
 use floe::math::{DVec3, I64Vec3, Interp};
 use floe::tree::face::FaceChannel;
@@ -34,6 +40,28 @@ fn sphere_tree(radius: f64) -> TileTree {
     ))
     .unwrap();
     tree.fill(|p| sdf(p) as f32, "phi").unwrap();
+    tree
+}
+
+fn dam_tree() -> TileTree {
+    let h = 1.0 / 64.0;
+    let spec = TreeSpec::new(DVec3::ZERO, 5.0 * h, 2).unwrap();
+    let roots: Vec<I64Vec3> = (0..27)
+        .map(|i| I64Vec3::new(i % 3, i / 3 % 3, i / 9))
+        .collect();
+    let mut tree = TileTree::build(spec, &roots, |v| {
+        v.level == 0 && (v.centre - DVec3::splat(0.5)).abs().max_element() < 0.5 + v.size / 2.0
+    })
+    .unwrap();
+    tree.add_channel(ChannelSpec::new(
+        "phi",
+        1.0f32,
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    tree.fill(|p| (p.x - 0.25).max(p.y - 0.5) as f32, "phi")
+        .unwrap();
     tree
 }
 
@@ -68,6 +96,23 @@ fn bench(c: &mut Criterion) {
     });
     g.bench_function("known_faces", |b| {
         b.iter(|| known_faces(&tree, "phi").unwrap())
+    });
+    let dam = dam_tree();
+    let topo = dam.topology();
+    eprintln!("flip/extrapolate/dam: levels {:?}", dam.level_stats());
+    let known = known_faces(&dam, "phi").unwrap();
+    let mut u = FaceChannel::new("velocity", topo, 0.0);
+    u.fill(topo, |axis, p| (p.y * 3.0 + axis as f64).sin() as f32);
+    let mut old = FaceChannel::new("old", topo, 0.0);
+    old.fill(topo, |axis, p| (p.x * 2.0 - axis as f64).cos() as f32);
+    g.bench_function("dam_two_fields", |b| {
+        b.iter_batched(
+            || (u.clone(), old.clone(), known.clone()),
+            |(mut u, mut old, mut k)| {
+                extrapolate_faces_many(topo, &mut [&mut u, &mut old], &mut k, &opts).unwrap()
+            },
+            BatchSize::LargeInput,
+        )
     });
     g.finish();
 }

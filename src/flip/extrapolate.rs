@@ -34,9 +34,7 @@
 use super::FlipError;
 use crate::math::{floor_div3, prolongation_weights, I64Vec3, Interp, TILE};
 use crate::pde::{cover, Cover};
-use crate::tree::face::{
-    face_index, face_local, owns_upper, FaceBlock, FaceChannel, AXIS_FACES, FACE_BLOCK,
-};
+use crate::tree::face::{face_index, face_local, owns_upper, FaceBlock, FaceChannel, AXIS_FACES};
 use crate::tree::{neighbor_slot, Channel, Level, TileId, TileTree, Topology, NONE};
 use rayon::prelude::*;
 
@@ -376,6 +374,9 @@ fn coarse_value(
 /// 6 × 6 (at most) face coordinates across that direction.
 const GHOSTS: usize = 3 * 3 * 2 * 36;
 
+/// `slot_of` of a tile without layer buffers (its faces are the incoming ones).
+const NO_SLOT: u32 = u32::MAX;
+
 /// `ghost_of` of a tile without a coarse-fallback cache.
 const NO_GHOSTS: usize = u32::MAX as usize;
 
@@ -410,18 +411,10 @@ fn extrapolate_level(
     if n == 0 {
         return (0, 0);
     }
-    // Double buffers of this level: a layer reads `cur` only and writes `next`. The fields
-    // of one tile are adjacent (tile t, field f at t · nf + f).
-    let mut cur_v: Vec<FaceBlock> = {
-        let views: Vec<&[FaceBlock]> = velocities.iter().map(|v| v.level(l)).collect();
-        (0..n * nf)
-            .into_par_iter()
-            .map(|i| views[i % nf][i / nf])
-            .collect()
-    };
-    let mut cur_k: Vec<FaceBlock> = known.level(l).par_iter().copied().collect();
-    let mut next_v = cur_v.par_iter().copied().collect::<Vec<_>>();
-    let mut next_k = cur_k.par_iter().copied().collect::<Vec<_>>();
+    // The level as it came in: a tile outside the working set below is unchanged, so its
+    // faces are read (and finally zeroed where unknown) here.
+    let orig_v: Vec<&[FaceBlock]> = velocities.iter().map(|v| v.level(l)).collect();
+    let orig_k: &[FaceBlock] = known.level(l);
     let coarse_v: Vec<&[FaceBlock]> = if l > 0 {
         velocities.iter().map(|v| v.level(l - 1)).collect()
     } else {
@@ -463,35 +456,49 @@ fn extrapolate_level(
             .zip(ghost_k.par_chunks_mut(GHOSTS))
             .zip(jump_tiles.par_iter())
             .for_each(|((gv, gk), &t)| {
+                // Ghosts are read only for unknown faces, and known flags stay known.
+                if orig_k[t].iter().all(|&k| k >= 1.0) {
+                    return;
+                }
                 let origin = level.coords[t] * TILE;
                 let mut vals = [0.0f32; MAX_FIELDS];
-                for (axis, c) in (0..FACE_BLOCK).map(face_local) {
-                    for d in 0..3 {
-                        for s in [-1i64, 1] {
-                            let mut q = c;
-                            q[d] += s;
-                            // A face of the tile's own slots always has an owner (the tile, or
-                            // its +axis neighbour for slot 5): only steps out of the block can
-                            // miss.
-                            let inside =
-                                (0..3).all(|e| (0..=4 + (e == axis) as i64).contains(&q[e]));
-                            if inside || owner(level, t as u32, axis, q).is_some() {
-                                continue;
-                            }
-                            let gi = ghost_index(axis, d, s, c);
-                            let out = &mut vals[..nf];
-                            if coarse_value(
-                                cl,
-                                &coarse_v,
-                                ck,
-                                level.parent[t],
-                                axis,
-                                origin + q,
-                                out,
-                            ) {
-                                gk[gi] = true;
-                                for (f, &v) in out.iter().enumerate() {
-                                    gv[f * GHOSTS + gi] = v;
+                for d in 0..3 {
+                    for s in [-1i64, 1] {
+                        // A step out of the block along d lands in the face neighbour that
+                        // way; where it exists, every such face has an owner.
+                        if level.neighbors[t][neighbor_slot(unit(d) * s)] != NONE {
+                            continue;
+                        }
+                        let (e1, e2) = ((d + 1) % 3, (d + 2) % 3);
+                        for axis in 0..3 {
+                            let top = |e: usize| 4 + (e == axis) as i64;
+                            let mut c = I64Vec3::ZERO;
+                            c[d] = if s < 0 { 0 } else { top(d) };
+                            for i1 in 0..=top(e1) {
+                                for i2 in 0..=top(e2) {
+                                    c[e1] = i1;
+                                    c[e2] = i2;
+                                    let mut q = c;
+                                    q[d] += s;
+                                    if owner(level, t as u32, axis, q).is_some() {
+                                        continue;
+                                    }
+                                    let gi = ghost_index(axis, d, s, c);
+                                    let out = &mut vals[..nf];
+                                    if coarse_value(
+                                        cl,
+                                        &coarse_v,
+                                        ck,
+                                        level.parent[t],
+                                        axis,
+                                        origin + q,
+                                        out,
+                                    ) {
+                                        gk[gi] = true;
+                                        for (f, &v) in out.iter().enumerate() {
+                                            gv[f * GHOSTS + gi] = v;
+                                        }
+                                    }
                                 }
                             }
                         }
@@ -500,47 +507,87 @@ fn extrapolate_level(
             });
     }
     let (mut filled, mut done) = (0usize, 0u32);
-    // Per tile: whether it holds a known face (the first layer's front), and whether its
-    // `next` buffers differ from `cur` (after the swap, exactly the tiles the layer filled
-    // faces in): only those are copied, and only their neighbourhoods are visited again, so
-    // a layer costs the tiles at the front, not the whole level.
-    let any_known: Vec<bool> = cur_k
+    // Per tile: whether it holds a known face (the first layer's front). A layer fills faces
+    // only in tiles next to the front, so only those tiles get double buffers (a layer reads
+    // `cur` only and writes `next`; the fields of slot s are adjacent, field f at s · nf + f):
+    // `slot_of` maps a tile to its slot, and a tile joins when it first becomes active. Its
+    // buffers start as its incoming faces, which every tile outside still holds, so a layer
+    // reads `cur` for a tile with a slot and the incoming level for any other.
+    let any_known: Vec<bool> = orig_k
         .par_iter()
         .map(|b| b.iter().any(|&k| k >= 1.0))
         .collect();
-    let mut stale = vec![false; n];
+    let mut slot_of = vec![NO_SLOT; n];
+    let mut tiles: Vec<u32> = Vec::new();
+    let mut cur_v: Vec<FaceBlock> = Vec::new();
+    let mut next_v: Vec<FaceBlock> = Vec::new();
+    let mut cur_k: Vec<FaceBlock> = Vec::new();
+    let mut next_k: Vec<FaceBlock> = Vec::new();
+    // Per slot: whether its `next` buffers differ from `cur` (after the swap, exactly the
+    // tiles the layer filled faces in): only those are copied, and only their neighbourhoods
+    // are visited again, so a layer costs the tiles at the front, not the whole level.
+    let mut stale: Vec<bool> = Vec::new();
+    let mut active = vec![false; n];
     for layer in 1..=layers {
-        let per_tile: Vec<usize> = next_v
+        // A tile fills a face only from its own and its 26 neighbours' faces (and the fixed
+        // coarse values past a jump). After the first layer, a tile none of whose
+        // neighbourhood filled anything in the last layer sees what it saw then, and it
+        // filled nothing then: it is skipped (interior tiles, the settled parts of the front).
+        if layer == 1 {
+            active.par_iter_mut().enumerate().for_each(|(t, a)| {
+                *a = at_jump[t]
+                    || level.neighbors[t]
+                        .iter()
+                        .any(|&m| m != NONE && any_known[m as usize])
+            });
+        } else {
+            active.iter_mut().for_each(|a| *a = false);
+            for (s, _) in stale.iter().enumerate().filter(|(_, &st)| st) {
+                active[tiles[s] as usize] = true;
+                for &m in &level.neighbors[tiles[s] as usize] {
+                    if m != NONE {
+                        active[m as usize] = true;
+                    }
+                }
+            }
+        }
+        for t in 0..n {
+            if !active[t] || slot_of[t] != NO_SLOT {
+                continue;
+            }
+            slot_of[t] = tiles.len() as u32;
+            tiles.push(t as u32);
+            for v in &orig_v {
+                cur_v.push(v[t]);
+                next_v.push(v[t]);
+            }
+            cur_k.push(orig_k[t]);
+            next_k.push(orig_k[t]);
+            stale.push(false);
+        }
+        let k_of = |o: u32| match slot_of[o as usize] {
+            NO_SLOT => &orig_k[o as usize],
+            s => &cur_k[s as usize],
+        };
+        let v_of = |o: u32, f: usize| match slot_of[o as usize] {
+            NO_SLOT => &orig_v[f][o as usize],
+            s => &cur_v[s as usize * nf + f],
+        };
+        let per_slot: Vec<usize> = next_v
             .par_chunks_mut(nf)
             .zip(next_k.par_iter_mut())
             .enumerate()
-            .map(|(t, (nv, nk))| {
-                if stale[t] {
-                    nv.copy_from_slice(&cur_v[t * nf..(t + 1) * nf]);
-                    *nk = cur_k[t];
+            .map(|(slot, (nv, nk))| {
+                if stale[slot] {
+                    nv.copy_from_slice(&cur_v[slot * nf..(slot + 1) * nf]);
+                    *nk = cur_k[slot];
                 }
-                // A tile fills a face only from its own and its 26 neighbours' faces (and the
-                // fixed coarse values past a jump). After the first layer, a tile none of
-                // whose neighbourhood filled anything in the last layer sees what it saw
-                // then, and it filled nothing then: it is skipped (interior tiles, the
-                // settled parts of the front).
-                let active = if layer == 1 {
-                    at_jump[t]
-                        || level.neighbors[t]
-                            .iter()
-                            .any(|&m| m != NONE && any_known[m as usize])
-                } else {
-                    stale[t]
-                        || level.neighbors[t]
-                            .iter()
-                            .any(|&m| m != NONE && stale[m as usize])
-                };
-                if !active {
+                let t = tiles[slot];
+                if !active[t as usize] {
                     return 0;
                 }
-                let g = ghost_of[t] as usize;
-                let t = t as u32;
-                let kt = &cur_k[t as usize];
+                let g = ghost_of[t as usize] as usize;
+                let kt = &cur_k[slot];
                 let mut filled = 0;
                 for axis in 0..3 {
                     // Slots per dimension and strides of this axis block (x fastest).
@@ -576,7 +623,7 @@ fn extrapolate_level(
                                             let mut q3 = c;
                                             q3[d] = q;
                                             match owner(level, t, axis, q3) {
-                                                Some((o, j)) => (cur_k[o as usize][j] >= 1.0)
+                                                Some((o, j)) => (k_of(o)[j] >= 1.0)
                                                     .then_some(Source::Face(o, j)),
                                                 // Past a jump, the coarse fallback; at the
                                                 // domain's edge (no cache), nothing.
@@ -602,9 +649,7 @@ fn extrapolate_level(
                                     let mut sum = 0.0f64;
                                     for src in &sources[..m] {
                                         sum += match *src {
-                                            Source::Face(o, j) => {
-                                                cur_v[o as usize * nf + f][j] as f64
-                                            }
+                                            Source::Face(o, j) => v_of(o, f)[j] as f64,
                                             Source::Ghost(gi) => {
                                                 ghost_v[(g * nf + f) * GHOSTS + gi] as f64
                                             }
@@ -623,36 +668,41 @@ fn extrapolate_level(
             .collect();
         std::mem::swap(&mut cur_v, &mut next_v);
         std::mem::swap(&mut cur_k, &mut next_k);
-        let count: usize = per_tile.iter().sum();
+        let count: usize = per_slot.iter().sum();
         if count == 0 {
             break;
         }
-        for (s, &f) in stale.iter_mut().zip(&per_tile) {
+        for (s, &f) in stale.iter_mut().zip(&per_slot) {
             *s = f > 0;
         }
         filled += count;
         done = layer;
     }
     // Beyond the layers: zero (mirrors and level-of-detail faces are rebuilt by restrict).
-    cur_v
-        .par_chunks_mut(nf)
-        .zip(cur_k.par_iter())
-        .for_each(|(vs, k)| {
-            for v in vs.iter_mut() {
-                for (v, &k) in v.iter_mut().zip(k.iter()) {
-                    if k < 1.0 {
-                        *v = 0.0;
-                    }
-                }
-            }
-        });
+    drop(orig_v);
     for (f, vel) in velocities.iter_mut().enumerate() {
         vel.level_mut(l)
             .par_iter_mut()
             .enumerate()
-            .for_each(|(t, b)| *b = cur_v[t * nf + f]);
+            .for_each(|(t, b)| {
+                let k = match slot_of[t] {
+                    NO_SLOT => &orig_k[t],
+                    s => {
+                        *b = cur_v[s as usize * nf + f];
+                        &cur_k[s as usize]
+                    }
+                };
+                for (v, &k) in b.iter_mut().zip(k.iter()) {
+                    if k < 1.0 {
+                        *v = 0.0;
+                    }
+                }
+            });
     }
-    known.level_mut(l).copy_from_slice(&cur_k);
+    let kl = known.level_mut(l);
+    for (&t, k) in tiles.iter().zip(&cur_k) {
+        kl[t as usize] = *k;
+    }
     (filled, done)
 }
 
