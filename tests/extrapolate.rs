@@ -145,21 +145,27 @@ fn half_space_first_layer_is_the_mean_of_known_neighbours() {
     assert_eq!(stats.filled, first);
 }
 
-#[test]
-fn half_space_field_constant_along_the_normal_is_reproduced_up_to_the_layers() {
-    let tree = uniform();
+/// A half-space of liquid below `surface` (between voxel centres) on the uniform 15³ tree,
+/// a field constant along y on the known faces: every face within `layers` rows above the
+/// last known row takes the exact value, every face beyond is zero and unknown.
+fn check_half_space(surface: f64, layers: u32) {
+    let spec = TreeSpec::new(DVec3::ZERO, 1.0, 1).unwrap();
+    let tree = with_phi(TileTree::build(spec, &roots(3), |_| false).unwrap(), |p| {
+        p.y - surface
+    });
     let topo = tree.topology();
     let mut known = known_faces(&tree, "phi").unwrap();
     let f = |axis: usize, p: DVec3| (1.0 + axis as f64 - 0.25 * p.x + 0.5 * p.z) as f32;
     let mut u = known_field(topo, &known, f);
-    let layers = 4;
     let stats =
         extrapolate_faces(topo, &mut u, &mut known, &ExtrapolateOptions { layers }).unwrap();
-    assert_eq!(stats.layers, layers);
+    // The last known row: the last liquid voxel row for x and z faces, one face row above it
+    // for y faces.
+    let last_voxel_row = (surface - 0.5).ceil() as i64 - 1;
     let spec = *topo.spec();
+    let mut beyond = 0;
     for ((l, axis, g), id, i) in owned_faces(topo) {
-        // The last known row: voxel row 6 for x and z faces, face row 7 for y faces.
-        let last = if axis == 1 { 7 } else { 6 };
+        let last = last_voxel_row + (axis == 1) as i64;
         let v = get(&u, id, i);
         let k = get(&known, id, i);
         if g.y <= last + layers as i64 {
@@ -168,8 +174,24 @@ fn half_space_field_constant_along_the_normal_is_reproduced_up_to_the_layers() {
             assert_eq!(k, 1.0);
         } else {
             assert_eq!((v, k), (0.0, 0.0), "face {axis} {g} is beyond the layers");
+            beyond += 1;
         }
     }
+    assert_eq!(stats.layers, layers);
+    assert!(beyond > 0, "the layers reached the top of the domain");
+}
+
+#[test]
+fn half_space_field_constant_along_the_normal_is_reproduced_up_to_the_layers() {
+    check_half_space(7.0, 4);
+}
+
+/// More layers than a tile is wide: the fill crosses a whole tile row (known faces in tile
+/// row y 0–4 only, filled faces up to row 11, two tile rows up), so tiles join the layers'
+/// working set on later layers.
+#[test]
+fn layers_wider_than_a_tile_reach_tiles_two_rows_away() {
+    check_half_space(2.0, 9);
 }
 
 /// Two levels, 15³ level-0 voxels; level 1 where x < 7: the jump plane x = 7 crosses the
