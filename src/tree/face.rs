@@ -243,38 +243,49 @@ impl FaceChannel {
 /// The 25 faces of plane `k` (0..=5) along `axis`, indexed `j * 5 + i` over the other two axes
 /// in cyclic order (axis+1 fastest).
 fn plane(b: &FaceBlock, axis: usize, k: i64) -> [f32; 25] {
-    let mut out = [0.0; 25];
-    for j in 0..5 {
-        for i in 0..5 {
-            out[(j * 5 + i) as usize] = b[plane_index(axis, k, i, j)];
-        }
-    }
-    out
+    let idx = &PLANE_INDEX[axis][k as usize];
+    std::array::from_fn(|m| b[idx[m] as usize])
 }
 
 fn set_plane(b: &mut FaceBlock, axis: usize, k: i64, p: &[f32; 25]) {
-    for j in 0..5 {
-        for i in 0..5 {
-            b[plane_index(axis, k, i, j)] = p[(j * 5 + i) as usize];
-        }
+    for (&i, &v) in PLANE_INDEX[axis][k as usize].iter().zip(p) {
+        b[i as usize] = v;
     }
 }
 
-#[inline]
-fn plane_index(axis: usize, k: i64, i: i64, j: i64) -> usize {
-    let mut c = I64Vec3::ZERO;
-    c[axis] = k;
-    c[(axis + 1) % 3] = i;
-    c[(axis + 2) % 3] = j;
-    face_index(axis, c.x, c.y, c.z)
+/// Block index of face `j * 5 + i` of plane `k` along `axis` (the other two coordinates in
+/// cyclic order, axis+1 fastest), tabled once: the mirrors are copied plane by plane in
+/// every restriction, on every tile.
+static PLANE_INDEX: [[[u16; 25]; 6]; 3] = plane_table();
+
+const fn plane_table() -> [[[u16; 25]; 6]; 3] {
+    let mut t = [[[0u16; 25]; 6]; 3];
+    let mut axis = 0;
+    while axis < 3 {
+        let nx = if axis == 0 { 6 } else { 5 };
+        let ny = if axis == 1 { 6 } else { 5 };
+        let mut k = 0;
+        while k < 6 {
+            let mut m = 0;
+            while m < 25 {
+                let mut c = [0usize; 3];
+                c[axis] = k;
+                c[(axis + 1) % 3] = m % 5;
+                c[(axis + 2) % 3] = m / 5;
+                t[axis][k][m] = (axis * AXIS_FACES + (c[2] * ny + c[1]) * nx + c[0]) as u16;
+                m += 1;
+            }
+            k += 1;
+        }
+        axis += 1;
+    }
+    t
 }
 
 fn plane_mean(b: &FaceBlock, axis: usize, k: i64) -> f32 {
     let mut s = 0.0f64;
-    for j in 0..5 {
-        for i in 0..5 {
-            s += b[plane_index(axis, k, i, j)] as f64;
-        }
+    for &i in &PLANE_INDEX[axis][k as usize] {
+        s += b[i as usize] as f64;
     }
     (s / 25.0) as f32
 }
@@ -343,6 +354,23 @@ fn restrict_tile(level: &Level, t: u32, fine: &[FaceBlock], b: &mut FaceBlock) {
 mod tests {
     use super::*;
     use crate::tree::TileTree;
+
+    #[test]
+    fn plane_table_indexes_the_planes_faces() {
+        for axis in 0..3 {
+            for k in 0..6 {
+                for m in 0..25 {
+                    let mut c = I64Vec3::ZERO;
+                    c[axis] = k;
+                    c[(axis + 1) % 3] = m % 5;
+                    c[(axis + 2) % 3] = m / 5;
+                    let want = face_index(axis, c.x, c.y, c.z);
+                    assert_eq!(PLANE_INDEX[axis][k as usize][m as usize] as usize, want);
+                    assert_eq!(face_local(want), (axis, c));
+                }
+            }
+        }
+    }
 
     fn tree() -> TileTree {
         let spec = TreeSpec::new(DVec3::ZERO, 1.0, 3).unwrap();
