@@ -105,6 +105,9 @@ fn bench(c: &mut Criterion) {
     u.fill(topo, |axis, p| (p.y * 3.0 + axis as f64).sin() as f32);
     let mut old = FaceChannel::new("old", topo, 0.0);
     old.fill(topo, |axis, p| (p.x * 2.0 - axis as f64).cos() as f32);
+    g.bench_function("dam_known_faces", |b| {
+        b.iter(|| known_faces(&dam, "phi").unwrap())
+    });
     g.bench_function("dam_two_fields", |b| {
         b.iter_batched(
             || (u.clone(), old.clone(), known.clone()),

@@ -32,7 +32,9 @@
 //! ```
 
 use super::FlipError;
-use crate::math::{floor_div3, prolongation_weights, I64Vec3, Interp, TILE};
+use crate::math::{
+    floor_div3, prolongation_weights, voxel_index, I64Vec3, Interp, TILE, TILE_VOXELS,
+};
 use crate::pde::{cover, Cover};
 use crate::tree::face::{face_index, face_local, owns_upper, FaceBlock, FaceChannel, AXIS_FACES};
 use crate::tree::{neighbor_slot, Channel, Level, TileId, TileTree, Topology, NONE};
@@ -226,6 +228,19 @@ fn known_tile(topo: &Topology, phi: &Channel<f32>, id: TileId, b: &mut FaceBlock
         }
         Cover::Outside => Some(false),
     };
+    // The tile's own voxels, looked up directly (what `side` gives for them); `cover` only
+    // for the sides in a neighbouring tile.
+    let mask = topo.child_mask(id).unwrap_or(0);
+    let values = &phi.level(id.level)[id.index as usize];
+    let own: [Option<bool>; TILE_VOXELS] =
+        std::array::from_fn(|v| (mask >> v & 1 == 0).then(|| values[v] < 0.0));
+    let side_at = |local: I64Vec3| {
+        if local.min_element() >= 0 && local.max_element() < TILE {
+            own[voxel_index(local.x, local.y, local.z)]
+        } else {
+            side(origin + local)
+        }
+    };
     for axis in 0..3 {
         let owns = owns_upper(topo, id, axis).unwrap_or(false);
         for (i, v) in b.iter_mut().enumerate() {
@@ -233,9 +248,7 @@ fn known_tile(topo: &Topology, phi: &Channel<f32>, id: TileId, b: &mut FaceBlock
             if a != axis || (c[axis] == 5 && !owns) {
                 continue;
             }
-            let up = origin + c;
-            let lo = up - unit(axis);
-            if let (Some(l), Some(u)) = (side(lo), side(up)) {
+            if let (Some(l), Some(u)) = (side_at(c - unit(axis)), side_at(c)) {
                 if l || u {
                     *v = 1.0;
                 }
