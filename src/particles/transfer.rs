@@ -226,13 +226,49 @@ fn gather_tile(
             topo.child_mask(TileId::new(id.level, nb[s])).unwrap_or(0)
         }
     });
+    // Sources besides the same-level windows: particles of finer leaves in the neighbours'
+    // refined voxels, and of the coarser leaf behind a missing neighbour. Without either (the
+    // uniform interior, or a missing neighbour whose coarser leaf is empty) no face is
+    // refined and nothing needs `reach`, 8,000 writes per tile.
+    let finer = masks.iter().any(|&m| m != 0);
+    let origin_voxel = topo.tile_origin_voxel(id).unwrap_or(I64Vec3::ZERO);
+    // Per missing neighbour, the particles of the coarser leaf there: the level-(l−1) voxel
+    // this absent tile would refine (a tile's coordinate is its parent voxel's coordinate).
+    let mut coarse: [Range<usize>; 27] = std::array::from_fn(|_| 0..0);
+    if id.level > 0 {
+        for (s, &n) in nb.iter().enumerate() {
+            if n != NONE {
+                continue;
+            }
+            let g = origin_voxel / TILE + slot_offset(s);
+            let tc = floor_div3(g, TILE);
+            if let Some(p) = topo.find_tile(id.level - 1, tc) {
+                let lv = g - tc * TILE;
+                let v = voxel_index(lv.x, lv.y, lv.z);
+                if topo.child_mask(p).unwrap_or(0) >> v & 1 == 0 {
+                    coarse[s] = b.voxel(p, v);
+                }
+            }
+        }
+    }
+    let coarser = coarse.iter().any(|r| !r.is_empty());
+    if !finer
+        && !coarser
+        && nb
+            .iter()
+            .all(|&n| n == NONE || windows[n as usize].is_empty())
+    {
+        // No particle reaches a face of this tile: every weight is zero, nothing is written.
+        return;
+    }
     let refined = |q: I64Vec3| -> bool {
         let tq = floor_div3(q, TILE);
         let s = neighbor_slot(tq);
         let lq = q - tq * TILE;
         nb[s] != NONE && masks[s] >> voxel_index(lq.x, lq.y, lq.z) & 1 == 1
     };
-    // Authoritative faces and the voxels their hats reach (7³ around the tile).
+    // Authoritative faces and, where there are direct sources, the voxels their hats reach
+    // (7³ around the tile).
     let mut auth = [false; FACE_BLOCK];
     let mut reach = [false; 343];
     for axis in 0..3 {
@@ -243,10 +279,13 @@ fn gather_tile(
             for y in 0..5 + up.y {
                 for x in 0..5 + up.x {
                     let c = I64Vec3::new(x, y, z);
-                    if c[axis] > last || refined(c) || refined(c - up) {
+                    if c[axis] > last || (finer && (refined(c) || refined(c - up))) {
                         continue;
                     }
                     auth[face_index(axis, x, y, z)] = true;
+                    if !(finer || coarser) {
+                        continue;
+                    }
                     let (b1, b2) = ((axis + 1) % 3, (axis + 2) % 3);
                     for da in -1..=0 {
                         for d1 in -1..=1 {
@@ -263,7 +302,6 @@ fn gather_tile(
             }
         }
     }
-    let origin_voxel = topo.tile_origin_voxel(id).unwrap_or(I64Vec3::ZERO);
     let spec = topo.spec();
     let base = spec.origin + origin_voxel.as_dvec3() * h;
     let mut acc = [[0.0f64; 2]; FACE_BLOCK];
@@ -342,24 +380,13 @@ fn gather_tile(
                     }
                 }
             }
-        } else if id.level > 0 {
-            // The region is a coarser leaf: the level-(l−1) voxel this absent tile would
-            // refine (a tile's coordinate is its parent voxel's coordinate).
+        } else if !coarse[s].is_empty() {
             let any = (0..TILE_VOXELS).any(|v| {
                 let q = d * TILE + voxel_local(v);
                 q.min_element() >= -1 && q.max_element() <= 5 && reach[ring_index(q)]
             });
-            if !any {
-                continue;
-            }
-            let g = origin_voxel / TILE + d;
-            let tc = floor_div3(g, TILE);
-            if let Some(p) = topo.find_tile(id.level - 1, tc) {
-                let lv = g - tc * TILE;
-                let v = voxel_index(lv.x, lv.y, lv.z);
-                if topo.child_mask(p).unwrap_or(0) >> v & 1 == 0 {
-                    add(b.voxel(p, v), id.level - 1);
-                }
+            if any {
+                add(coarse[s].clone(), id.level - 1);
             }
         }
     }
