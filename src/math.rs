@@ -28,6 +28,25 @@ pub fn floor_div(a: i64, b: i64) -> i64 {
     a.div_euclid(b)
 }
 
+/// `x / h` for every `x` as one multiplication: with `inv` from [`exact_inverse`] (`h` a power
+/// of two, so both are the same correctly rounded scaling by a power of two), else the
+/// division. The bits are the division's either way; the multiplication is several times
+/// shorter on the dependency chains of the particle loops.
+#[inline(always)]
+pub fn div_by(x: DVec3, h: f64, inv: Option<f64>) -> DVec3 {
+    match inv {
+        Some(s) => x * s,
+        None => x / h,
+    }
+}
+
+/// `1 / h` where dividing by `h` equals multiplying by it for every value: `h` a normal power
+/// of two whose inverse is normal too (finest voxels of 1/64 or 1/128 m); `None` otherwise.
+pub fn exact_inverse(h: f64) -> Option<f64> {
+    let inv = 1.0 / h;
+    (h.is_normal() && h.to_bits() & ((1u64 << 52) - 1) == 0 && inv.is_normal()).then_some(inv)
+}
+
 /// Componentwise [`floor_div`].
 #[inline]
 pub fn floor_div3(a: I64Vec3, b: i64) -> I64Vec3 {
@@ -151,6 +170,49 @@ pub fn prolongation_weights(kind: Interp, s: usize) -> [f32; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn division_by_a_power_of_two_is_its_inverse_multiplication_bit_for_bit() {
+        assert_eq!(exact_inverse(1.0 / 128.0), Some(128.0));
+        assert_eq!(exact_inverse(4.0), Some(0.25));
+        // Not powers of two (1/64 · 5 is a coarser level's voxel), or inverses out of range.
+        for h in [
+            0.2,
+            5.0 / 64.0,
+            3.0,
+            -0.0,
+            f64::MIN_POSITIVE / 4.0,
+            f64::INFINITY,
+        ] {
+            assert_eq!(exact_inverse(h), None, "{h}");
+        }
+        assert_eq!(exact_inverse(f64::MAX / 2.0 + f64::MAX / 4.0), None);
+        let mut s = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            f64::from_bits(s >> 2) // positive, all exponents, subnormals included
+        };
+        for h in [
+            1.0 / 128.0,
+            1.0 / 64.0,
+            2.0f64.powi(-900),
+            2.0f64.powi(900),
+            0.2,
+        ] {
+            let inv = exact_inverse(h);
+            for _ in 0..20_000 {
+                let x = DVec3::new(next(), -next(), next() * 1e-300);
+                let (a, b) = (div_by(x, h, inv), x / h);
+                assert_eq!(
+                    a.to_array().map(f64::to_bits),
+                    b.to_array().map(f64::to_bits),
+                    "{x} / {h}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn quadratic_mask_is_knot_insertion() {

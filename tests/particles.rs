@@ -416,6 +416,121 @@ fn p2g_equals_the_direct_sum_over_all_particles() {
     assert!(checked > 3000, "{checked}");
 }
 
+/// P2G at a resolution jump equals the definition on every authoritative face (neither side
+/// refined): the weight Σ hat_l · (level-l voxel volumes the particle stands for: 125^(l −
+/// its leaf level) / particles in its leaf voxel) over all particles, coarser and finer ones
+/// included, and the weighted mean velocity. The particles are placed so that fine tiles next
+/// to the jump without particles of their own gather coarse ones, and coarse faces gather
+/// fine particles from some fine tiles only.
+#[test]
+fn p2g_equals_the_direct_sum_across_a_resolution_jump() {
+    let spec = TreeSpec::new(DVec3::ZERO, 1.0, 2).unwrap();
+    let roots: Vec<I64Vec3> = (0..8)
+        .map(|i| I64Vec3::new(i & 1, i >> 1 & 1, i >> 2))
+        .collect();
+    // Level 1 where x < 4 (a jump across the plane x = 4, inside the level-0 tile).
+    let t = TileTree::build(spec, &roots, |v| v.level == 0 && v.centre.x < 4.0).unwrap();
+    let topo = t.topology();
+    let mut pos = points(
+        5000,
+        DVec3::new(4.0, 0.02, 0.02),
+        DVec3::new(6.5, 9.98, 9.98),
+        11,
+    );
+    pos.extend(points(
+        4000,
+        DVec3::new(3.3, 0.02, 0.02),
+        DVec3::new(3.999, 4.9, 9.98),
+        12,
+    ));
+    let vel: Vec<Vec3> = points(pos.len(), DVec3::splat(-1.0), DVec3::splat(1.0), 13);
+    let mut p = Particles::from_positions(pos, vel).unwrap();
+    p.reblock(topo).unwrap();
+    let (pos, vel) = (p.positions().to_vec(), p.velocities().to_vec());
+    let leaf: Vec<(TileId, u8)> = pos
+        .iter()
+        .map(|x| topo.locate(x.as_dvec3()).unwrap())
+        .collect();
+    let mut count = std::collections::HashMap::new();
+    for l in &leaf {
+        *count.entry(*l).or_insert(0usize) += 1;
+    }
+    let grid = p2g(&p, topo, false).unwrap();
+    // The particles by x, so each face sums only those within its hat along x.
+    let mut by_x: Vec<usize> = (0..pos.len()).collect();
+    by_x.sort_by(|&i, &j| pos[i].x.total_cmp(&pos[j].x));
+    let xs: Vec<f64> = by_x.iter().map(|&i| pos[i].x as f64).collect();
+    // 0: no tile at this level (a coarser leaf or outside), 1: a leaf, 2: refined.
+    let status = |l: u8, g: I64Vec3| -> u8 {
+        let tc = g.div_euclid(I64Vec3::splat(5));
+        match topo.find_tile(l, tc) {
+            None => 0,
+            Some(id) => {
+                let c = g - tc * 5;
+                let v = (c.z * 25 + c.y * 5 + c.x) as u32;
+                if topo.child_mask(id).unwrap() >> v & 1 == 1 {
+                    2
+                } else {
+                    1
+                }
+            }
+        }
+    };
+    let (mut checked, mut near_jump) = ([0usize; 2], 0usize);
+    for l in 0..2u8 {
+        let h = topo.voxel_size(l);
+        let n = 10 * 5i64.pow(l as u32);
+        for axis in 0..3 {
+            for z in 0..n + (axis == 2) as i64 {
+                for y in 0..n + (axis == 1) as i64 {
+                    for x in 0..n + (axis == 0) as i64 {
+                        let g = I64Vec3::new(x, y, z);
+                        let mut below = g;
+                        below[axis] -= 1;
+                        let (a, b) = (status(l, g), status(l, below));
+                        if a == 2 || b == 2 || (a != 1 && b != 1) {
+                            continue;
+                        }
+                        let mut f = (g.as_dvec3() + DVec3::splat(0.5)) * h;
+                        f[axis] -= 0.5 * h;
+                        let (mut w, mut wu) = (0.0f64, 0.0f64);
+                        let first = xs.partition_point(|&x| x < f.x - h);
+                        let last = xs.partition_point(|&x| x <= f.x + h);
+                        for &i in &by_x[first..last] {
+                            let (xp, vp, lp) = (pos[i], vel[i], &leaf[i]);
+                            let d = (xp.as_dvec3() - f).abs() / h;
+                            let hat = (1.0 - d).max(DVec3::ZERO);
+                            let vol = 125f64.powi(l as i32 - lp.0.level as i32) / count[lp] as f64;
+                            let k = hat.x * hat.y * hat.z * vol;
+                            w += k;
+                            wu += k * vp[axis] as f64;
+                        }
+                        let gw = grid.weight.value(topo, l, axis, g).unwrap() as f64;
+                        let gu = grid.velocity.value(topo, l, axis, g).unwrap() as f64;
+                        assert!(
+                            (gw - w).abs() < 1e-5 * (1.0 + w),
+                            "level {l} weight {axis} {g}: {gw} vs {w}"
+                        );
+                        if w > 1e-3 {
+                            let u = wu / w;
+                            assert!(
+                                (gu - u).abs() < 1e-4 * (1.0 + u.abs()),
+                                "level {l} velocity {axis} {g}: {gu} vs {u}"
+                            );
+                            checked[l as usize] += 1;
+                            if a != b {
+                                near_jump += 1;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    assert!(checked[0] > 500 && checked[1] > 3000, "{checked:?}");
+    assert!(near_jump > 200, "{near_jump}");
+}
+
 /// The blend tests' fields: particles at (5, 0, 0), P2G's field (0, 1, 0) and the new one
 /// (0, 3, 0), and the particles away from the domain edge, where the fields fall to zero
 /// within half a voxel.
@@ -601,6 +716,75 @@ fn colliders_keep_particles_outside() {
         }
     }
     assert!(projected > 500, "{projected}");
+}
+
+/// With a Lipschitz bound of the SDFs, particles far from the colliders skip the test: the
+/// same positions and projections to the bit as testing after every substep, with far fewer
+/// SDF evaluations (a particle heading for the sphere or the floor is tested again before
+/// its path since the last test could have reached them).
+#[test]
+fn the_lipschitz_skip_of_the_collider_test_changes_no_bit() {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let t = tree();
+    let topo = t.topology();
+    let mut u = FaceChannel::new("u", topo, 0.0);
+    u.fill(topo, |a, x| {
+        let c = x - DVec3::splat(2.5);
+        [1.0 + 0.3 * c.y, -0.5 * c.x, -0.4 - 0.2 * c.x][a] as f32
+    });
+    u.restrict(topo);
+    let calls = AtomicUsize::new(0);
+    let centre = DVec3::new(3.0, 2.5, 2.5);
+    let sphere = |x: DVec3| {
+        calls.fetch_add(1, Ordering::Relaxed);
+        (x - centre).length() - 0.6
+    };
+    let floor = |x: DVec3| x.z - 1.0;
+    let pos = points(
+        6000,
+        DVec3::new(1.0, 1.5, 0.8),
+        DVec3::new(3.5, 3.5, 3.5),
+        21,
+    );
+    let start = Particles::from_positions(pos.clone(), vec![Vec3::ZERO; pos.len()]).unwrap();
+    let colliders: [&(dyn Fn(DVec3) -> f64 + Sync); 2] = [&sphere, &floor];
+    let run = |lipschitz: Option<f64>| {
+        let mut p = start.clone();
+        let opts = AdvectOptions {
+            sdf_lipschitz: lipschitz,
+            ..AdvectOptions::default()
+        };
+        let (mut projected, mut substeps) = (0, 0);
+        calls.store(0, Ordering::Relaxed);
+        for _ in 0..6 {
+            p.reblock(topo).unwrap();
+            let s = advect(&mut p, topo, &u, 0.1, &colliders, &opts).unwrap();
+            projected += s.projected;
+            substeps += s.substeps;
+        }
+        (p, projected, substeps, calls.load(Ordering::Relaxed))
+    };
+    let (every, projected, substeps, all_calls) = run(None);
+    let (skip, projected_skip, _, skip_calls) = run(Some(1.0));
+    assert!(projected > 500 && substeps >= 12, "{projected} {substeps}");
+    assert_eq!(projected, projected_skip);
+    for (a, b) in every.positions().iter().zip(skip.positions()) {
+        assert_eq!(
+            a.to_array().map(f32::to_bits),
+            b.to_array().map(f32::to_bits)
+        );
+    }
+    assert!(
+        skip_calls * 3 < all_calls * 2,
+        "{skip_calls} SDF calls with the skip, {all_calls} without"
+    );
+    let mut p = start.clone();
+    p.reblock(topo).unwrap();
+    let bad = AdvectOptions {
+        sdf_lipschitz: Some(0.0),
+        ..AdvectOptions::default()
+    };
+    assert!(advect(&mut p, topo, &u, 0.1, &colliders, &bad).is_err());
 }
 
 /// A particle that crosses a wall is reflected back as far as it went in, so the slab that

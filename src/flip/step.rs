@@ -25,7 +25,7 @@ use super::state::{
     FREE_SURFACE, LIQUID, SOLID,
 };
 use super::FlipError;
-use crate::levelset::Collider;
+use crate::levelset::{Collider, Primitive};
 use crate::math::{Aabb, DVec3, Vec3, TILE};
 use crate::particles::{
     advect, g2p_with_pic, max_face_speed, p2g, reseed, Liquid, ReseedOptions, Sdf, Transfer,
@@ -263,6 +263,17 @@ impl LiquidState {
         // refinement band below.
         let speed = max_face_speed(self.tree.topology(), &self.velocity)
             .map_err(|e| FlipError::stage("advect", e))?;
+        // The walls and the analytic colliders are exact distances (1-Lipschitz, and so is
+        // their minimum): a particle far from them skips the collider test. A mesh's sign is
+        // its winding number, which an open mesh may flip away from the surface.
+        let mut advect_opts = params.advect;
+        if effects
+            .colliders
+            .iter()
+            .all(|c| !matches!(c.shape, Primitive::Mesh(_)))
+        {
+            advect_opts.sdf_lipschitz = Some(1.0);
+        }
         let a = timed(&mut times.advect, || {
             advect(
                 &mut self.particles,
@@ -270,7 +281,7 @@ impl LiquidState {
                 &self.velocity,
                 dt,
                 &solid_sdf,
-                &params.advect,
+                &advect_opts,
             )
         })
         .map_err(|e| FlipError::stage("advect", e))?;

@@ -1,6 +1,6 @@
 //! Advection through the grid interpolant with CFL substeps, and projection out of colliders.
 
-use super::sample::{FaceField, TileCache, CACHE_FIELDS};
+use super::sample::{FaceField, TileCache};
 use super::storage::{split_lengths, Particles};
 use super::transfer::max_face_speed;
 use super::ParticleError;
@@ -30,6 +30,11 @@ pub struct AdvectOptions {
     pub scheme: Scheme,
     /// Particles end at least this many finest voxels outside every collider.
     pub collider_margin: f64,
+    /// A bound on how fast every collider's SDF changes per unit length (1 for exact
+    /// distances). With it, a particle whose last tested distance exceeds this bound times
+    /// its path since is known to be outside and skips the test, which would find it outside
+    /// (the same positions, fewer SDF evaluations). `None`: every substep tests.
+    pub sdf_lipschitz: Option<f64>,
 }
 
 impl Default for AdvectOptions {
@@ -39,6 +44,7 @@ impl Default for AdvectOptions {
             max_substeps: 256,
             scheme: Scheme::Rk2,
             collider_margin: 1e-3,
+            sdf_lipschitz: None,
         }
     }
 }
@@ -58,18 +64,22 @@ pub struct AdvectStats {
 /// A collider given as a signed distance function (negative inside the solid).
 pub type Sdf<'a> = &'a (dyn Fn(DVec3) -> f64 + Sync);
 
+/// Particles advected in lockstep (see the loop).
+const LANES: usize = 4;
 /// Tiles with fewer particles sample without a cache (filling it costs about as much as
 /// sampling a few dozen particles through the tree).
 const CACHE_MIN_PARTICLES: usize = 32;
-/// Voxels cached around a tile: a particle may travel a few voxels over the substeps and
-/// still sample from the cache.
-const CACHE_RADIUS: i64 = 3;
+/// Most voxels cached around a tile ([`TileCache::fill`]'s limit): a particle may travel a
+/// few voxels over the substeps and still sample from the cache. The radius is the one the
+/// fastest particle needs (at least 1), at most this.
+const CACHE_RADIUS: i64 = 4;
 
 /// Moves the particles through the velocity field `velocity` (the interpolant of
 /// [`FaceField`]) for time `dt`, in substeps at the CFL number of `opts` measured on the
 /// maximum grid speed ([`max_face_speed`]) and the finest voxel size of the tree. After every
 /// substep a particle inside a collider (`sdf < 0` for any of `colliders`) is projected out
-/// along the finite-difference gradient of the SDF. The particles must be blocked for `topo`;
+/// along the finite-difference gradient of the SDF (with [`AdvectOptions::sdf_lipschitz`],
+/// only particles that may have reached a collider are tested). The particles must be blocked for `topo`;
 /// afterwards they are not (re-block them).
 pub fn advect(
     particles: &mut Particles,
@@ -88,6 +98,11 @@ pub fn advect(
     }
     if opts.max_substeps == 0 {
         return Err(bad("max_substeps", "must be at least 1".into()));
+    }
+    if let Some(l) = opts.sdf_lipschitz {
+        if !(l.is_finite() && l > 0.0) {
+            return Err(bad("sdf_lipschitz", format!("must be > 0, got {l}")));
+        }
     }
     if !(opts.collider_margin.is_finite() && opts.collider_margin >= 0.0) {
         return Err(bad(
@@ -113,6 +128,19 @@ pub fn advect(
     let ds = dt / substeps as f64;
     let margin = opts.collider_margin * h;
     let scheme = opts.scheme;
+    // A particle moves at most `dt · max_speed` (the samples are trilinear blends of faces no
+    // faster than that), `wanted` finest voxels at CFL 1: the cache box reaches as far, past
+    // the voxel the stencils need, where that is at most CACHE_RADIUS.
+    let radius = ((dt * max_speed / h).ceil() + 1.0).clamp(1.0, CACHE_RADIUS as f64) as i64;
+    // The skip of the collider test: the distance may drop by at most `lipschitz` per unit of
+    // path (measured as the L1 length, at least the Euclidean one); a tested distance counts
+    // `slack` less, far above its rounding.
+    let lipschitz = if colliders.is_empty() {
+        None
+    } else {
+        opts.sdf_lipschitz
+    };
+    let slack = 1e-6 * h;
     // Tile by tile (the particles are blocked): a tile with enough particles samples from a
     // dense copy of the faces around it, the others and the points that leave it ask the
     // sampler; both give the same bits.
@@ -130,44 +158,98 @@ pub fn advect(
             |(s, cache), (chunk, &(id, len))| {
                 let cached = len >= CACHE_MIN_PARTICLES;
                 if cached {
-                    cache.fill([Some(&mut *s), None, None], id, CACHE_RADIUS);
+                    cache.fill([Some(&mut *s), None, None], id, radius);
                 }
-                let mut out = [DVec3::ZERO; CACHE_FIELDS];
                 let mut sample = |x: DVec3| {
-                    if cached && cache.sample(x, &mut out) {
-                        out[0]
-                    } else {
-                        s.sample(x)
+                    if cached {
+                        if let Some(u) = cache.sample_first(x) {
+                            return u;
+                        }
+                    }
+                    s.sample(x)
+                };
+                // The collider test at `x` with the lower bound of the distance there
+                // (`clear`, the last tested distance less the path since): skipped where that
+                // bound is positive.
+                let test = |x: DVec3, clear: &mut f64| -> Option<DVec3> {
+                    if *clear > 0.0 {
+                        return None;
+                    }
+                    match collider_test(x, colliders, margin, h) {
+                        Ok(phi) => {
+                            *clear = match lipschitz {
+                                Some(_) => phi - slack,
+                                None => f64::NEG_INFINITY,
+                            };
+                            None
+                        }
+                        Err(y) => {
+                            *clear = f64::NEG_INFINITY;
+                            Some(y)
+                        }
+                    }
+                };
+                let moved = |clear: &mut f64, d: DVec3| {
+                    if let Some(l) = lipschitz {
+                        *clear -= l * (d.x.abs() + d.y.abs() + d.z.abs());
                     }
                 };
                 let mut projected = 0;
-                for p in chunk.iter_mut() {
-                    let mut x = p.as_dvec3();
-                    if !x.is_finite() {
-                        continue;
+                // LANES particles in lockstep, stage by stage: each particle's arithmetic is
+                // its own (the same bits as one at a time), but the independent samples of
+                // several particles overlap in the pipeline, where one particle's substeps are
+                // a single chain of dependent samples.
+                for group in chunk.chunks_mut(LANES) {
+                    let n = group.len();
+                    let mut x = [DVec3::ZERO; LANES];
+                    let mut live = [false; LANES];
+                    for k in 0..n {
+                        x[k] = group[k].as_dvec3();
+                        live[k] = x[k].is_finite();
                     }
+                    let mut clear = [f64::NEG_INFINITY; LANES];
                     for _ in 0..substeps {
-                        x = match scheme {
+                        let x0 = x;
+                        match scheme {
                             Scheme::Rk2 => {
-                                let k1 = sample(x);
-                                x + sample(x + 0.5 * ds * k1) * ds
+                                let mut k1 = [DVec3::ZERO; LANES];
+                                for k in (0..n).filter(|&k| live[k]) {
+                                    k1[k] = sample(x[k]);
+                                }
+                                for k in (0..n).filter(|&k| live[k]) {
+                                    x[k] += sample(x[k] + 0.5 * ds * k1[k]) * ds;
+                                }
                             }
                             Scheme::Rk3 => {
-                                let k1 = sample(x);
-                                let k2 = sample(x + 0.5 * ds * k1);
-                                let k3 = sample(x + 0.75 * ds * k2);
-                                x + (2.0 * k1 + 3.0 * k2 + 4.0 * k3) * (ds / 9.0)
+                                let (mut k1, mut k2) = ([DVec3::ZERO; LANES], [DVec3::ZERO; LANES]);
+                                for k in (0..n).filter(|&k| live[k]) {
+                                    k1[k] = sample(x[k]);
+                                }
+                                for k in (0..n).filter(|&k| live[k]) {
+                                    k2[k] = sample(x[k] + 0.5 * ds * k1[k]);
+                                }
+                                for k in (0..n).filter(|&k| live[k]) {
+                                    let k3 = sample(x[k] + 0.75 * ds * k2[k]);
+                                    x[k] += (2.0 * k1[k] + 3.0 * k2[k] + 4.0 * k3) * (ds / 9.0);
+                                }
                             }
-                        };
-                        if let Some(y) = project_out(x, colliders, margin, h) {
-                            x = y;
-                            projected += 1;
+                        }
+                        for k in (0..n).filter(|&k| live[k]) {
+                            moved(&mut clear[k], x[k] - x0[k]);
+                            if let Some(y) = test(x[k], &mut clear[k]) {
+                                x[k] = y;
+                                projected += 1;
+                            }
                         }
                     }
-                    *p = x.as_vec3();
-                    // Rounding to f32 may step back in by a few ulps: push once more.
-                    if let Some(y) = project_out(p.as_dvec3(), colliders, margin, h) {
-                        *p = y.as_vec3();
+                    for k in (0..n).filter(|&k| live[k]) {
+                        let p = &mut group[k];
+                        *p = x[k].as_vec3();
+                        // Rounding to f32 may step back in by a few ulps: push once more.
+                        moved(&mut clear[k], p.as_dvec3() - x[k]);
+                        if let Some(y) = test(p.as_dvec3(), &mut clear[k]) {
+                            *p = y.as_vec3();
+                        }
                     }
                 }
                 projected
@@ -188,14 +270,15 @@ fn union(colliders: &[Sdf<'_>], x: DVec3) -> f64 {
 
 /// Moves `x` out of the union of the colliders along the SDF gradient (central differences
 /// at a tenth of the finest voxel), reflected: to as far outside as it was inside, and at least
-/// `margin` outside. `None` if `x` is outside.
-pub(crate) fn project_out(x: DVec3, colliders: &[Sdf<'_>], margin: f64, h: f64) -> Option<DVec3> {
+/// `margin` outside: `Err(y)`, the point moved out; `Ok(phi)` if `x` is outside, with the
+/// union's distance there (∞ without colliders, NaN for a NaN distance).
+fn collider_test(x: DVec3, colliders: &[Sdf<'_>], margin: f64, h: f64) -> Result<f64, DVec3> {
     if colliders.is_empty() {
-        return None;
+        return Ok(f64::INFINITY);
     }
     let mut phi = union(colliders, x);
     if phi.is_nan() || phi >= 0.0 {
-        return None;
+        return Ok(phi);
     }
     let e = 0.1 * h;
     // Reflected, not projected onto the surface: a particle that went in by `-phi` ends as far
@@ -224,5 +307,5 @@ pub(crate) fn project_out(x: DVec3, colliders: &[Sdf<'_>], margin: f64, h: f64) 
             break;
         }
     }
-    Some(y)
+    Err(y)
 }

@@ -13,7 +13,10 @@
 
 use super::reblock::{floor_i64, Locator};
 use super::ParticleError;
-use crate::math::{floor_div3, pow5, prolongation_weights, DVec3, I64Vec3, Interp, TILE};
+use crate::math::{
+    div_by, exact_inverse, floor_div, floor_div3, pow5, prolongation_weights, DVec3, I64Vec3,
+    Interp, TILE,
+};
 use crate::tree::face::{face_index, FaceChannel};
 use crate::tree::{TileId, Topology, MAX_LEVELS, NONE};
 
@@ -406,6 +409,8 @@ pub(crate) struct TileCache {
     raw: Vec<u8>,
     origin: DVec3,
     h: f64,
+    /// [`exact_inverse`] of `h`.
+    inv_h: Option<f64>,
 }
 
 impl TileCache {
@@ -420,18 +425,20 @@ impl TileCache {
             raw: Vec::new(),
             origin: DVec3::ZERO,
             h: 1.0,
+            inv_h: Some(1.0),
         }
     }
 
     /// Fills the cache for tile `id` with the fields of the given samplers (all on the same
-    /// topology; field f is the f-th `Some`), `r` voxels (1 to 5) around the tile.
+    /// topology; field f is the f-th `Some`), `r` voxels (1 to 4: the box stays within the 27
+    /// tiles around) around the tile.
     pub(crate) fn fill(
         &mut self,
         samplers: [Option<&mut FaceSampler<'_>>; CACHE_FIELDS],
         id: TileId,
         r: i64,
     ) {
-        debug_assert!((1..=5).contains(&r));
+        debug_assert!((1..=4).contains(&r));
         let mut samplers = samplers.into_iter().flatten();
         let Some(first) = samplers.next() else {
             self.nf = 0;
@@ -453,26 +460,42 @@ impl TileCache {
         }
         self.nf = list.iter().filter(|s| s.is_some()).count();
         self.h = spec.voxel_size(id.level);
+        self.inv_h = exact_inverse(self.h);
         self.origin = spec.origin;
         let n3 = (n * n * n) as usize;
         self.vals.resize(self.nf * 3 * n3, 0.0);
         let nb = &level.neighbors[t];
+        // Row by row, in runs of one same-level tile each (tile-relative x in −r..=−1, 0..=4
+        // and 5..=5 + r), copied from its block or, where that tile is missing, interpolated.
+        let runs: [(i64, i64, i64); 3] = [(-1, -r, -1), (0, 0, 4), (1, 5, 5 + r)];
         for (f, s) in list.iter_mut().flatten().enumerate() {
             let blocks = s.field.faces.level(id.level);
             for axis in 0..3 {
                 let out = &mut self.vals[(f * 3 + axis) * n3..(f * 3 + axis + 1) * n3];
-                let mut k = 0;
                 for z in 0..n {
+                    let cz = z - r;
+                    let dz = floor_div(cz, TILE);
                     for y in 0..n {
-                        for x in 0..n {
-                            let c = I64Vec3::new(x, y, z) - I64Vec3::splat(r);
-                            out[k] = if let Some((m, lc)) = neighbour_local(nb, c) {
-                                blocks[m][face_index(axis, lc.x, lc.y, lc.z)] as f64
+                        let cy = y - r;
+                        let dy = floor_div(cy, TILE);
+                        let row = &mut out[((z * n + y) * n) as usize..][..n as usize];
+                        for &(dx, x0, x1) in &runs {
+                            let m = nb[crate::tree::neighbor_slot(I64Vec3::new(dx, dy, dz))];
+                            let cells = &mut row[(x0 + r) as usize..=(x1 + r) as usize];
+                            if m != NONE {
+                                let blk = &blocks[m as usize];
+                                let (ly, lz) = (cy - dy * TILE, cz - dz * TILE);
+                                for (o, cx) in cells.iter_mut().zip(x0..) {
+                                    *o = blk[face_index(axis, cx - dx * TILE, ly, lz)] as f64;
+                                }
                             } else {
-                                // Interpolated coarse values are not f32: keep all their bits.
-                                s.face_value(id.level, axis, tile_origin + c)
-                            };
-                            k += 1;
+                                for (o, cx) in cells.iter_mut().zip(x0..) {
+                                    // Interpolated coarse values are not f32: keep all their
+                                    // bits.
+                                    let c = I64Vec3::new(cx, cy, cz);
+                                    *o = s.face_value(id.level, axis, tile_origin + c);
+                                }
+                            }
                         }
                     }
                 }
@@ -547,19 +570,28 @@ impl TileCache {
             }
         }
         // A point is located in its voxel or, rounding, in a neighbour: all must sample here.
+        // The 3×3×3 erosion of HERE, one axis at a time (x, then y, then z), then STENCIL.
+        let nvu = nv as usize;
+        let at = |x: usize, y: usize, z: usize| (z * nvu + y) * nvu + x;
+        let mut er: Vec<u8> = self.raw.iter().map(|&b| b & HERE).collect();
+        for (step, len) in [(1, nvu), (nvu, nvu), (nvu * nvu, nvu)] {
+            let prev = er.clone();
+            for (i, e) in er.iter_mut().enumerate() {
+                let k = i / step % len;
+                *e = if k == 0 || k + 1 == len {
+                    0
+                } else {
+                    prev[i - step] & prev[i] & prev[i + step]
+                };
+            }
+        }
         self.ok.clear();
-        self.ok.resize((nv * nv * nv) as usize, false);
-        for z in 1..nv - 1 {
-            for y in 1..nv - 1 {
-                for x in 1..nv - 1 {
-                    let at = |dx: i64, dy: i64, dz: i64| {
-                        self.raw[(((z + dz) * nv + y + dy) * nv + x + dx) as usize]
-                    };
-                    let all = at(0, 0, 0) & STENCIL != 0
-                        && (-1..=1).all(|dz| {
-                            (-1..=1).all(|dy| (-1..=1).all(|dx| at(dx, dy, dz) & HERE != 0))
-                        });
-                    self.ok[((z * nv + y) * nv + x) as usize] = all;
+        self.ok.resize(nvu * nvu * nvu, false);
+        for z in 1..nvu - 1 {
+            for y in 1..nvu - 1 {
+                for x in 1..nvu - 1 {
+                    let i = at(x, y, z);
+                    self.ok[i] = self.raw[i] & STENCIL != 0 && er[i] != 0;
                 }
             }
         }
@@ -568,7 +600,7 @@ impl TileCache {
     /// Position `p` in the level's voxel units, as [`FaceSampler`] computes it.
     #[inline(always)]
     fn units(&self, p: DVec3) -> DVec3 {
-        (p - self.origin) / self.h
+        div_by(p - self.origin, self.h, self.inv_h)
     }
 
     /// The box voxel of `x` if it lies one voxel inside the box (so every stencil of a point
@@ -614,8 +646,9 @@ impl TileCache {
 
     /// [`FaceSampler::sample`] of every cached field at `p`, located by the cache: `Some`
     /// only where the point's voxel and its neighbours are this level's leaves sampled at this
-    /// level (point location may round to a neighbouring voxel; it samples here too).
-    #[inline]
+    /// level (point location may round to a neighbouring voxel; it samples here too). The
+    /// tests' reference for [`TileCache::sample_first`], which advection uses.
+    #[cfg(test)]
     pub(crate) fn sample(&self, p: DVec3, out: &mut [DVec3; CACHE_FIELDS]) -> bool {
         let x = self.units(p);
         let Some(q) = self.inner_voxel(x) else {
@@ -627,6 +660,52 @@ impl TileCache {
         }
         self.blend_all(x, out);
         true
+    }
+
+    /// [`TileCache::sample`] of the first cached field only (advection's one field): the
+    /// point's floors are taken once for the box test and the three stencils, and the blend
+    /// reads one field. Same bits as [`TileCache::sample`] (the same floors, fractions and
+    /// [`blend`]).
+    #[inline]
+    pub(crate) fn sample_first(&self, p: DVec3) -> Option<DVec3> {
+        let x = self.units(p);
+        let q = self.inner_voxel(x)?;
+        let (n, nv) = (self.n, self.n - 1);
+        if !self.ok[((q.z * nv + q.y) * nv + q.x) as usize] {
+            return None;
+        }
+        // Box-relative lower corners and fractions: along an axis the faces sit at integer
+        // coordinates (the voxel `q`), across it at half voxels.
+        let along = q;
+        let ta = x - (along + self.lo).as_dvec3();
+        let xc = x - DVec3::splat(0.5);
+        let fc = I64Vec3::new(floor_i64(xc.x), floor_i64(xc.y), floor_i64(xc.z));
+        let tc = xc - fc.as_dvec3();
+        let across = fc - self.lo;
+        let n3 = (n * n * n) as usize;
+        let (sy, sz) = (n as usize, (n * n) as usize);
+        let mut u = DVec3::ZERO;
+        for axis in 0..3 {
+            let mut b = across;
+            let mut t = tc;
+            b[axis] = along[axis];
+            t[axis] = ta[axis];
+            let i0 = ((b.z * n + b.y) * n + b.x) as usize;
+            let blk = &self.vals[axis * n3..(axis + 1) * n3];
+            let c = &blk[i0..i0 + sz + sy + 2];
+            let vals = [
+                c[0],
+                c[1],
+                c[sy],
+                c[sy + 1],
+                c[sz],
+                c[sz + 1],
+                c[sz + sy],
+                c[sz + sy + 1],
+            ];
+            u[axis] = blend(t, &vals, None);
+        }
+        Some(u)
     }
 
     /// [`FaceSampler::sample_in`] (no gradient) of every cached field at `p` in leaf voxel
@@ -714,7 +793,8 @@ mod tests {
                 let [a, b, cc] = &mut s[..] else {
                     unreachable!()
                 };
-                cache.fill([Some(a), Some(b), Some(cc)], id, 3);
+                // Radius 3 or 4 (the largest), alternately.
+                cache.fill([Some(a), Some(b), Some(cc)], id, 3 + (id.index & 1) as i64);
                 // Random points up to 4 voxels around the tile, and lattice points (voxel
                 // corners, where location rounds either way).
                 let mut pts: Vec<DVec3> = (0..300)
@@ -726,8 +806,14 @@ mod tests {
                 }));
                 let mut out = [DVec3::ZERO; CACHE_FIELDS];
                 for &p in &pts {
+                    let first = cache.sample_first(p);
                     if cache.sample(p, &mut out) {
                         hits += 1;
+                        assert_eq!(
+                            first.map(|u| u.to_array().map(f64::to_bits)),
+                            Some(out[0].to_array().map(f64::to_bits)),
+                            "first field at {p} in {id:?}"
+                        );
                         if topo.locate(p).is_some_and(|(lid, _)| lid.level < l) {
                             coarse_side += 1;
                         }
@@ -741,6 +827,7 @@ mod tests {
                             );
                         }
                     } else {
+                        assert!(first.is_none(), "{p} in {id:?}");
                         misses += 1;
                     }
                 }

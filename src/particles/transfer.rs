@@ -7,7 +7,10 @@ use super::reblock::floor_i64;
 use super::sample::{check_faces, FaceField, TileCache, CACHE_FIELDS};
 use super::storage::{split_lengths, Blocking, Particles, AFFINE};
 use super::ParticleError;
-use crate::math::{floor_div3, voxel_index, voxel_local, DVec3, I64Vec3, Vec3, TILE, TILE_VOXELS};
+use crate::math::{
+    div_by, exact_inverse, floor_div3, voxel_index, voxel_local, DVec3, I64Vec3, Vec3, TILE,
+    TILE_VOXELS,
+};
 use crate::tree::face::{face_index, FaceBlock, FaceChannel, FACE_BLOCK};
 use crate::tree::{neighbor_slot, slot_offset, TileId, Topology, NONE};
 use rayon::prelude::*;
@@ -175,6 +178,7 @@ fn scatter_tile(
     let base = topo.spec().origin + origin_voxel.as_dvec3() * h;
     let pos = &particles.positions;
     let vel = &particles.velocities;
+    let inv_h = exact_inverse(h);
     let mut out: Window = Vec::new();
     for v in 0..TILE_VOXELS {
         let r = b.voxel(id, v);
@@ -186,7 +190,7 @@ fn scatter_tile(
         }
         let vol = 1.0 / r.len() as f64;
         for i in r {
-            let x = (pos[i].as_dvec3() - base) / h;
+            let x = div_by(pos[i].as_dvec3() - base, h, inv_h);
             for axis in 0..3 {
                 // A particle outside its voxel by more than rounding reaches past the window:
                 // it is left out rather than written out of bounds.
@@ -305,6 +309,7 @@ fn gather_tile(
     let spec = topo.spec();
     let base = spec.origin + origin_voxel.as_dvec3() * h;
     let mut acc = [[0.0f64; 2]; FACE_BLOCK];
+    let inv_h = exact_inverse(h);
     let pos = &particles.positions;
     let vel = &particles.velocities;
     // The same-level neighbours' own leaves (and this tile's): their scattered windows, where
@@ -346,7 +351,7 @@ fn gather_tile(
         }
         let vol = 125f64.powi(id.level as i32 - level as i32) / r.len() as f64;
         for i in r {
-            let x = (pos[i].as_dvec3() - base) / h;
+            let x = div_by(pos[i].as_dvec3() - base, h, inv_h);
             if x.min_element() < -1.0 || x.max_element() > 6.0 {
                 continue;
             }
