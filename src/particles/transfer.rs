@@ -7,7 +7,10 @@ use super::reblock::floor_i64;
 use super::sample::{check_faces, FaceField, TileCache, CACHE_FIELDS};
 use super::storage::{split_lengths, Blocking, Particles, AFFINE};
 use super::ParticleError;
-use crate::math::{floor_div3, voxel_index, voxel_local, DVec3, I64Vec3, Vec3, TILE, TILE_VOXELS};
+use crate::math::{
+    div_by, exact_inverse, floor_div3, voxel_index, voxel_local, DVec3, I64Vec3, Vec3, TILE,
+    TILE_VOXELS,
+};
 use crate::tree::face::{face_index, FaceBlock, FaceChannel, FACE_BLOCK};
 use crate::tree::{neighbor_slot, slot_offset, TileId, Topology, NONE};
 use rayon::prelude::*;
@@ -175,6 +178,7 @@ fn scatter_tile(
     let base = topo.spec().origin + origin_voxel.as_dvec3() * h;
     let pos = &particles.positions;
     let vel = &particles.velocities;
+    let inv_h = exact_inverse(h);
     let mut out: Window = Vec::new();
     for v in 0..TILE_VOXELS {
         let r = b.voxel(id, v);
@@ -186,7 +190,7 @@ fn scatter_tile(
         }
         let vol = 1.0 / r.len() as f64;
         for i in r {
-            let x = (pos[i].as_dvec3() - base) / h;
+            let x = div_by(pos[i].as_dvec3() - base, h, inv_h);
             for axis in 0..3 {
                 // A particle outside its voxel by more than rounding reaches past the window:
                 // it is left out rather than written out of bounds.
@@ -226,13 +230,49 @@ fn gather_tile(
             topo.child_mask(TileId::new(id.level, nb[s])).unwrap_or(0)
         }
     });
+    // Sources besides the same-level windows: particles of finer leaves in the neighbours'
+    // refined voxels, and of the coarser leaf behind a missing neighbour. Without either (the
+    // uniform interior, or a missing neighbour whose coarser leaf is empty) no face is
+    // refined and nothing needs `reach`, 8,000 writes per tile.
+    let finer = masks.iter().any(|&m| m != 0);
+    let origin_voxel = topo.tile_origin_voxel(id).unwrap_or(I64Vec3::ZERO);
+    // Per missing neighbour, the particles of the coarser leaf there: the level-(l−1) voxel
+    // this absent tile would refine (a tile's coordinate is its parent voxel's coordinate).
+    let mut coarse: [Range<usize>; 27] = std::array::from_fn(|_| 0..0);
+    if id.level > 0 {
+        for (s, &n) in nb.iter().enumerate() {
+            if n != NONE {
+                continue;
+            }
+            let g = origin_voxel / TILE + slot_offset(s);
+            let tc = floor_div3(g, TILE);
+            if let Some(p) = topo.find_tile(id.level - 1, tc) {
+                let lv = g - tc * TILE;
+                let v = voxel_index(lv.x, lv.y, lv.z);
+                if topo.child_mask(p).unwrap_or(0) >> v & 1 == 0 {
+                    coarse[s] = b.voxel(p, v);
+                }
+            }
+        }
+    }
+    let coarser = coarse.iter().any(|r| !r.is_empty());
+    if !finer
+        && !coarser
+        && nb
+            .iter()
+            .all(|&n| n == NONE || windows[n as usize].is_empty())
+    {
+        // No particle reaches a face of this tile: every weight is zero, nothing is written.
+        return;
+    }
     let refined = |q: I64Vec3| -> bool {
         let tq = floor_div3(q, TILE);
         let s = neighbor_slot(tq);
         let lq = q - tq * TILE;
         nb[s] != NONE && masks[s] >> voxel_index(lq.x, lq.y, lq.z) & 1 == 1
     };
-    // Authoritative faces and the voxels their hats reach (7³ around the tile).
+    // Authoritative faces and, where there are direct sources, the voxels their hats reach
+    // (7³ around the tile).
     let mut auth = [false; FACE_BLOCK];
     let mut reach = [false; 343];
     for axis in 0..3 {
@@ -243,10 +283,13 @@ fn gather_tile(
             for y in 0..5 + up.y {
                 for x in 0..5 + up.x {
                     let c = I64Vec3::new(x, y, z);
-                    if c[axis] > last || refined(c) || refined(c - up) {
+                    if c[axis] > last || (finer && (refined(c) || refined(c - up))) {
                         continue;
                     }
                     auth[face_index(axis, x, y, z)] = true;
+                    if !(finer || coarser) {
+                        continue;
+                    }
                     let (b1, b2) = ((axis + 1) % 3, (axis + 2) % 3);
                     for da in -1..=0 {
                         for d1 in -1..=1 {
@@ -263,10 +306,10 @@ fn gather_tile(
             }
         }
     }
-    let origin_voxel = topo.tile_origin_voxel(id).unwrap_or(I64Vec3::ZERO);
     let spec = topo.spec();
     let base = spec.origin + origin_voxel.as_dvec3() * h;
     let mut acc = [[0.0f64; 2]; FACE_BLOCK];
+    let inv_h = exact_inverse(h);
     let pos = &particles.positions;
     let vel = &particles.velocities;
     // The same-level neighbours' own leaves (and this tile's): their scattered windows, where
@@ -308,7 +351,7 @@ fn gather_tile(
         }
         let vol = 125f64.powi(id.level as i32 - level as i32) / r.len() as f64;
         for i in r {
-            let x = (pos[i].as_dvec3() - base) / h;
+            let x = div_by(pos[i].as_dvec3() - base, h, inv_h);
             if x.min_element() < -1.0 || x.max_element() > 6.0 {
                 continue;
             }
@@ -342,24 +385,13 @@ fn gather_tile(
                     }
                 }
             }
-        } else if id.level > 0 {
-            // The region is a coarser leaf: the level-(l−1) voxel this absent tile would
-            // refine (a tile's coordinate is its parent voxel's coordinate).
+        } else if !coarse[s].is_empty() {
             let any = (0..TILE_VOXELS).any(|v| {
                 let q = d * TILE + voxel_local(v);
                 q.min_element() >= -1 && q.max_element() <= 5 && reach[ring_index(q)]
             });
-            if !any {
-                continue;
-            }
-            let g = origin_voxel / TILE + d;
-            let tc = floor_div3(g, TILE);
-            if let Some(p) = topo.find_tile(id.level - 1, tc) {
-                let lv = g - tc * TILE;
-                let v = voxel_index(lv.x, lv.y, lv.z);
-                if topo.child_mask(p).unwrap_or(0) >> v & 1 == 0 {
-                    add(b.voxel(p, v), id.level - 1);
-                }
+            if any {
+                add(coarse[s].clone(), id.level - 1);
             }
         }
     }
