@@ -597,17 +597,6 @@ fn union_of_spheres(
             for (v, c) in centres.iter_mut().enumerate() {
                 *c = spec.voxel_centre(l, o + voxel_local(v)).as_vec3();
             }
-            // Averaged spheres: Σw, Σw·x, Σw·r per voxel.
-            let mut acc = if kernel > 0.0 {
-                vec![[0.0f32; 5]; TILE_VOXELS]
-            } else {
-                Vec::new()
-            };
-            let inv_k2 = if kernel > 0.0 {
-                1.0 / (kernel * kernel)
-            } else {
-                0.0
-            };
             let lo_corner = lo_corner_of(t);
             // Per row (y, z) of the tile, the voxels that are averaged (bit x).
             let mut rows = [0x1fu8; 25];
@@ -661,6 +650,36 @@ fn union_of_spheres(
                 }
             }
             let live = live_lo.cmple(live_hi).all();
+            if kernel > 0.0 {
+                let mut sums = [[[0.0f32; 8]; 25]; 5];
+                if live {
+                    let tile = AveragedTile {
+                        sorted: &sorted,
+                        masks: &reach_masks,
+                        axes: std::array::from_fn(|d| {
+                            std::array::from_fn(|i| centres[[i, i * 5, i * 25][d]][d])
+                        }),
+                        lo_corner,
+                        inv_h: 1.0 / h,
+                        kernel,
+                        live_lo,
+                        live_hi,
+                        rows: &rows,
+                    };
+                    averaged_sums(&tile, &bins, t, k, &mut sums);
+                }
+                for v in 0..TILE_VOXELS {
+                    let (row, x) = (v / 5, v % 5);
+                    let e = |c: usize| sums[c][row][x];
+                    if rows[row] >> x & 1 == 0 {
+                        out[v] = (-mean_radius[v]).min(band);
+                    } else if e(0) > 0.0 {
+                        let mean = Vec3::new(e(1), e(2), e(3)) / e(0);
+                        out[v] = ((centres[v] - mean).length() - e(4) / e(0)).min(band);
+                    }
+                }
+                return Ok(out);
+            }
             // No voxel left to evaluate: no bin is streamed.
             for dz in (-k..=k).filter(|_| live) {
                 for dy in -k..=k {
@@ -700,39 +719,6 @@ fn union_of_spheres(
                                     e * e
                                 })
                             });
-                            if kernel > 0.0 {
-                                // d² = (x² + y²) + z² is at least y² + z² and z² in f32 too
-                                // (rounding is monotonic), so rows and planes whose lower
-                                // bound is past the kernel hold no weight.
-                                let outside = |d2: f32| 1.0 - d2 * inv_k2 <= 0.0;
-                                for z in a.z..=c.z {
-                                    let sz = sq[2][z as usize];
-                                    if outside(sz) {
-                                        continue;
-                                    }
-                                    for y in a.y..=c.y {
-                                        let sy = sq[1][y as usize];
-                                        if rows[(z * 5 + y) as usize] == 0 || outside(sy + sz) {
-                                            continue;
-                                        }
-                                        for x in a.x..=c.x {
-                                            let v = ((z * 5 + y) * 5 + x) as usize;
-                                            let d2 = sq[0][x as usize] + sy + sz;
-                                            let s = 1.0 - d2 * inv_k2;
-                                            if s > 0.0 {
-                                                let w = s * s * s;
-                                                let e = &mut acc[v];
-                                                e[0] += w;
-                                                e[1] += w * p.x;
-                                                e[2] += w * p.y;
-                                                e[3] += w * p.z;
-                                                e[4] += w * r;
-                                            }
-                                        }
-                                    }
-                                }
-                                continue;
-                            }
                             for z in a.z..=c.z {
                                 for y in a.y..=c.y {
                                     if rows[(z * 5 + y) as usize] == 0 {
@@ -753,26 +739,149 @@ fn union_of_spheres(
                     }
                 }
             }
-            if kernel > 0.0 {
-                for v in 0..TILE_VOXELS {
-                    let e = acc[v];
-                    if rows[v / 5] >> (v % 5) & 1 == 0 {
-                        out[v] = (-mean_radius[v]).min(band);
-                    } else if e[0] > 0.0 {
-                        let mean = Vec3::new(e[1], e[2], e[3]) / e[0];
-                        out[v] = ((centres[v] - mean).length() - e[4] / e[0]).min(band);
-                    }
-                }
-            } else {
-                for v in 0..TILE_VOXELS {
-                    let w = (count[v] as f32 / full_count as f32).min(1.0);
-                    out[v] = (out[v] + erosion * w).min(band);
-                }
+            for v in 0..TILE_VOXELS {
+                let w = (count[v] as f32 / full_count as f32).min(1.0);
+                out[v] = (out[v] + erosion * w).min(band);
             }
             Ok(out)
         })
         .collect::<Result<_, crate::tree::TreeError>>()?;
     Ok(blocks)
+}
+
+/// One tile of [`union_of_spheres`]'s averaged spheres: what its loop over the spheres of the
+/// bins around it reads.
+struct AveragedTile<'a> {
+    /// The spheres in bin order.
+    sorted: &'a [(Vec3, f32)],
+    /// Per sphere, the tiles around its bin within its reach (empty: no masks).
+    masks: &'a [u64],
+    /// The tile's voxel centres along each axis (a centre's coordinate depends on its axis
+    /// only).
+    axes: [[f32; 5]; 3],
+    lo_corner: Vec3,
+    inv_h: f32,
+    kernel: f32,
+    /// The evaluated voxels' bounding box and rows (bit x of row `z * 5 + y`).
+    live_lo: IVec3,
+    live_hi: IVec3,
+    rows: &'a [u8; 25],
+}
+
+/// Per component (Σw, Σw·x, Σw·y, Σw·z, Σw·r) and row `z * 5 + y` of a tile, the sums of its
+/// five voxels in lanes 0..5 of eight (a row is one vector; lanes 5..8 stay unread).
+type RowSums = [[[f32; 8]; 25]; 5];
+
+/// The averaged spheres' sums of one tile from the bins within `k` tiles, each voxel's
+/// particles added in bin order (the order of the scalar loop this replaces, so the sums are
+/// the same bit for bit). A sphere adds to whole rows of the tile: a voxel beyond the kernel
+/// gets weight 0, and adding `+0` or `−0` leaves every sum as it is (a sum starting at `+0`
+/// never becomes `−0`), so only the rows and planes the kernel reaches are visited. The
+/// filters (masks, the tile's bounds, the rows' and planes' lower bounds) only skip spheres
+/// and rows that add nothing: each keeps half a voxel of margin or compares exactly.
+fn averaged_sums(tile: &AveragedTile, bins: &Cells, t: I64Vec3, k: i64, sums: &mut RowSums) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { averaged_sums_avx2(tile, bins, t, k, sums) };
+    }
+    averaged_sums_any(tile, bins, t, k, sums)
+}
+
+/// [`averaged_sums_any`] compiled with AVX2: a row's eight lanes in one register (separate
+/// multiplies and adds, no FMA, so the sums are the same bit for bit).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn averaged_sums_avx2(
+    tile: &AveragedTile,
+    bins: &Cells,
+    t: I64Vec3,
+    k: i64,
+    sums: &mut RowSums,
+) {
+    averaged_sums_any(tile, bins, t, k, sums)
+}
+
+#[inline(always)]
+fn averaged_sums_any(tile: &AveragedTile, bins: &Cells, t: I64Vec3, k: i64, sums: &mut RowSums) {
+    let inv_k2 = 1.0 / (tile.kernel * tile.kernel);
+    // d² = (x² + y²) + z² is at least y² + z² and z² in f32 too (rounding is monotonic), so
+    // rows and planes whose lower bound is past the kernel hold no weight.
+    let outside = |d2: f32| 1.0 - d2 * inv_k2 <= 0.0;
+    let width = 2 * k + 1;
+    let masked = !tile.masks.is_empty();
+    let reach = Vec3::splat(tile.kernel);
+    for dz in -k..=k {
+        for dy in -k..=k {
+            for dx in -k..=k {
+                let range = bins.range(t + I64Vec3::new(dx, dy, dz));
+                // This tile is at offset -d from the bin.
+                let (sx, sy, sz) = (k - dx, width + k - dy, 2 * width + k - dz);
+                for j in range {
+                    if masked {
+                        let m = tile.masks[j];
+                        if (m >> sx) & (m >> sy) & (m >> sz) & 1 == 0 {
+                            continue;
+                        }
+                    }
+                    let (p, r) = tile.sorted[j];
+                    // The planes and rows of this tile within reach: floor(lo)..=floor(hi)
+                    // clamped to 0..=4 (a voxel outside lies at least R + h/2 away along an
+                    // axis, far beyond any rounding of these bounds).
+                    let a = (p - tile.lo_corner - reach) * tile.inv_h;
+                    let c = (p - tile.lo_corner + reach) * tile.inv_h;
+                    if a.max_element() >= 5.0 || c.min_element() < 0.0 {
+                        continue;
+                    }
+                    let a = a.max(Vec3::ZERO).as_ivec3().max(tile.live_lo);
+                    let c = c.as_ivec3().min(tile.live_hi);
+                    if a.cmpgt(c).any() {
+                        continue;
+                    }
+                    // Squared offsets per axis, summed in length_squared's order, x + y + z.
+                    let sq = |d: usize, i: usize| {
+                        let e = tile.axes[d][i] - p[d];
+                        e * e
+                    };
+                    let sqx: [f32; 8] =
+                        std::array::from_fn(|i| if i < 5 { sq(0, i) } else { f32::MAX });
+                    for z in a.z as usize..=c.z as usize {
+                        let sz = sq(2, z);
+                        if outside(sz) {
+                            continue;
+                        }
+                        for y in a.y as usize..=c.y as usize {
+                            let row = z * 5 + y;
+                            let sy = sq(1, y);
+                            if tile.rows[row] == 0 || outside(sy + sz) {
+                                continue;
+                            }
+                            let w: [f32; 8] = std::array::from_fn(|i| {
+                                let s = 1.0 - (sqx[i] + sy + sz) * inv_k2;
+                                if s > 0.0 {
+                                    s * s * s
+                                } else {
+                                    0.0
+                                }
+                            });
+                            for (c, q) in [1.0, p.x, p.y, p.z, r].into_iter().enumerate() {
+                                let e = &mut sums[c][row];
+                                if c == 0 {
+                                    for i in 0..8 {
+                                        e[i] += w[i];
+                                    }
+                                } else {
+                                    for i in 0..8 {
+                                        e[i] += w[i] * q;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// The voxels of a tile whose every voxel within `depth ≤ 5` voxels (a cube) is occupied,
