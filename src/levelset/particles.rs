@@ -541,8 +541,10 @@ fn union_of_spheres(
     // Per sphere, the tiles around its bin that its reach overlaps, one bit per offset
     // `-k..=k` on each axis (2k + 1 bits per axis): most of the (2k + 1)³ tiles that stream
     // through a bin lie out of a sphere's reach, and the tile's own test of that rejects them
-    // one by one. The test is separable by axis, so the bits are that test evaluated per axis
-    // with the same arithmetic: a tile skips exactly the spheres its test would reject.
+    // one by one. The test is separable by axis; the bits are its bounds per axis from the
+    // bin's corner (one voxel centre per sphere): a tile whose voxel centres, h/2 inside its
+    // faces, lie within reach on every axis always has its bits set (rounding is far below
+    // h/2), and the tile's own test rejects the rest, so the sums are the same.
     let width = 2 * k + 1;
     let masked = 3 * width <= 64;
     let reach_masks: Vec<u64> = if masked {
@@ -554,15 +556,13 @@ fn union_of_spheres(
                     return 0;
                 };
                 let reach_p = reach_of(r);
+                let corner = lo_corner_of(key);
+                let side = 5.0 * h;
                 let mut m = 0u64;
                 for d in 0..3 {
                     for e in -k..=k {
-                        let mut t = key;
-                        t[d] += e;
-                        let lo = lo_corner_of(t)[d];
-                        let a = (p[d] - lo - reach_p) / h;
-                        let c = (p[d] - lo + reach_p) / h;
-                        if a < 5.0 && c >= 0.0 {
+                        let lo = corner[d] + e as f32 * side;
+                        if p[d] - reach_p < lo + side && p[d] + reach_p >= lo {
                             m |= 1 << (d as i64 * width + e + k);
                         }
                     }

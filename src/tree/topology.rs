@@ -96,8 +96,14 @@ impl TreeSpec {
         if !g.is_finite() || g.abs().max_element() > 1e15 {
             return None;
         }
-        let f = g.floor();
-        Some(I64Vec3::new(f.x as i64, f.y as i64, f.z as i64))
+        // floor by truncation and a correction: baseline x86-64 has no rounding instruction,
+        // and the libm floor per axis weighed in every binning of the particles (exact for
+        // |g| ≤ 1e15 < 2⁵³).
+        let floor = |x: f64| {
+            let t = x as i64;
+            t - (t as f64 > x) as i64
+        };
+        Some(I64Vec3::new(floor(g.x), floor(g.y), floor(g.z)))
     }
     /// Integer voxel coordinate of `p` at `level` (exact nesting across levels).
     #[inline]
