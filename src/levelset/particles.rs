@@ -208,6 +208,11 @@ pub fn mirror_through_walls(
                 || Accessor::new(topo, ch),
                 |acc, &id| -> Result<Option<Block<f32>>, crate::tree::TreeError> {
                     let o = topo.tile_origin_voxel(id)?;
+                    // Voxel centres grow along each axis: a tile whose first and last centres
+                    // lie inside holds no voxel to mirror.
+                    if inside(&spec, l, b, o) {
+                        return Ok(None);
+                    }
                     let mut out = *ch.block(id)?;
                     let mut changed = false;
                     for (v, x) in out.iter_mut().enumerate() {
@@ -229,6 +234,12 @@ pub fn mirror_through_walls(
         }
     }
     Ok(())
+}
+
+/// Whether every voxel centre of the tile of level `l` with origin voxel `o` lies inside `b`
+/// (centres grow along each axis, so the first and the last decide).
+fn inside(spec: &crate::tree::TreeSpec, l: u8, b: &Aabb, o: I64Vec3) -> bool {
+    b.contains(spec.voxel_centre(l, o)) && b.contains(spec.voxel_centre(l, o + (TILE - 1)))
 }
 
 /// The voxel of level `l` whose value [`mirror_through_walls`] gives the voxel centred at `c`:
@@ -629,7 +640,7 @@ fn union_of_spheres(
                     }
                 }
             }
-            if let Some(b) = mirror {
+            if let Some(b) = mirror.filter(|b| !inside(&spec, l, b, o)) {
                 for v in 0..TILE_VOXELS {
                     let src = mirror_source(&spec, l, b, spec.voxel_centre(l, o + voxel_local(v)));
                     // Read from a voxel that itself keeps its value (in a box at least a voxel
