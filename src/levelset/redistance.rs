@@ -387,12 +387,13 @@ fn fit_band_edge(
         slot,
         rings: Vec::new(),
     };
+    let stencil = RingStencil::new();
     for it in 0..FIT_ITERATIONS {
         rings.rings = ringed
             .par_iter()
             .map(|&i| {
                 let id = TileId::new(l + 1, i);
-                ring_residuals(topo, fine, coarse, id, faces[i as usize])
+                ring_residuals(topo, fine, coarse, id, faces[i as usize], &stencil)
             })
             .collect::<Result<_, TreeError>>()?;
         let updated: Vec<(Block<f32>, u128)> = coarse
@@ -465,6 +466,56 @@ fn open_faces(topo: &Topology, id: TileId) -> Result<u8, TreeError> {
     Ok(faces)
 }
 
+/// Per face and ring voxel `(u, w)` (index `face * 25 + u * 5 + w`), the linear prolongation
+/// from the parent voxel's 3³ neighbourhood: the members with a nonzero weight as (neighbour
+/// slot, weight), in the order [`ring_residuals`] sums them. The same for every tile and
+/// iteration of [`fit_band_edge`], so it is built once per fit.
+struct RingStencil {
+    len: [u8; 150],
+    terms: [[(u8, f64); 27]; 150],
+}
+
+impl RingStencil {
+    fn new() -> Self {
+        let mut out = Self {
+            len: [0; 150],
+            terms: [[(0, 0.0); 27]; 150],
+        };
+        for face in 0..6 {
+            let (a, sgn) = (face / 2, if face % 2 == 0 { -1i64 } else { 1 });
+            let (b1, b2) = ((a + 1) % 3, (a + 2) % 3);
+            let wa = prolongation_weights(Interp::Linear, if sgn < 0 { 4 } else { 0 });
+            for u in 0..5 {
+                let w1 = prolongation_weights(Interp::Linear, u);
+                for w in 0..5 {
+                    let w2 = prolongation_weights(Interp::Linear, w);
+                    let j = face * 25 + u * 5 + w;
+                    // Members: coarse voxel c = P + sgn·e_a plus offsets; relative to P the
+                    // offset along a is sgn + δ_a, tangential δ.
+                    for (da, &wta) in wa.iter().enumerate() {
+                        for (d1, &wt1) in w1.iter().enumerate() {
+                            for (d2, &wt2) in w2.iter().enumerate() {
+                                let wt = (wta * wt1 * wt2) as f64;
+                                if wt == 0.0 {
+                                    continue;
+                                }
+                                let mut o = I64Vec3::ZERO;
+                                o[a] = sgn + da as i64 - 1;
+                                o[b1] = d1 as i64 - 1;
+                                o[b2] = d2 as i64 - 1;
+                                let slot = crate::tree::neighbor_slot(o) as u8;
+                                out.terms[j][out.len[j] as usize] = (slot, wt);
+                                out.len[j] += 1;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
 /// The residuals of tile `id`'s ring on its open `faces` (see [`open_faces`], not 0).
 fn ring_residuals(
     topo: &Topology,
@@ -472,6 +523,7 @@ fn ring_residuals(
     coarse: &[Block<f32>],
     id: TileId,
     faces: u8,
+    stencil: &RingStencil,
 ) -> Result<Ring, TreeError> {
     let mut out = Ring {
         faces,
@@ -493,12 +545,8 @@ fn ring_residuals(
     for face in (0..6).filter(|f| out.faces >> f & 1 == 1) {
         let (a, sgn) = (face / 2, if face % 2 == 0 { -1i64 } else { 1 });
         let (b1, b2) = ((a + 1) % 3, (a + 2) % 3);
-        let sa = if sgn < 0 { 4 } else { 0 };
-        let wa = prolongation_weights(Interp::Linear, sa);
         for u in 0..5 {
-            let w1 = prolongation_weights(Interp::Linear, u);
             for w in 0..5 {
-                let w2 = prolongation_weights(Interp::Linear, w);
                 let mut q0 = I64Vec3::ZERO;
                 q0[a] = if sgn < 0 { 0 } else { 4 };
                 q0[b1] = u as i64;
@@ -513,23 +561,10 @@ fn ring_residuals(
                     continue;
                 }
                 let target = 2.0 * f0 - f1;
-                // Members: coarse voxel c = P + sgn·e_a plus offsets; relative to P the offset
-                // along a is sgn + δ_a, tangential δ.
+                let j = face * 25 + u * 5 + w;
                 let mut value = 0.0f64;
-                for (da, &wta) in wa.iter().enumerate() {
-                    for (d1, &wt1) in w1.iter().enumerate() {
-                        for (d2, &wt2) in w2.iter().enumerate() {
-                            let wt = (wta * wt1 * wt2) as f64;
-                            if wt == 0.0 {
-                                continue;
-                            }
-                            let mut o = I64Vec3::ZERO;
-                            o[a] = sgn + da as i64 - 1;
-                            o[b1] = d1 as i64 - 1;
-                            o[b2] = d2 as i64 - 1;
-                            value += wt * n[crate::tree::neighbor_slot(o)] as f64;
-                        }
-                    }
+                for &(slot, wt) in &stencil.terms[j][..stencil.len[j] as usize] {
+                    value += wt * n[slot as usize] as f64;
                 }
                 let r = target - value;
                 if r.is_finite() && value.abs() < FAR as f64 {
