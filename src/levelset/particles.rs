@@ -516,8 +516,9 @@ fn union_of_spheres(
     let reach = reach_of(rmax);
     // Bin by tile of this level (no allocation per particle), keeping each particle's voxel
     // within its tile.
-    let (keys, within): (Vec<Option<I64Vec3>>, Vec<u8>) = pts
-        .par_iter()
+    // (Into vectors of the exact length: `unzip` would collect chunks and append them.)
+    let (mut keys, mut within): (Vec<Option<I64Vec3>>, Vec<u8>) = (Vec::new(), Vec::new());
+    pts.par_iter()
         .map(|p| match spec.voxel_coord(l, p.as_dvec3()) {
             Some(v) => {
                 let t = floor_div3(v, 5);
@@ -526,7 +527,7 @@ fn union_of_spheres(
             }
             None => (None, 0),
         })
-        .unzip();
+        .unzip_into_vecs(&mut keys, &mut within);
     let bins = Cells::new(&keys);
     // The interior test reads the occupancy up to `depth` voxels around a voxel: the kernel's
     // reach in voxels (a particle within R of a centre lies in a voxel at most ⌈R/h − ½⌉

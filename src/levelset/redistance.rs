@@ -149,8 +149,11 @@ fn run(
             (0..tiles)
                 .into_par_iter()
                 .map_init(
-                    || (Box::new(Halo::new(bg)), Box::new(Halo::new(bg))),
-                    |(hp, ha), i| init_tile(topo, phi, a, TileId::new(l, i as u32), h, bg, hp, ha),
+                    || (Box::new(Halo::new(bg)), Box::new(Halo::new(bg)), None),
+                    |(hp, ha, built), i| {
+                        let id = TileId::new(l, i as u32);
+                        init_tile(topo, phi, a, id, h, bg, hp, ha, built)
+                    },
                 )
                 .collect::<Result<_, TreeError>>()?
         };
@@ -769,7 +772,9 @@ const fn hidx(x: usize, y: usize, z: usize) -> usize {
     (z * N7 + y) * N7 + x
 }
 
-/// Interface distances (frozen) and seeds for one tile.
+/// Interface distances (frozen) and seeds for one tile. `ha` holds the halo of the coarser
+/// tile `built` (if any), which consecutive tiles of one parent share: it is built only when
+/// the parent changes.
 #[allow(clippy::too_many_arguments)]
 fn init_tile(
     topo: &Topology,
@@ -780,11 +785,16 @@ fn init_tile(
     bg: f32,
     hp: &mut Halo<f32>,
     ha: &mut Halo<f32>,
+    built: &mut Option<TileId>,
 ) -> Result<(Block<f32>, u128), TreeError> {
     build_halo(topo, phi, id, Interp::Linear, hp)?;
     let parent = if id.level > 0 { topo.parent(id)? } else { None };
     if let Some((pt, _)) = parent {
-        build_halo(topo, a, pt, Interp::Linear, ha)?;
+        if *built != Some(pt) {
+            *built = None;
+            build_halo(topo, a, pt, Interp::Linear, ha)?;
+            *built = Some(pt);
+        }
     }
     let mut out = [0.0f32; TILE_VOXELS];
     let mut mask = 0u128;
