@@ -1017,6 +1017,83 @@ mod tests {
         assert!(replaced > 200, "{replaced}");
     }
 
+    /// The averaged spheres equal, bit for bit, the plain sums over every particle in bin order
+    /// (tile (z, y, x), then index) of the weights inside the kernel: the row-wise lanes, the
+    /// masks and the tile and row bounds only skip what adds nothing.
+    #[test]
+    fn averaged_spheres_equal_the_plain_sums_in_bin_order() {
+        use crate::tree::TreeSpec;
+        let h = 0.05f64;
+        let spec = TreeSpec::new(DVec3::ZERO, h, 1).unwrap();
+        let roots: Vec<I64Vec3> = (0..27)
+            .map(|i| I64Vec3::new(i % 3, i / 3 % 3, i / 9))
+            .collect();
+        let tree = TileTree::new(spec, &roots).unwrap();
+        let mut x = 99u64;
+        let mut rnd = || {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 40) as f32 / (1u64 << 24) as f32
+        };
+        // A jittered ball and some spray, across tile faces, with radii that vary.
+        let mut pts = Vec::new();
+        let mut rad = Vec::new();
+        while pts.len() < 6000 {
+            let p = Vec3::new(rnd(), rnd(), rnd()) * 0.75;
+            if (p - Vec3::splat(0.4)).length() < 0.25 || rnd() < 0.05 {
+                pts.push(p);
+                rad.push((0.3 + 0.4 * rnd()) * h as f32);
+            }
+        }
+        let kernel = 2.0 * h as f32;
+        let got = union_of_spheres(&tree, 0, &pts, &rad, 0.0, 8, kernel, false, None).unwrap();
+        let key = |p: Vec3| floor_div3(spec.voxel_coord(0, p.as_dvec3()).unwrap(), 5);
+        let mut order: Vec<usize> = (0..pts.len()).collect();
+        order.sort_by_key(|&i| {
+            let t = key(pts[i]);
+            (t.z, t.y, t.x, i)
+        });
+        let inv_k2 = 1.0 / (kernel * kernel);
+        let band = 3.0 * h as f32;
+        let topo = tree.topology();
+        let mut averaged = 0;
+        for (id, blk) in topo.level_tiles(0).zip(&got) {
+            let o = topo.tile_origin_voxel(id).unwrap();
+            for v in 0..TILE_VOXELS {
+                let c = spec.voxel_centre(0, o + voxel_local(v)).as_vec3();
+                let mut e = [0.0f32; 5];
+                for &i in &order {
+                    let (p, r) = (pts[i], rad[i]);
+                    let d = c - p;
+                    let s = 1.0 - (d.x * d.x + d.y * d.y + d.z * d.z) * inv_k2;
+                    if s > 0.0 {
+                        let w = s * s * s;
+                        e[0] += w;
+                        e[1] += w * p.x;
+                        e[2] += w * p.y;
+                        e[3] += w * p.z;
+                        e[4] += w * r;
+                    }
+                }
+                let want = if e[0] > 0.0 {
+                    averaged += 1;
+                    let mean = Vec3::new(e[1], e[2], e[3]) / e[0];
+                    ((c - mean).length() - e[4] / e[0]).min(band)
+                } else {
+                    band
+                };
+                assert_eq!(
+                    blk[v].to_bits(),
+                    want.to_bits(),
+                    "voxel {}",
+                    o + voxel_local(v)
+                );
+            }
+        }
+        assert!(averaged > 1000, "{averaged}");
+    }
+
     /// The counting sort groups exactly as the comparison sort of `(cell, index)` pairs, over
     /// several chunks, with cells left empty and particles outside every cell.
     #[test]
