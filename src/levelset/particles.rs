@@ -1060,7 +1060,7 @@ mod tests {
         let mut averaged = 0;
         for (id, blk) in topo.level_tiles(0).zip(&got) {
             let o = topo.tile_origin_voxel(id).unwrap();
-            for v in 0..TILE_VOXELS {
+            for (v, value) in blk.iter().enumerate() {
                 let c = spec.voxel_centre(0, o + voxel_local(v)).as_vec3();
                 let mut e = [0.0f32; 5];
                 for &i in &order {
@@ -1084,7 +1084,7 @@ mod tests {
                     band
                 };
                 assert_eq!(
-                    blk[v].to_bits(),
+                    value.to_bits(),
                     want.to_bits(),
                     "voxel {}",
                     o + voxel_local(v)
