@@ -208,6 +208,11 @@ pub fn mirror_through_walls(
                 || Accessor::new(topo, ch),
                 |acc, &id| -> Result<Option<Block<f32>>, crate::tree::TreeError> {
                     let o = topo.tile_origin_voxel(id)?;
+                    // Voxel centres grow along each axis: a tile whose first and last centres
+                    // lie inside holds no voxel to mirror.
+                    if inside(&spec, l, b, o) {
+                        return Ok(None);
+                    }
                     let mut out = *ch.block(id)?;
                     let mut changed = false;
                     for (v, x) in out.iter_mut().enumerate() {
@@ -229,6 +234,12 @@ pub fn mirror_through_walls(
         }
     }
     Ok(())
+}
+
+/// Whether every voxel centre of the tile of level `l` with origin voxel `o` lies inside `b`
+/// (centres grow along each axis, so the first and the last decide).
+fn inside(spec: &crate::tree::TreeSpec, l: u8, b: &Aabb, o: I64Vec3) -> bool {
+    b.contains(spec.voxel_centre(l, o)) && b.contains(spec.voxel_centre(l, o + (TILE - 1)))
 }
 
 /// The voxel of level `l` whose value [`mirror_through_walls`] gives the voxel centred at `c`:
@@ -505,8 +516,9 @@ fn union_of_spheres(
     let reach = reach_of(rmax);
     // Bin by tile of this level (no allocation per particle), keeping each particle's voxel
     // within its tile.
-    let (keys, within): (Vec<Option<I64Vec3>>, Vec<u8>) = pts
-        .par_iter()
+    // (Into vectors of the exact length: `unzip` would collect chunks and append them.)
+    let (mut keys, mut within): (Vec<Option<I64Vec3>>, Vec<u8>) = (Vec::new(), Vec::new());
+    pts.par_iter()
         .map(|p| match spec.voxel_coord(l, p.as_dvec3()) {
             Some(v) => {
                 let t = floor_div3(v, 5);
@@ -515,7 +527,7 @@ fn union_of_spheres(
             }
             None => (None, 0),
         })
-        .unzip();
+        .unzip_into_vecs(&mut keys, &mut within);
     let bins = Cells::new(&keys);
     // The interior test reads the occupancy up to `depth` voxels around a voxel: the kernel's
     // reach in voxels (a particle within R of a centre lies in a voxel at most ⌈R/h − ½⌉
@@ -541,8 +553,10 @@ fn union_of_spheres(
     // Per sphere, the tiles around its bin that its reach overlaps, one bit per offset
     // `-k..=k` on each axis (2k + 1 bits per axis): most of the (2k + 1)³ tiles that stream
     // through a bin lie out of a sphere's reach, and the tile's own test of that rejects them
-    // one by one. The test is separable by axis, so the bits are that test evaluated per axis
-    // with the same arithmetic: a tile skips exactly the spheres its test would reject.
+    // one by one. The test is separable by axis; the bits are its bounds per axis from the
+    // bin's corner (one voxel centre per sphere): a tile whose voxel centres, h/2 inside its
+    // faces, lie within reach on every axis always has its bits set (rounding is far below
+    // h/2), and the tile's own test rejects the rest, so the sums are the same.
     let width = 2 * k + 1;
     let masked = 3 * width <= 64;
     let reach_masks: Vec<u64> = if masked {
@@ -554,15 +568,13 @@ fn union_of_spheres(
                     return 0;
                 };
                 let reach_p = reach_of(r);
+                let corner = lo_corner_of(key);
+                let side = 5.0 * h;
                 let mut m = 0u64;
                 for d in 0..3 {
                     for e in -k..=k {
-                        let mut t = key;
-                        t[d] += e;
-                        let lo = lo_corner_of(t)[d];
-                        let a = (p[d] - lo - reach_p) / h;
-                        let c = (p[d] - lo + reach_p) / h;
-                        if a < 5.0 && c >= 0.0 {
+                        let lo = corner[d] + e as f32 * side;
+                        if p[d] - reach_p < lo + side && p[d] + reach_p >= lo {
                             m |= 1 << (d as i64 * width + e + k);
                         }
                     }
@@ -597,17 +609,6 @@ fn union_of_spheres(
             for (v, c) in centres.iter_mut().enumerate() {
                 *c = spec.voxel_centre(l, o + voxel_local(v)).as_vec3();
             }
-            // Averaged spheres: Σw, Σw·x, Σw·r per voxel.
-            let mut acc = if kernel > 0.0 {
-                vec![[0.0f32; 5]; TILE_VOXELS]
-            } else {
-                Vec::new()
-            };
-            let inv_k2 = if kernel > 0.0 {
-                1.0 / (kernel * kernel)
-            } else {
-                0.0
-            };
             let lo_corner = lo_corner_of(t);
             // Per row (y, z) of the tile, the voxels that are averaged (bit x).
             let mut rows = [0x1fu8; 25];
@@ -640,7 +641,7 @@ fn union_of_spheres(
                     }
                 }
             }
-            if let Some(b) = mirror {
+            if let Some(b) = mirror.filter(|b| !inside(&spec, l, b, o)) {
                 for v in 0..TILE_VOXELS {
                     let src = mirror_source(&spec, l, b, spec.voxel_centre(l, o + voxel_local(v)));
                     // Read from a voxel that itself keeps its value (in a box at least a voxel
@@ -661,6 +662,36 @@ fn union_of_spheres(
                 }
             }
             let live = live_lo.cmple(live_hi).all();
+            if kernel > 0.0 {
+                let mut sums = [[[0.0f32; 8]; 25]; 5];
+                if live {
+                    let tile = AveragedTile {
+                        sorted: &sorted,
+                        masks: &reach_masks,
+                        axes: std::array::from_fn(|d| {
+                            std::array::from_fn(|i| centres[[i, i * 5, i * 25][d]][d])
+                        }),
+                        lo_corner,
+                        inv_h: 1.0 / h,
+                        kernel,
+                        live_lo,
+                        live_hi,
+                        rows: &rows,
+                    };
+                    averaged_sums(&tile, &bins, t, k, &mut sums);
+                }
+                for v in 0..TILE_VOXELS {
+                    let (row, x) = (v / 5, v % 5);
+                    let e = |c: usize| sums[c][row][x];
+                    if rows[row] >> x & 1 == 0 {
+                        out[v] = (-mean_radius[v]).min(band);
+                    } else if e(0) > 0.0 {
+                        let mean = Vec3::new(e(1), e(2), e(3)) / e(0);
+                        out[v] = ((centres[v] - mean).length() - e(4) / e(0)).min(band);
+                    }
+                }
+                return Ok(out);
+            }
             // No voxel left to evaluate: no bin is streamed.
             for dz in (-k..=k).filter(|_| live) {
                 for dy in -k..=k {
@@ -700,39 +731,6 @@ fn union_of_spheres(
                                     e * e
                                 })
                             });
-                            if kernel > 0.0 {
-                                // d² = (x² + y²) + z² is at least y² + z² and z² in f32 too
-                                // (rounding is monotonic), so rows and planes whose lower
-                                // bound is past the kernel hold no weight.
-                                let outside = |d2: f32| 1.0 - d2 * inv_k2 <= 0.0;
-                                for z in a.z..=c.z {
-                                    let sz = sq[2][z as usize];
-                                    if outside(sz) {
-                                        continue;
-                                    }
-                                    for y in a.y..=c.y {
-                                        let sy = sq[1][y as usize];
-                                        if rows[(z * 5 + y) as usize] == 0 || outside(sy + sz) {
-                                            continue;
-                                        }
-                                        for x in a.x..=c.x {
-                                            let v = ((z * 5 + y) * 5 + x) as usize;
-                                            let d2 = sq[0][x as usize] + sy + sz;
-                                            let s = 1.0 - d2 * inv_k2;
-                                            if s > 0.0 {
-                                                let w = s * s * s;
-                                                let e = &mut acc[v];
-                                                e[0] += w;
-                                                e[1] += w * p.x;
-                                                e[2] += w * p.y;
-                                                e[3] += w * p.z;
-                                                e[4] += w * r;
-                                            }
-                                        }
-                                    }
-                                }
-                                continue;
-                            }
                             for z in a.z..=c.z {
                                 for y in a.y..=c.y {
                                     if rows[(z * 5 + y) as usize] == 0 {
@@ -753,26 +751,149 @@ fn union_of_spheres(
                     }
                 }
             }
-            if kernel > 0.0 {
-                for v in 0..TILE_VOXELS {
-                    let e = acc[v];
-                    if rows[v / 5] >> (v % 5) & 1 == 0 {
-                        out[v] = (-mean_radius[v]).min(band);
-                    } else if e[0] > 0.0 {
-                        let mean = Vec3::new(e[1], e[2], e[3]) / e[0];
-                        out[v] = ((centres[v] - mean).length() - e[4] / e[0]).min(band);
-                    }
-                }
-            } else {
-                for v in 0..TILE_VOXELS {
-                    let w = (count[v] as f32 / full_count as f32).min(1.0);
-                    out[v] = (out[v] + erosion * w).min(band);
-                }
+            for v in 0..TILE_VOXELS {
+                let w = (count[v] as f32 / full_count as f32).min(1.0);
+                out[v] = (out[v] + erosion * w).min(band);
             }
             Ok(out)
         })
         .collect::<Result<_, crate::tree::TreeError>>()?;
     Ok(blocks)
+}
+
+/// One tile of [`union_of_spheres`]'s averaged spheres: what its loop over the spheres of the
+/// bins around it reads.
+struct AveragedTile<'a> {
+    /// The spheres in bin order.
+    sorted: &'a [(Vec3, f32)],
+    /// Per sphere, the tiles around its bin within its reach (empty: no masks).
+    masks: &'a [u64],
+    /// The tile's voxel centres along each axis (a centre's coordinate depends on its axis
+    /// only).
+    axes: [[f32; 5]; 3],
+    lo_corner: Vec3,
+    inv_h: f32,
+    kernel: f32,
+    /// The evaluated voxels' bounding box and rows (bit x of row `z * 5 + y`).
+    live_lo: IVec3,
+    live_hi: IVec3,
+    rows: &'a [u8; 25],
+}
+
+/// Per component (Σw, Σw·x, Σw·y, Σw·z, Σw·r) and row `z * 5 + y` of a tile, the sums of its
+/// five voxels in lanes 0..5 of eight (a row is one vector; lanes 5..8 stay unread).
+type RowSums = [[[f32; 8]; 25]; 5];
+
+/// The averaged spheres' sums of one tile from the bins within `k` tiles, each voxel's
+/// particles added in bin order (the order of the scalar loop this replaces, so the sums are
+/// the same bit for bit). A sphere adds to whole rows of the tile: a voxel beyond the kernel
+/// gets weight 0, and adding `+0` or `−0` leaves every sum as it is (a sum starting at `+0`
+/// never becomes `−0`), so only the rows and planes the kernel reaches are visited. The
+/// filters (masks, the tile's bounds, the rows' and planes' lower bounds) only skip spheres
+/// and rows that add nothing: each keeps half a voxel of margin or compares exactly.
+fn averaged_sums(tile: &AveragedTile, bins: &Cells, t: I64Vec3, k: i64, sums: &mut RowSums) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { averaged_sums_avx2(tile, bins, t, k, sums) };
+    }
+    averaged_sums_any(tile, bins, t, k, sums)
+}
+
+/// [`averaged_sums_any`] compiled with AVX2: a row's eight lanes in one register (separate
+/// multiplies and adds, no FMA, so the sums are the same bit for bit).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn averaged_sums_avx2(
+    tile: &AveragedTile,
+    bins: &Cells,
+    t: I64Vec3,
+    k: i64,
+    sums: &mut RowSums,
+) {
+    averaged_sums_any(tile, bins, t, k, sums)
+}
+
+#[inline(always)]
+fn averaged_sums_any(tile: &AveragedTile, bins: &Cells, t: I64Vec3, k: i64, sums: &mut RowSums) {
+    let inv_k2 = 1.0 / (tile.kernel * tile.kernel);
+    // d² = (x² + y²) + z² is at least y² + z² and z² in f32 too (rounding is monotonic), so
+    // rows and planes whose lower bound is past the kernel hold no weight.
+    let outside = |d2: f32| 1.0 - d2 * inv_k2 <= 0.0;
+    let width = 2 * k + 1;
+    let masked = !tile.masks.is_empty();
+    let reach = Vec3::splat(tile.kernel);
+    for dz in -k..=k {
+        for dy in -k..=k {
+            for dx in -k..=k {
+                let range = bins.range(t + I64Vec3::new(dx, dy, dz));
+                // This tile is at offset -d from the bin.
+                let (sx, sy, sz) = (k - dx, width + k - dy, 2 * width + k - dz);
+                for j in range {
+                    if masked {
+                        let m = tile.masks[j];
+                        if (m >> sx) & (m >> sy) & (m >> sz) & 1 == 0 {
+                            continue;
+                        }
+                    }
+                    let (p, r) = tile.sorted[j];
+                    // The planes and rows of this tile within reach: floor(lo)..=floor(hi)
+                    // clamped to 0..=4 (a voxel outside lies at least R + h/2 away along an
+                    // axis, far beyond any rounding of these bounds).
+                    let a = (p - tile.lo_corner - reach) * tile.inv_h;
+                    let c = (p - tile.lo_corner + reach) * tile.inv_h;
+                    if a.max_element() >= 5.0 || c.min_element() < 0.0 {
+                        continue;
+                    }
+                    let a = a.max(Vec3::ZERO).as_ivec3().max(tile.live_lo);
+                    let c = c.as_ivec3().min(tile.live_hi);
+                    if a.cmpgt(c).any() {
+                        continue;
+                    }
+                    // Squared offsets per axis, summed in length_squared's order, x + y + z.
+                    let sq = |d: usize, i: usize| {
+                        let e = tile.axes[d][i] - p[d];
+                        e * e
+                    };
+                    let sqx: [f32; 8] =
+                        std::array::from_fn(|i| if i < 5 { sq(0, i) } else { f32::MAX });
+                    for z in a.z as usize..=c.z as usize {
+                        let sz = sq(2, z);
+                        if outside(sz) {
+                            continue;
+                        }
+                        for y in a.y as usize..=c.y as usize {
+                            let row = z * 5 + y;
+                            let sy = sq(1, y);
+                            if tile.rows[row] == 0 || outside(sy + sz) {
+                                continue;
+                            }
+                            let w: [f32; 8] = std::array::from_fn(|i| {
+                                let s = 1.0 - (sqx[i] + sy + sz) * inv_k2;
+                                if s > 0.0 {
+                                    s * s * s
+                                } else {
+                                    0.0
+                                }
+                            });
+                            for (c, q) in [1.0, p.x, p.y, p.z, r].into_iter().enumerate() {
+                                let e = &mut sums[c][row];
+                                if c == 0 {
+                                    for i in 0..8 {
+                                        e[i] += w[i];
+                                    }
+                                } else {
+                                    for i in 0..8 {
+                                        e[i] += w[i] * q;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// The voxels of a tile whose every voxel within `depth ≤ 5` voxels (a cube) is occupied,
@@ -894,6 +1015,83 @@ mod tests {
             }
         }
         assert!(replaced > 200, "{replaced}");
+    }
+
+    /// The averaged spheres equal, bit for bit, the plain sums over every particle in bin order
+    /// (tile (z, y, x), then index) of the weights inside the kernel: the row-wise lanes, the
+    /// masks and the tile and row bounds only skip what adds nothing.
+    #[test]
+    fn averaged_spheres_equal_the_plain_sums_in_bin_order() {
+        use crate::tree::TreeSpec;
+        let h = 0.05f64;
+        let spec = TreeSpec::new(DVec3::ZERO, h, 1).unwrap();
+        let roots: Vec<I64Vec3> = (0..27)
+            .map(|i| I64Vec3::new(i % 3, i / 3 % 3, i / 9))
+            .collect();
+        let tree = TileTree::new(spec, &roots).unwrap();
+        let mut x = 99u64;
+        let mut rnd = || {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 40) as f32 / (1u64 << 24) as f32
+        };
+        // A jittered ball and some spray, across tile faces, with radii that vary.
+        let mut pts = Vec::new();
+        let mut rad = Vec::new();
+        while pts.len() < 6000 {
+            let p = Vec3::new(rnd(), rnd(), rnd()) * 0.75;
+            if (p - Vec3::splat(0.4)).length() < 0.25 || rnd() < 0.05 {
+                pts.push(p);
+                rad.push((0.3 + 0.4 * rnd()) * h as f32);
+            }
+        }
+        let kernel = 2.0 * h as f32;
+        let got = union_of_spheres(&tree, 0, &pts, &rad, 0.0, 8, kernel, false, None).unwrap();
+        let key = |p: Vec3| floor_div3(spec.voxel_coord(0, p.as_dvec3()).unwrap(), 5);
+        let mut order: Vec<usize> = (0..pts.len()).collect();
+        order.sort_by_key(|&i| {
+            let t = key(pts[i]);
+            (t.z, t.y, t.x, i)
+        });
+        let inv_k2 = 1.0 / (kernel * kernel);
+        let band = 3.0 * h as f32;
+        let topo = tree.topology();
+        let mut averaged = 0;
+        for (id, blk) in topo.level_tiles(0).zip(&got) {
+            let o = topo.tile_origin_voxel(id).unwrap();
+            for (v, value) in blk.iter().enumerate() {
+                let c = spec.voxel_centre(0, o + voxel_local(v)).as_vec3();
+                let mut e = [0.0f32; 5];
+                for &i in &order {
+                    let (p, r) = (pts[i], rad[i]);
+                    let d = c - p;
+                    let s = 1.0 - (d.x * d.x + d.y * d.y + d.z * d.z) * inv_k2;
+                    if s > 0.0 {
+                        let w = s * s * s;
+                        e[0] += w;
+                        e[1] += w * p.x;
+                        e[2] += w * p.y;
+                        e[3] += w * p.z;
+                        e[4] += w * r;
+                    }
+                }
+                let want = if e[0] > 0.0 {
+                    averaged += 1;
+                    let mean = Vec3::new(e[1], e[2], e[3]) / e[0];
+                    ((c - mean).length() - e[4] / e[0]).min(band)
+                } else {
+                    band
+                };
+                assert_eq!(
+                    value.to_bits(),
+                    want.to_bits(),
+                    "voxel {}",
+                    o + voxel_local(v)
+                );
+            }
+        }
+        assert!(averaged > 1000, "{averaged}");
     }
 
     /// The counting sort groups exactly as the comparison sort of `(cell, index)` pairs, over
