@@ -75,6 +75,7 @@ fn bench_pressure(c: &mut Criterion) {
             dt: 0.01,
             expansion: 0.0,
             expansion_channel: None,
+            initial_pressure: None,
         };
         let opts = PressureOptions::default();
         let u0 = velocity(&t);

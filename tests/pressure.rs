@@ -70,6 +70,7 @@ fn problem<'a>(t: &'a TileTree, solid: bool, us: Option<&'a FaceChannel>) -> Pre
         dt: 0.01,
         expansion: 0.0,
         expansion_channel: None,
+        initial_pressure: None,
     }
 }
 
@@ -540,6 +541,80 @@ fn projection_is_divergence_free_at_every_level_with_a_moving_collider() {
         moving > 0.05,
         "liquid pushed by the rising sphere: {moving}"
     );
+}
+
+/// Every face value of `c` times `s`.
+fn scaled(c: &FaceChannel, topo: &floe::tree::Topology, s: f32) -> FaceChannel {
+    let mut c = c.clone();
+    for l in 0..topo.num_levels() {
+        c.level_mut(l)
+            .iter_mut()
+            .for_each(|b| b.iter_mut().for_each(|x| *x *= s));
+    }
+    c
+}
+
+/// Warm start (`initial_pressure`): started from the previous step's pressure, CG gives the
+/// same projection in far fewer iterations. The previous step had dt = 0.01; this one has
+/// dt = 0.015 and velocities 1.5 times as large, so the pressure in Pa is the same while the
+/// unknown `p · dt / ρ` is 1.5 times larger: a guess not rescaled to this dt would start
+/// off by a third. With `warm_start` off the channel is ignored.
+#[test]
+fn warm_start_gives_the_same_projection_in_fewer_iterations() {
+    let (mut t, u, us) = pool_with_collider(DVec3::new(0.3, 0.0, 0.2));
+    let opts = PressureOptions::default();
+    let mut u1 = u.clone();
+    let first = project(&problem(&t, true, Some(&us)), &mut u1, &opts).unwrap();
+    t.add_channel(ChannelSpec::new(
+        "p_prev",
+        0.0f32,
+        Restriction::Mean,
+        Interp::Linear,
+    ))
+    .unwrap();
+    first
+        .partition
+        .scatter_into(&first.pressure, &mut t, "p_prev")
+        .unwrap();
+    let topo = t.topology();
+    let (u2, us2) = (scaled(&u, topo, 1.5), scaled(&us, topo, 1.5));
+    let mut prob = problem(&t, true, Some(&us2));
+    prob.dt = 0.015;
+    let mut cold_u = u2.clone();
+    let cold = project(&prob, &mut cold_u, &opts).unwrap();
+    prob.initial_pressure = Some("p_prev");
+    let mut warm_u = u2.clone();
+    let warm = project(&prob, &mut warm_u, &opts).unwrap();
+    let mut off_u = u2.clone();
+    let off_opts = PressureOptions {
+        warm_start: false,
+        ..opts
+    };
+    let off = project(&prob, &mut off_u, &off_opts).unwrap();
+    let (mut diff, mut largest) = (0.0f64, 0.0f64);
+    for l in 0..topo.num_levels() {
+        for (a, b) in warm_u.level(l).iter().zip(cold_u.level(l)) {
+            for (a, b) in a.iter().zip(b) {
+                diff = diff.max((a - b).abs() as f64);
+                largest = largest.max(b.abs() as f64);
+            }
+        }
+    }
+    println!(
+        "warm start: {} iterations cold, {} warm, {} with warm_start off; |u_warm − u_cold| ≤ {diff:.2e} of |u| ≤ {largest:.2}; divergence after {:.2e} (before {:.2e})",
+        cold.iterations, warm.iterations, off.iterations, warm.max_divergence_after, warm.max_divergence_before
+    );
+    assert!(
+        2 * warm.iterations <= cold.iterations,
+        "{} warm, {} cold",
+        warm.iterations,
+        cold.iterations
+    );
+    assert!(warm.max_divergence_after <= 1e-5 * warm.max_divergence_before);
+    assert!(diff <= 1e-4 * largest, "{diff} of {largest}");
+    // Off: the cold solve, bit for bit.
+    assert_eq!(off.iterations, cold.iterations);
+    assert_eq!(off.pressure, cold.pressure);
 }
 
 /// A per-voxel target divergence (`expansion_channel`, added to the uniform `expansion`) is

@@ -19,6 +19,6 @@ pub use refine::{
 pub use state::{
     collider_channel, volume_expansion, wall_distance, Counters, FrameReport, LiquidParams,
     LiquidSetup, LiquidState, StageTimes, TransferKind, COLLIDER, DENSITY_SLACK, EXPANSION,
-    FREE_SURFACE, LIQUID, MAX_ROOTS, SOLID,
+    FREE_SURFACE, LIQUID, MAX_ROOTS, PRESSURE, SOLID,
 };
 pub use step::{Effects, Emitter};

@@ -17,7 +17,7 @@ use crate::math::{voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE, TILE_VO
 use crate::particles::{
     p2g, reseed, AdvectOptions, FaceField, Liquid, Particles, ReseedOptions, Sdf,
 };
-use crate::pde::PressureOptions;
+use crate::pde::{PressureOptions, PressureReport};
 use crate::tree::face::{face_local, FaceChannel};
 use crate::tree::{ChannelSpec, Restriction, TileId, TileTree, Topology, TreeSpec};
 use rayon::prelude::*;
@@ -38,6 +38,11 @@ pub const EXPANSION: &str = "expansion";
 pub const FREE_SURFACE: &str = "free_surface";
 /// The f32 channel of the solid level set: the box walls and the colliders (negative inside).
 pub const SOLID: &str = "solid";
+/// The f32 channel of the last pressure projection's pressure (Pa) at the liquid leaf voxels
+/// (0 elsewhere, parents the mean of their children): the next step's pressure solve starts
+/// from it ([`crate::pde::PressureOptions::warm_start`]); refinement resamples it with the
+/// other channels. Made on the first step that keeps it.
+pub const PRESSURE: &str = "pressure";
 /// The f32 channel of the first collider's signed distance, for collider-driven refinement;
 /// a criterion's [`super::ColliderBand`]s on this channel are the default bands of every
 /// collider of a step (see [`ColliderRefine::Default`]).
@@ -844,6 +849,28 @@ impl LiquidState {
             .map_err(|e| FlipError::stage("reblock", e))?;
         self.velocity = resample(old_topo, &self.velocity, topo)?;
         self.reseed(inset, solids, FREE_SURFACE)
+    }
+
+    /// Keeps the pressure of a projection in [`PRESSURE`] for the next step's initial guess.
+    pub(super) fn keep_pressure(&mut self, pr: &PressureReport) -> Result<(), FlipError> {
+        if self.tree.channel::<f32>(PRESSURE).is_err() {
+            self.tree.add_channel(ChannelSpec::new(
+                PRESSURE,
+                0.0f32,
+                Restriction::Mean,
+                Interp::Linear,
+            ))?;
+        }
+        let levels = self.tree.topology().num_levels();
+        let ch = self.tree.channel_mut::<f32>(PRESSURE)?;
+        for l in 0..levels {
+            ch.level_mut(l).par_iter_mut().for_each(|b| b.fill(0.0));
+        }
+        pr.partition
+            .scatter(&pr.pressure, ch)
+            .map_err(|e| FlipError::stage("pressure", e))?;
+        self.tree.restrict::<f32>(PRESSURE)?;
+        Ok(())
     }
 
     /// Reseeds and thins the liquid voxels (free-surface level set below `-inset`) from the

@@ -22,7 +22,7 @@ const SPRAY_DISTANCE: f32 = 1.0;
 use super::state::{
     collider_channel, ensure_collider_channel, surface, volume_expansion, wall_distance,
     with_colliders, FrameReport, LiquidState, StageTimes, TransferKind, COLLIDER, EXPANSION,
-    FREE_SURFACE, LIQUID, SOLID,
+    FREE_SURFACE, LIQUID, PRESSURE, SOLID,
 };
 use super::FlipError;
 use crate::levelset::Collider;
@@ -436,9 +436,15 @@ impl LiquidState {
             dt,
             expansion,
             expansion_channel: density_channel,
+            initial_pressure: Some(PRESSURE).filter(|&p| self.tree.channel::<f32>(p).is_ok()),
         };
         let pr = project(&problem, &mut u, &params.pressure)
             .map_err(|e| FlipError::stage("pressure", e))?;
+        // The next step starts its solve from this pressure.
+        if params.pressure.warm_start {
+            self.keep_pressure(&pr)?;
+        }
+        let topo = self.tree.topology();
         self.counters.pressure_solves += 1;
         report.pressure_iterations += pr.iterations;
         report.pressure_iterations_max = report.pressure_iterations_max.max(pr.iterations);

@@ -25,6 +25,7 @@
 //! let problem = PressureProblem {
 //!     tree: &tree, liquid_phi: "phi", solid_phi: None, solid_velocity: None,
 //!     density: 1000.0, dt: 0.01, expansion: 0.0, expansion_channel: None,
+//!     initial_pressure: None,
 //! };
 //! let report = project(&problem, &mut u, &PressureOptions::default()).unwrap();
 //! assert!(report.max_divergence_after <= 1e-5 * report.max_divergence_before);

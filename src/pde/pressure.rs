@@ -52,6 +52,12 @@ pub struct PressureProblem<'a> {
     /// every liquid voxel: the liquid step's density control asks voxels whose particles are
     /// packed closer than the target for the divergence that spreads them.
     pub expansion_channel: Option<&'a str>,
+    /// Optional f32 channel of a pressure (Pa) to start CG from when
+    /// [`PressureOptions::warm_start`] is on, such as the previous step's (the liquid step
+    /// keeps it in a tree channel, which refinement resamples like the others). CG's
+    /// tolerance is relative to `|b|`, so a guess close to the solution saves iterations; it
+    /// is read at the unknowns only, scaled to the unknown `p · dt / ρ` of this step.
+    pub initial_pressure: Option<&'a str>,
 }
 
 /// Which preconditioner the conjugate gradients use.
@@ -80,6 +86,9 @@ pub struct PressureOptions {
     /// position (true, the default: consistent in ∇p), or take the coarse voxel's own value
     /// (false: the plain Losasso et al. 2004 coupling, kept for comparison).
     pub jump_interpolation: bool,
+    /// Start CG from the problem's [`PressureProblem::initial_pressure`] when it names one
+    /// (true, the default), or from zero (false).
+    pub warm_start: bool,
 }
 
 impl Default for PressureOptions {
@@ -90,6 +99,7 @@ impl Default for PressureOptions {
             theta_min: 0.01,
             preconditioner: PressurePreconditioner::Amg,
             jump_interpolation: true,
+            warm_start: true,
         }
     }
 }
@@ -878,8 +888,28 @@ impl PressureSystem {
         rhs: &[f64],
         options: &PressureOptions,
     ) -> Result<(Vec<f64>, SolveReport), PdeError> {
+        self.solve_from(rhs, vec![0.0; self.partition.len()], options)
+    }
+
+    /// Solves `A x = rhs` by CG from the initial guess `x` (one value per unknown).
+    pub fn solve_from(
+        &self,
+        rhs: &[f64],
+        mut x: Vec<f64>,
+        options: &PressureOptions,
+    ) -> Result<(Vec<f64>, SolveReport), PdeError> {
         let n = self.partition.len();
-        let mut x = vec![0.0; n];
+        if x.len() != n {
+            return Err(PdeError::Solver {
+                system: "pressure",
+                unknowns: n,
+                error: crate::sparse::SparseError::DimensionMismatch {
+                    what: "initial guess",
+                    expected: n,
+                    got: x.len(),
+                },
+            });
+        }
         let solver = |error| PdeError::Solver {
             system: "pressure",
             unknowns: n,
@@ -901,8 +931,12 @@ impl PressureSystem {
         };
         let report = match options.preconditioner {
             PressurePreconditioner::Amg => {
-                let mut m = AmgPreconditioner::new(&self.a, &AmgOptions::plain_over_corrected())
-                    .map_err(solver)?;
+                // The hierarchy in f32 (CG keeps the f64 matrix): see `AmgPreconditioner::converted`.
+                let mut m = AmgPreconditioner::<f32>::converted(
+                    &self.a,
+                    &AmgOptions::plain_over_corrected(),
+                )
+                .map_err(solver)?;
                 pcg(&self.a, rhs, &mut x, &mut m, &opts)
             }
             PressurePreconditioner::Jacobi => {
@@ -978,6 +1012,7 @@ impl PressureSystem {
 /// let problem = PressureProblem {
 ///     tree: &tree, liquid_phi: "phi", solid_phi: None, solid_velocity: None,
 ///     density: 1000.0, dt: 0.01, expansion: 0.0, expansion_channel: None,
+///     initial_pressure: None,
 /// };
 /// let report = project(&problem, &mut u, &PressureOptions::default()).unwrap();
 /// assert!(report.max_divergence_after <= 1e-5 * report.max_divergence_before);
@@ -1045,7 +1080,20 @@ pub fn project(
         .zip(&target)
         .map(|((d, v), t)| t * v - d)
         .collect();
-    let (p, report) = system.solve(&rhs, options)?;
+    // The initial guess in the unknown p · dt / ρ; zero at the unknowns the channel gives no
+    // finite value (there are none in a channel the step wrote, but a guess is only a guess).
+    let mut x0 = vec![0.0f64; system.partition.len()];
+    if let Some(name) = problem.initial_pressure.filter(|_| options.warm_start) {
+        system
+            .partition
+            .gather_from(problem.tree, name, &mut x0)
+            .map_err(PdeError::Assembly)?;
+        let scale = problem.dt / problem.density;
+        x0.par_iter_mut().for_each(|x| {
+            *x = if x.is_finite() { *x * scale } else { 0.0 };
+        });
+    }
+    let (p, report) = system.solve_from(&rhs, x0, options)?;
     let g = system.face_gradient(&p)?;
     let solve_seconds = t1.elapsed().as_secs_f64();
     system.apply_gradient(topo, &g, u, problem.solid_velocity);

@@ -10,10 +10,12 @@
 //! The cycle smooths with damped Jacobi, the same number of sweeps before and after the coarse
 //! correction, and restricts with `Pᵀ`, so the preconditioner is symmetric and CG stays valid.
 
+use super::matrix::RowParts;
 use super::pcg::{positive_inverse_diagonal, Preconditioner};
 use super::vector::{dot, for_each_block_mut, norm2};
 use super::{BlockPartition, Scalar, SegmentedMatrix, SparseError, MAX_BLOCK};
 use rayon::prelude::*;
+use std::borrow::Cow;
 
 /// Settings of the aggregation multigrid.
 #[derive(Clone, Copy, Debug)]
@@ -68,8 +70,10 @@ impl AmgOptions {
 /// Largest coarsest level that is factorised densely.
 const MAX_DENSE: usize = 4000;
 
-struct Level<T: Scalar> {
-    a: SegmentedMatrix<T>,
+struct Level<'a, T: Scalar> {
+    /// The level's operator: the finest is the caller's matrix, borrowed (a copy would cost
+    /// its bytes twice over, once copied and once for its own band form).
+    a: Cow<'a, SegmentedMatrix<T>>,
     inv_diag: Vec<f64>,
     omega: f64,
     p: SegmentedMatrix<T>,
@@ -82,9 +86,9 @@ struct Work {
     t: Vec<f64>,
 }
 
-/// The aggregation AMG V-cycle preconditioner.
-pub struct AmgPreconditioner<T: Scalar> {
-    levels: Vec<Level<T>>,
+/// The aggregation AMG V-cycle preconditioner; it borrows the finest operator.
+pub struct AmgPreconditioner<'a, T: Scalar> {
+    levels: Vec<Level<'a, T>>,
     coarse: DenseCholesky,
     coarse_nnz: usize,
     work: Vec<Work>,
@@ -92,9 +96,25 @@ pub struct AmgPreconditioner<T: Scalar> {
     coarse_scale: f64,
 }
 
-impl<T: Scalar> AmgPreconditioner<T> {
+impl<'a, T: Scalar> AmgPreconditioner<'a, T> {
     /// Builds the hierarchy for the SPD matrix `a`.
-    pub fn new(a: &SegmentedMatrix<T>, opts: &AmgOptions) -> Result<Self, SparseError> {
+    pub fn new(a: &'a SegmentedMatrix<T>, opts: &AmgOptions) -> Result<Self, SparseError> {
+        Self::build(Cow::Borrowed(a), opts)
+    }
+
+    /// Builds the hierarchy of `a` with every level stored in `T`, say f32 for an f64 system:
+    /// each cycle then streams half the matrix bytes (the matrices are most of what a cycle
+    /// reads), while CG keeps multiplying by `a` itself. The preconditioner only has to be a
+    /// fixed symmetric positive definite operator, which the rounded one still is.
+    pub fn converted<U: Scalar>(
+        a: &SegmentedMatrix<U>,
+        opts: &AmgOptions,
+    ) -> Result<AmgPreconditioner<'static, T>, SparseError> {
+        a.check_square()?;
+        AmgPreconditioner::build(Cow::Owned(a.convert::<T>()), opts)
+    }
+
+    fn build(a: Cow<'a, SegmentedMatrix<T>>, opts: &AmgOptions) -> Result<Self, SparseError> {
         a.check_square()?;
         if !(opts.coarse_scale > 0.0 && opts.coarse_scale < 2.0) {
             return Err(SparseError::BadOption {
@@ -106,22 +126,26 @@ impl<T: Scalar> AmgPreconditioner<T> {
             });
         }
         let mut levels = Vec::new();
-        let mut cur = a.clone();
+        let mut cur = a;
         while cur.num_rows() > opts.coarse_size && levels.len() + 1 < opts.max_levels {
             let inv_diag = positive_inverse_diagonal(&cur)?;
             let rho = spectral_radius(&cur, &inv_diag)?;
-            let p0 = tentative_prolongator(&cur, &inv_diag, opts.strength)?;
+            let (p0, aggregation) = tentative_prolongator(&cur, &inv_diag, opts.strength)?;
             if p0.num_cols() as f64 > 0.9 * cur.num_rows() as f64 {
                 break;
             }
-            let p = if opts.smoothed {
-                jacobi_smoothing_matrix(&cur, &inv_diag, 4.0 / (3.0 * rho)).spgemm(&p0)?
+            let (p, r, coarse) = if opts.smoothed {
+                let p = jacobi_smoothing_matrix(&cur, &inv_diag, 4.0 / (3.0 * rho)).spgemm(&p0)?;
+                let r = p.transpose();
+                let ap = cur.spgemm(&p)?;
+                let coarse = r.spgemm(&ap)?;
+                (p, r, coarse)
             } else {
-                p0
+                // P0 has one unit entry per row: Pᵀ A P sums A over pairs of aggregates.
+                let coarse = aggregated_galerkin(&cur, &aggregation);
+                let r = p0.transpose();
+                (p0, r, coarse)
             };
-            let r = p.transpose();
-            let ap = cur.spgemm(&p)?;
-            let coarse = r.spgemm(&ap)?;
             let omega = opts.jacobi_weight / rho;
             levels.push(Level {
                 a: cur,
@@ -130,7 +154,7 @@ impl<T: Scalar> AmgPreconditioner<T> {
                 p,
                 r,
             });
-            cur = coarse;
+            cur = Cow::Owned(coarse);
         }
         if cur.num_rows() > MAX_DENSE {
             return Err(SparseError::CoarseningStalled {
@@ -217,7 +241,7 @@ impl<T: Scalar> AmgPreconditioner<T> {
     }
 }
 
-impl<T: Scalar> Preconditioner for AmgPreconditioner<T> {
+impl<T: Scalar> Preconditioner for AmgPreconditioner<'_, T> {
     fn apply(&mut self, r: &[f64], z: &mut [f64]) {
         let mut work = std::mem::take(&mut self.work);
         work[0].b.copy_from_slice(r);
@@ -232,7 +256,7 @@ impl<T: Scalar> Preconditioner for AmgPreconditioner<T> {
 }
 
 /// `x_new = x + ω D⁻¹ (b - A x)`.
-fn jacobi_sweep<T: Scalar>(lv: &Level<T>, b: &[f64], x: &[f64], x_new: &mut [f64]) {
+fn jacobi_sweep<T: Scalar>(lv: &Level<'_, T>, b: &[f64], x: &[f64], x_new: &mut [f64]) {
     let part = lv.a.row_partition();
     let bands = lv.a.bands();
     for_each_block_mut(part.offsets(), x_new, &|i, out: &mut [f64]| {
@@ -316,12 +340,24 @@ fn jacobi_smoothing_matrix<T: Scalar>(
     s
 }
 
-/// Aggregates every block in parallel, groups blocks into coarse blocks and returns `P0`.
+/// The aggregates of one level, as the tentative prolongator `P0` maps them.
+struct Aggregation {
+    /// Coarse block of every fine block.
+    group: Vec<u32>,
+    /// Fine blocks of every coarse block, in increasing order.
+    members: Vec<Vec<usize>>,
+    /// Local index in its coarse block of every fine unknown's aggregate ([`ISOLATED`]: none).
+    local: Vec<u8>,
+    coarse: BlockPartition,
+}
+
+/// Aggregates every block in parallel, groups blocks into coarse blocks and returns `P0` and
+/// the aggregates.
 fn tentative_prolongator<T: Scalar>(
     a: &SegmentedMatrix<T>,
     inv_diag: &[f64],
     theta: f64,
-) -> Result<SegmentedMatrix<T>, SparseError> {
+) -> Result<(SegmentedMatrix<T>, Aggregation), SparseError> {
     let part = a.row_partition();
     let nb = part.num_blocks();
     // Built before the parallel loop, whose blocks read it.
@@ -373,14 +409,177 @@ fn tentative_prolongator<T: Scalar>(
         sizes.push(s);
     }
     let coarse = BlockPartition::from_sizes(&sizes)?;
-    SegmentedMatrix::assemble(part, &coarse, |i, asm| {
+    let p0 = SegmentedMatrix::assemble(part, &coarse, |i, asm| {
         for (r, &g) in aggs[i].0.iter().enumerate() {
             if g != ISOLATED {
                 asm.add_local(r, group[i], base[i] + g as usize, 1.0)?;
             }
         }
         Ok(())
-    })
+    })?;
+    let mut local = vec![ISOLATED; part.len()];
+    for_each_block_mut(part.offsets(), &mut local, &|i, out: &mut [u8]| {
+        for (o, &g) in out.iter_mut().zip(&aggs[i].0) {
+            if g != ISOLATED {
+                *o = (base[i] + g as usize) as u8;
+            }
+        }
+    });
+    for members in groups.iter_mut() {
+        members.sort_unstable();
+    }
+    let aggregation = Aggregation {
+        group: group.iter().map(|&g| g as u32).collect(),
+        members: groups,
+        local,
+        coarse,
+    };
+    Ok((p0, aggregation))
+}
+
+/// The Galerkin product `P0ᵀ A P0` of plain aggregation, straight from the aggregates: entry
+/// (a, b) sums `A` over the fine rows of aggregate `a` and the columns of aggregate `b`. In
+/// parallel over coarse block rows, with no SpGEMM plan and no `A P0` stored.
+///
+/// The same matrix bit for bit as `P0ᵀ (A P0)` from two [`SegmentedMatrix::spgemm`]s (tested
+/// in `tests/sparse.rs`), whose sums it reproduces term by term: every fine row's sum per
+/// aggregate in increasing column (that row of `A P0`, rounded to `T`), then those sums
+/// over the aggregate's fine rows in increasing order, from 0.0, in f64.
+fn aggregated_galerkin<T: Scalar>(a: &SegmentedMatrix<T>, agg: &Aggregation) -> SegmentedMatrix<T> {
+    let part = a.row_partition();
+    let coarse = &agg.coarse;
+    // Built before the parallel loop, whose blocks read it.
+    a.local_ptr();
+    let parts: Vec<RowParts<T>> = (0..coarse.num_blocks())
+        .into_par_iter()
+        .map(|g| {
+            let nr = coarse.size(g);
+            let members = &agg.members[g];
+            // The coarse column blocks this block row meets, sorted: the slots of the
+            // accumulator; and the slot of every stored block of the members.
+            let mut cbs: Vec<u32> = Vec::new();
+            for &i in members {
+                let cols = &a.block_col[a.block_row_ptr[i]..a.block_row_ptr[i + 1]];
+                cbs.extend(cols.iter().map(|&j| agg.group[j as usize]));
+            }
+            cbs.sort_unstable();
+            cbs.dedup();
+            let mut slot_of = Vec::new();
+            let mut slot_start = Vec::with_capacity(members.len() + 1);
+            for &i in members {
+                slot_start.push(slot_of.len());
+                let cols = &a.block_col[a.block_row_ptr[i]..a.block_row_ptr[i + 1]];
+                slot_of.extend(
+                    cols.iter()
+                        .map(|&j| cbs.binary_search(&agg.group[j as usize]).unwrap_or(0) as u32),
+                );
+            }
+            // The fine rows of every coarse row (member, local row), in increasing fine
+            // order: members are sorted and their rows run in order.
+            let mut start = vec![0u32; nr + 1];
+            for &i in members {
+                for &l in &agg.local[part.range(i)] {
+                    if l != ISOLATED {
+                        start[l as usize + 1] += 1;
+                    }
+                }
+            }
+            for k in 0..nr {
+                start[k + 1] += start[k];
+            }
+            let mut fine = vec![(0u32, 0u8); start[nr] as usize];
+            let mut fill = start.clone();
+            for (m, &i) in members.iter().enumerate() {
+                for (r, &l) in agg.local[part.range(i)].iter().enumerate() {
+                    if l != ISOLATED {
+                        fine[fill[l as usize] as usize] = (m as u32, r as u8);
+                        fill[l as usize] += 1;
+                    }
+                }
+            }
+            // Accumulator per (slot, coarse local column) with the entries it holds.
+            let mut acc = vec![0.0f64; cbs.len() << 7];
+            let mut held = vec![false; cbs.len() << 7];
+            let mut touched: Vec<u32> = Vec::new();
+            let mut row: Vec<(u32, f64)> = Vec::new();
+            // (slot, coarse row, coarse column, value), row by row.
+            let mut out: Vec<(u32, u8, u8, T)> = Vec::new();
+            for c in 0..nr {
+                for &(m, r) in &fine[start[c] as usize..start[c + 1] as usize] {
+                    let i = members[m as usize];
+                    let slots = &slot_of[slot_start[m as usize]..];
+                    // This fine row of `A P0`: its sum per aggregate, in increasing column.
+                    row.clear();
+                    for (q, blk) in a.block_row(i).enumerate() {
+                        let o = part.offset(blk.col_block);
+                        let (cs, vs) = blk.row(r as usize);
+                        for (&col, &v) in cs.iter().zip(vs) {
+                            let l = agg.local[o + col as usize];
+                            if l == ISOLATED {
+                                continue;
+                            }
+                            let key = slots[q] << 7 | l as u32;
+                            match row.iter_mut().find(|e| e.0 == key) {
+                                Some(e) => e.1 += v.to_f64(),
+                                None => row.push((key, 0.0 + v.to_f64())),
+                            }
+                        }
+                    }
+                    for &(key, s) in &row {
+                        let k = key as usize;
+                        if !held[k] {
+                            held[k] = true;
+                            touched.push(key);
+                        }
+                        acc[k] += T::from_f64(s).to_f64();
+                    }
+                }
+                touched.sort_unstable();
+                for &key in &touched {
+                    let k = key as usize;
+                    out.push((key >> 7, c as u8, (key & 0x7f) as u8, T::from_f64(acc[k])));
+                    acc[k] = 0.0;
+                    held[k] = false;
+                }
+                touched.clear();
+            }
+            // Block by block (stable by slot: rows stay in order within a block).
+            let mut count = vec![0usize; cbs.len() + 1];
+            for e in &out {
+                count[e.0 as usize + 1] += 1;
+            }
+            for k in 0..cbs.len() {
+                count[k + 1] += count[k];
+            }
+            let mut sorted = vec![(0u8, 0u8, T::default()); out.len()];
+            let mut fill = count.clone();
+            for &(sl, r, c, v) in &out {
+                sorted[fill[sl as usize]] = (r, c, v);
+                fill[sl as usize] += 1;
+            }
+            let mut rp = RowParts::new();
+            for (sl, &cb) in cbs.iter().enumerate() {
+                let block = &sorted[count[sl]..count[sl + 1]];
+                if block.is_empty() {
+                    continue;
+                }
+                rp.block_col.push(cb);
+                rp.block_nnz.push(block.len());
+                let mut ptr = vec![0u16; nr + 1];
+                for &(r, c, v) in block {
+                    ptr[r as usize + 1] += 1;
+                    rp.local_col.push(c);
+                    rp.values.push(v);
+                }
+                for k in 0..nr {
+                    ptr[k + 1] += ptr[k];
+                }
+                rp.local_ptr.extend_from_slice(&ptr);
+            }
+            rp
+        })
+        .collect();
+    SegmentedMatrix::from_parts(coarse.clone(), coarse.clone(), parts)
 }
 
 /// Marks an unknown without an aggregate (no off-diagonal coupling at all).
@@ -522,5 +721,80 @@ impl DenseCholesky {
                     .sum::<f64>();
             x[i] = s / self.l[i * n + i];
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sparse::TiledGrid;
+
+    /// `D A D` for a pseudo-random positive diagonal `D`: SPD with entries that are not
+    /// integers, so that a changed summation order would show in the low bits.
+    fn scaled<T: Scalar>(a: &SegmentedMatrix<T>) -> SegmentedMatrix<T> {
+        let part = a.row_partition();
+        let d: Vec<f64> = (0..a.num_rows())
+            .map(|i| 0.5 + ((i as u64 * 0x9E37_79B9_7F4A_7C15) >> 40) as f64 / (1u64 << 24) as f64)
+            .collect();
+        SegmentedMatrix::assemble(part, part, |i, asm| {
+            for blk in a.block_row(i) {
+                let (oi, oj) = (part.offset(i), part.offset(blk.col_block));
+                for r in 0..part.size(i) {
+                    let (cs, vs) = blk.row(r);
+                    for (&c, &v) in cs.iter().zip(vs) {
+                        let w = v.to_f64() * d[oi + r] * d[oj + c as usize];
+                        asm.add_local(r, blk.col_block, c as usize, w)?;
+                    }
+                }
+            }
+            Ok(())
+        })
+        .unwrap()
+    }
+
+    fn assert_same<T: Scalar>(got: &SegmentedMatrix<T>, want: &SegmentedMatrix<T>) {
+        assert_eq!(got.row_partition(), want.row_partition());
+        assert_eq!(got.col_partition(), want.col_partition());
+        assert_eq!(got.block_row_ptr, want.block_row_ptr);
+        assert_eq!(got.block_col, want.block_col);
+        assert_eq!(got.block_entry, want.block_entry);
+        assert_eq!(got.local_ptr(), want.local_ptr());
+        assert_eq!(got.local_col, want.local_col);
+        assert_eq!(got.local_row, want.local_row);
+        let bits = |m: &SegmentedMatrix<T>| -> Vec<u64> {
+            m.values.iter().map(|v| v.to_f64().to_bits()).collect()
+        };
+        assert_eq!(bits(got), bits(want));
+    }
+
+    /// The direct plain-aggregation Galerkin product is `P0ᵀ (A P0)` from the SpGEMM bit for
+    /// bit, on the finest level (trimmed boundary tiles) and on the next, whose blocks are
+    /// groups of tiles with longer rows.
+    fn galerkin_matches_spgemm<T: Scalar>() {
+        let mut a = scaled(
+            &TiledGrid::new(23)
+                .unwrap()
+                .poisson_dirichlet::<T>()
+                .unwrap(),
+        );
+        for level in 0..2 {
+            let inv_diag = positive_inverse_diagonal(&a).unwrap();
+            let (p0, agg) = tentative_prolongator(&a, &inv_diag, 0.0).unwrap();
+            assert!(p0.num_cols() < a.num_rows() / 4, "level {level} coarsens");
+            let direct = aggregated_galerkin(&a, &agg);
+            let product = p0.transpose().spgemm(&a.spgemm(&p0).unwrap()).unwrap();
+            assert_same(&direct, &product);
+            a = direct;
+        }
+    }
+
+    #[test]
+    fn aggregated_galerkin_equals_the_spgemm_product_f64() {
+        galerkin_matches_spgemm::<f64>();
+    }
+
+    #[test]
+    fn aggregated_galerkin_equals_the_spgemm_product_f32() {
+        galerkin_matches_spgemm::<f32>();
     }
 }
