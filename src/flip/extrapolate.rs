@@ -564,20 +564,20 @@ fn extrapolate_level(
                 }
             }
         }
-        for t in 0..n {
-            if !active[t] || slot_of[t] != NO_SLOT {
-                continue;
-            }
+        let joining: Vec<usize> = (0..n)
+            .filter(|&t| active[t] && slot_of[t] == NO_SLOT)
+            .collect();
+        for &t in &joining {
             slot_of[t] = tiles.len() as u32;
             tiles.push(t as u32);
-            for v in &orig_v {
-                cur_v.push(v[t]);
-                next_v.push(v[t]);
-            }
-            cur_k.push(orig_k[t]);
-            next_k.push(orig_k[t]);
-            stale.push(false);
         }
+        // The copies in parallel (they are most of a layer's set-up on the first layer).
+        let fields = |i: usize| orig_v[i % nf][joining[i / nf]];
+        cur_v.par_extend((0..joining.len() * nf).into_par_iter().map(fields));
+        next_v.par_extend((0..joining.len() * nf).into_par_iter().map(fields));
+        cur_k.par_extend(joining.par_iter().map(|&t| orig_k[t]));
+        next_k.par_extend(joining.par_iter().map(|&t| orig_k[t]));
+        stale.resize(tiles.len(), false);
         let k_of = |o: u32| match slot_of[o as usize] {
             NO_SLOT => &orig_k[o as usize],
             s => &cur_k[s as usize],
@@ -712,10 +712,15 @@ fn extrapolate_level(
                 }
             });
     }
-    let kl = known.level_mut(l);
-    for (&t, k) in tiles.iter().zip(&cur_k) {
-        kl[t as usize] = *k;
-    }
+    known
+        .level_mut(l)
+        .par_iter_mut()
+        .zip(slot_of.par_iter())
+        .for_each(|(k, &s)| {
+            if s != NO_SLOT {
+                *k = cur_k[s as usize];
+            }
+        });
     (filled, done)
 }
 
