@@ -28,10 +28,15 @@ fn sphere_tree(radius: f64) -> TileTree {
     }
     let spec = TreeSpec::new(DVec3::ZERO, 1.0, 3).unwrap();
     let sdf = move |p: DVec3| (p - centre).length() - radius;
-    let mut tree = TileTree::build(spec, &roots, |v| {
+    let tree = TileTree::build(spec, &roots, |v| {
         v.level < 2 && sdf(v.centre).abs() < v.size
     })
     .unwrap();
+    with_phi(tree, sdf)
+}
+
+/// The tree with a linear f32 channel "phi" filled with `f`.
+fn with_phi(mut tree: TileTree, f: impl Fn(DVec3) -> f64 + Sync) -> TileTree {
     tree.add_channel(ChannelSpec::new(
         "phi",
         1.0f32,
@@ -39,7 +44,7 @@ fn sphere_tree(radius: f64) -> TileTree {
         Interp::Linear,
     ))
     .unwrap();
-    tree.fill(|p| sdf(p) as f32, "phi").unwrap();
+    tree.fill(|p| f(p) as f32, "phi").unwrap();
     tree
 }
 
@@ -49,20 +54,11 @@ fn dam_tree() -> TileTree {
     let roots: Vec<I64Vec3> = (0..27)
         .map(|i| I64Vec3::new(i % 3, i / 3 % 3, i / 9))
         .collect();
-    let mut tree = TileTree::build(spec, &roots, |v| {
+    let tree = TileTree::build(spec, &roots, |v| {
         v.level == 0 && (v.centre - DVec3::splat(0.5)).abs().max_element() < 0.5 + v.size / 2.0
     })
     .unwrap();
-    tree.add_channel(ChannelSpec::new(
-        "phi",
-        1.0f32,
-        Restriction::Mean,
-        Interp::Linear,
-    ))
-    .unwrap();
-    tree.fill(|p| (p.x - 0.25).max(p.y - 0.5) as f32, "phi")
-        .unwrap();
-    tree
+    with_phi(tree, |p| (p.x - 0.25).max(p.y - 0.5))
 }
 
 fn bench(c: &mut Criterion) {
