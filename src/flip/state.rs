@@ -853,14 +853,7 @@ impl LiquidState {
 
     /// Keeps the pressure of a projection in [`PRESSURE`] for the next step's initial guess.
     pub(super) fn keep_pressure(&mut self, pr: &PressureReport) -> Result<(), FlipError> {
-        if self.tree.channel::<f32>(PRESSURE).is_err() {
-            self.tree.add_channel(ChannelSpec::new(
-                PRESSURE,
-                0.0f32,
-                Restriction::Mean,
-                Interp::Linear,
-            ))?;
-        }
+        self.ensure_channel(PRESSURE)?;
         let levels = self.tree.topology().num_levels();
         let ch = self.tree.channel_mut::<f32>(PRESSURE)?;
         for l in 0..levels {
@@ -873,19 +866,24 @@ impl LiquidState {
         Ok(())
     }
 
-    /// Reseeds and thins the liquid voxels (free-surface level set below `-inset`) from the
-    /// grid velocity.
-    /// Fills [`EXPANSION`] with the density control's divergence (see
-    /// [`LiquidParams::density_control`]) for the particles as they are blocked now.
-    pub(super) fn density_expansion(&mut self, tau: f64) -> Result<(), FlipError> {
-        if self.tree.channel::<f32>(EXPANSION).is_err() {
+    /// Adds the f32 channel `name` (background 0, parents the mean, linear) unless the tree
+    /// already has it.
+    fn ensure_channel(&mut self, name: &str) -> Result<(), FlipError> {
+        if self.tree.channel::<f32>(name).is_err() {
             self.tree.add_channel(ChannelSpec::new(
-                EXPANSION,
+                name,
                 0.0f32,
                 Restriction::Mean,
                 Interp::Linear,
             ))?;
         }
+        Ok(())
+    }
+
+    /// Fills [`EXPANSION`] with the density control's divergence (see
+    /// [`LiquidParams::density_control`]) for the particles as they are blocked now.
+    pub(super) fn density_expansion(&mut self, tau: f64) -> Result<(), FlipError> {
+        self.ensure_channel(EXPANSION)?;
         let target = self.params.reseed.target as f64;
         let limit = 1.0 / tau;
         let tree = &self.tree;
