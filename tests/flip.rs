@@ -524,3 +524,52 @@ fn dam_break_graph_is_deterministic_and_lazy() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `liquid.step`'s `pressure_warm_start`: off, every step's pressure solve starts from zero and
+/// takes more iterations over the main job's first frames; the default (on) is what the graphs
+/// run, so it is the run without the `--set`.
+#[test]
+fn warm_start_parameter_reaches_the_pressure_solve() {
+    let dir = std::env::temp_dir().join(format!("floe_flip_warm_{}", std::process::id()));
+    let mut iterations = Vec::new();
+    for (name, set) in [
+        ("on", None),
+        ("off", Some("step.pressure_warm_start=false")),
+    ] {
+        let out = dir.join(name);
+        let mut args = vec![
+            "run",
+            "graphs/dam_break.json",
+            "--frames",
+            "0..5",
+            "--terminal",
+            "stats_file",
+            "--quiet",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        if let Some(s) = set {
+            args.extend(["--set", s]);
+        }
+        let o = graphrun(&args);
+        assert!(o.status.success(), "{}", text(&o.stderr));
+        let csv = std::fs::read_to_string(out.join("stats.csv")).unwrap();
+        let mut lines = csv.lines();
+        let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+        let col = head
+            .iter()
+            .position(|&h| h == "pressure_iterations")
+            .expect("a pressure_iterations column");
+        let total: u64 = lines
+            .map(|l| l.split(',').nth(col).unwrap().parse::<u64>().unwrap())
+            .sum();
+        iterations.push(total);
+    }
+    assert!(
+        iterations[0] < iterations[1],
+        "pressure iterations over frames 0-5: {} warm-started, {} from zero",
+        iterations[0],
+        iterations[1]
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -398,6 +398,11 @@ fn step_op() -> Op {
             .default_value(false)
             .doc("add the integral term to volume_control (proportional-integral control): removes the steady offset a steady loss leaves (the main job's 1-2%); for short times (about one frame); with long ones it overshoots a drift that reverses"),
     )
+    .param(
+        PortSpec::new("pressure_warm_start", PortType::Bool)
+            .default_value(true)
+            .doc("start the pressure solve from the last step's pressure (the default; fewer iterations, the same tolerance); off: from zero, each step's solve independent of the last"),
+    )
     .output(PortSpec::new("liquid", PortType::Engine(EngineKind::Liquid)).doc("the liquid one frame later"))
     .time_dependent();
     Op::new(spec, |ctx: &EvalContext<'_>, mut i| {
@@ -443,6 +448,7 @@ fn step_op() -> Op {
         };
         let density_control = i.param_float(12)?;
         let volume_integral = i.param_bool(13)?;
+        let warm_start = i.param_bool(14)?;
         let mut e = take_liquid(&mut i, 0)?;
         let vote = engine_opt::<LuaCriterion>(&i, 6, "a criterion")?.map(|criterion| LuaVote {
             criterion,
@@ -464,6 +470,7 @@ fn step_op() -> Op {
             ..crate::particles::ReseedOptions::with_target(target)
         };
         p.pressure.rel_tol = tol;
+        p.pressure.warm_start = warm_start;
         p.volume_control = (volume_control > 0.0).then_some(volume_control);
         p.volume_integral = volume_integral;
         p.density_control = (density_control > 0.0).then_some(density_control);
