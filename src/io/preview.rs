@@ -19,8 +19,10 @@
 use rayon::prelude::*;
 
 use super::png::RgbImage;
-use crate::math::{DVec3, I64Vec3, Interp, TILE};
-use crate::tree::TileTree;
+use crate::math::{floor_div3_pow5, voxel_index, DVec3, I64Vec3, Interp, TILE};
+use crate::tree::{
+    build_halo, sample_linear_halo, Accessor, Channel, Halo, TileId, TileTree, Topology, MAX_LEVELS,
+};
 
 /// A signed distance to draw as a solid (negative inside).
 pub type SolidSdf<'a> = &'a (dyn Fn(DVec3) -> f64 + Sync);
@@ -140,69 +142,17 @@ pub fn render_slice(
     liquid: Option<&str>,
     solids: &[SolidSdf<'_>],
 ) -> Result<RgbImage, String> {
-    let height = view.validate()?;
-    if let Some(name) = liquid {
-        tree.accessor::<f32>(name).map_err(|e| e.to_string())?;
-    }
-    let (w, h) = (view.width as usize, height as usize);
+    let SliceFields {
+        w,
+        h,
+        px,
+        key,
+        level,
+        phi,
+        solid,
+    } = slice_fields(tree, view, liquid, solids)?;
     let [ua, va] = plane_axes(view.axis);
-    let px = [
-        (view.max[0] - view.min[0]) / w as f64,
-        (view.max[1] - view.min[1]) / h as f64,
-    ];
-    let point = |x: usize, y: usize| {
-        let mut p = DVec3::ZERO;
-        p[view.axis] = view.position;
-        p[ua] = view.min[0] + (x as f64 + 0.5) * px[0];
-        // Row 0 is the top of the image.
-        p[va] = view.max[1] - (y as f64 + 0.5) * px[1];
-        p
-    };
-    let topo = tree.topology();
-    let spec = *topo.spec();
-    let (box_lo, box_hi) = tree_box(tree)?;
-
-    // Per pixel: leaf key (level and voxel), liquid distance, solid distance.
-    let mut key = vec![u64::MAX; w * h];
-    let mut level = vec![u8::MAX; w * h];
-    let mut phi = vec![f32::INFINITY; w * h];
-    let mut solid = vec![f32::INFINITY; w * h];
-    key.par_chunks_mut(w)
-        .zip(level.par_chunks_mut(w))
-        .zip(phi.par_chunks_mut(w).zip(solid.par_chunks_mut(w)))
-        .enumerate()
-        .for_each(|(y, ((key, level), (phi, solid)))| {
-            let mut acc = liquid.and_then(|n| tree.accessor::<f32>(n).ok());
-            for x in 0..w {
-                let p = point(x, y);
-                let mut leaf_size = spec.h0;
-                // The accessor's location remembers the last tile per level (neighbouring
-                // pixels share tiles); the same leaf as the topology's.
-                let leaf = match acc.as_mut() {
-                    Some(a) => a.locate(p),
-                    None => topo.locate(p),
-                };
-                if let Some((tile, voxel)) = leaf {
-                    let g = topo.tile_origin_voxel(tile).unwrap_or(I64Vec3::ZERO)
-                        + crate::math::voxel_local(voxel as usize);
-                    level[x] = tile.level;
-                    key[x] = voxel_key(tile.level, g);
-                    leaf_size = spec.voxel_size(tile.level);
-                }
-                if let Some(a) = acc.as_mut() {
-                    // Within half a voxel of the domain's edge the interpolant would blend in
-                    // the background; hold the edge value instead (constant extrapolation).
-                    let half = DVec3::splat(0.5 * leaf_size);
-                    let q = p.clamp(box_lo + half, (box_hi - half).max(box_lo + half));
-                    phi[x] = match leaf {
-                        Some((tile, voxel)) if q == p => a.sample_linear_in(tile, voxel, q),
-                        _ => a.sample(q, Interp::Linear),
-                    };
-                }
-                solid[x] = solids.iter().map(|s| s(p)).fold(f64::INFINITY, f64::min) as f32;
-            }
-        });
-
+    let spec = *tree.topology().spec();
     let mut img = RgbImage::new(w as u32, h as u32);
     img.pixels
         .par_chunks_mut(w * 3)
@@ -256,6 +206,244 @@ pub fn render_slice(
             }
         });
     Ok(img)
+}
+
+/// What a slice's pixels show, row 0 at the top: the leaf voxel at the pixel's centre (level
+/// and voxel key, `u8::MAX`/`u64::MAX` outside the tree), the liquid's linear sample
+/// (`Accessor::sample` at the centre, clamped half a leaf voxel inside the tree's box) and
+/// the least solid distance (`INFINITY` where there is none).
+struct SliceFields {
+    w: usize,
+    h: usize,
+    /// Pixel size on the in-plane axes.
+    px: [f64; 2],
+    key: Vec<u64>,
+    level: Vec<u8>,
+    phi: Vec<f32>,
+    solid: Vec<f32>,
+}
+
+fn slice_fields(
+    tree: &TileTree,
+    view: &SliceView,
+    liquid: Option<&str>,
+    solids: &[SolidSdf<'_>],
+) -> Result<SliceFields, String> {
+    let height = view.validate()?;
+    if let Some(name) = liquid {
+        tree.accessor::<f32>(name).map_err(|e| e.to_string())?;
+    }
+    let (w, h) = (view.width as usize, height as usize);
+    let [ua, va] = plane_axes(view.axis);
+    let px = [
+        (view.max[0] - view.min[0]) / w as f64,
+        (view.max[1] - view.min[1]) / h as f64,
+    ];
+    let point = |x: usize, y: usize| {
+        let mut p = DVec3::ZERO;
+        p[view.axis] = view.position;
+        p[ua] = view.min[0] + (x as f64 + 0.5) * px[0];
+        // Row 0 is the top of the image.
+        p[va] = view.max[1] - (y as f64 + 0.5) * px[1];
+        p
+    };
+    let topo = tree.topology();
+    let spec = *topo.spec();
+    let (box_lo, box_hi) = tree_box(tree)?;
+
+    let mut key = vec![u64::MAX; w * h];
+    let mut level = vec![u8::MAX; w * h];
+    let mut phi = vec![f32::INFINITY; w * h];
+    let mut solid = vec![f32::INFINITY; w * h];
+    let channel = match liquid {
+        Some(n) => Some(tree.channel::<f32>(n).map_err(|e| e.to_string())?),
+        None => None,
+    };
+    // Bands of rows, so that the haloed tiles a band's pixels share are built once per band.
+    const BAND: usize = 8;
+    key.par_chunks_mut(w * BAND)
+        .zip(level.par_chunks_mut(w * BAND))
+        .zip(
+            phi.par_chunks_mut(w * BAND)
+                .zip(solid.par_chunks_mut(w * BAND)),
+        )
+        .enumerate()
+        .for_each(|(band, ((key, level), (phi, solid)))| {
+            let mut acc = channel.map(|c| Accessor::new(topo, c));
+            let mut halos = HaloCache::default();
+            let rows = key
+                .chunks_mut(w)
+                .zip(level.chunks_mut(w))
+                .zip(phi.chunks_mut(w).zip(solid.chunks_mut(w)));
+            for (r, ((key, level), (phi, solid))) in rows.enumerate() {
+                let y = band * BAND + r;
+                // Neighbouring pixels share leaf tiles (a finest tile spans tens of pixels): the
+                // last leaf tile found, without a descent from level 0 for the pixels inside it.
+                let mut last: Option<LastTile> = None;
+                for x in 0..w {
+                    let p = point(x, y);
+                    let f = spec.finest_coord(p);
+                    let cached = match (&last, f) {
+                        (Some(t), Some(f)) => t.leaf(topo, f),
+                        _ => None,
+                    };
+                    let leaf = match cached {
+                        Some(leaf) => Some(leaf),
+                        None => {
+                            // The accessor's location remembers the last tile per level; the same
+                            // leaf as the topology's.
+                            let leaf = match acc.as_mut() {
+                                Some(a) => a.locate(p),
+                                None => topo.locate(p),
+                            };
+                            last = leaf.map(|(tile, _)| LastTile::new(topo, tile));
+                            leaf
+                        }
+                    };
+                    let mut leaf_size = spec.h0;
+                    if let Some((tile, voxel)) = leaf {
+                        let g = topo.tile_origin_voxel(tile).unwrap_or(I64Vec3::ZERO)
+                            + crate::math::voxel_local(voxel as usize);
+                        level[x] = tile.level;
+                        key[x] = voxel_key(tile.level, g);
+                        leaf_size = spec.voxel_size(tile.level);
+                    }
+                    if let (Some(a), Some(ch)) = (acc.as_mut(), channel) {
+                        // Within half a voxel of the domain's edge the interpolant would blend in
+                        // the background; hold the edge value instead (constant extrapolation).
+                        let half = DVec3::splat(0.5 * leaf_size);
+                        let q = p.clamp(box_lo + half, (box_hi - half).max(box_lo + half));
+                        // The clamped point is in the cached tile too unless the tile lies on
+                        // the edge.
+                        let (fq, leaf_q) = if q == p {
+                            (f, leaf)
+                        } else {
+                            let fq = spec.finest_coord(q);
+                            let l = match (&last, fq) {
+                                (Some(t), Some(fq)) => t.leaf(topo, fq),
+                                _ => None,
+                            };
+                            (fq, l)
+                        };
+                        let from_halo = match (leaf_q, last.as_mut(), fq) {
+                            (Some((tile, voxel)), Some(t), Some(fq))
+                                if t.tile == tile && t.smooth(topo, voxel, ch.levels.len()) =>
+                            {
+                                let c = floor_div3_pow5(fq, t.shift);
+                                halos.get(topo, ch, tile).map(|halo| {
+                                    sample_linear_halo(&spec, halo, tile.level, t.origin, c, q)
+                                })
+                            }
+                            _ => None,
+                        };
+                        phi[x] = match (from_halo, leaf) {
+                            (Some(v), _) => v,
+                            (None, Some((tile, voxel))) if q == p => {
+                                a.sample_linear_in(tile, voxel, q)
+                            }
+                            _ => a.sample(q, Interp::Linear),
+                        };
+                    }
+                    solid[x] = solids.iter().map(|s| s(p)).fold(f64::INFINITY, f64::min) as f32;
+                }
+            }
+        });
+
+    Ok(SliceFields {
+        w,
+        h,
+        px,
+        key,
+        level,
+        phi,
+        solid,
+    })
+}
+
+/// The leaf tile of the last located pixel: its box in finest-level coordinates, so a pixel
+/// inside it and in an unrefined voxel has its leaf without a descent from level 0.
+struct LastTile {
+    tile: TileId,
+    /// Voxel coordinate of the tile's first voxel at its level.
+    origin: I64Vec3,
+    /// Finest-level coordinate of a level voxel = level coordinate · 5^shift.
+    shift: u32,
+}
+
+impl LastTile {
+    fn new(topo: &Topology, tile: TileId) -> Self {
+        Self {
+            tile,
+            origin: topo.levels[tile.level as usize].coords[tile.index as usize] * TILE,
+            shift: (MAX_LEVELS - 1 - tile.level as usize) as u32,
+        }
+    }
+
+    /// The leaf at finest coordinate `f` if it is a voxel of this tile, as `Topology::locate`
+    /// finds it; `None` elsewhere or where the voxel is refined.
+    fn leaf(&self, topo: &Topology, f: I64Vec3) -> Option<(TileId, u8)> {
+        let l = floor_div3_pow5(f, self.shift) - self.origin;
+        if l.min_element() < 0 || l.max_element() >= TILE {
+            return None;
+        }
+        let v = voxel_index(l.x, l.y, l.z) as u8;
+        let children = topo.levels[self.tile.level as usize].child_mask[self.tile.index as usize];
+        (children >> v & 1 == 0).then_some((self.tile, v))
+    }
+
+    /// Whether `voxel`'s linear samples are its tile's halo's (no refined 26-neighbour, the
+    /// channel stores the tile's level), as [`sample_linear_halo`] requires.
+    fn smooth(&self, topo: &Topology, voxel: u8, data_levels: usize) -> bool {
+        let finer = topo.levels[self.tile.level as usize].near_finer[self.tile.index as usize];
+        (self.tile.level as usize) < data_levels && finer >> voxel & 1 == 0
+    }
+}
+
+/// The liquid's haloed tiles of one band of rows, the last `HaloCache::SIZE` built, and
+/// the one found last (a band's row crosses its tiles in the same order as the row before).
+#[derive(Default)]
+struct HaloCache {
+    tiles: Vec<(TileId, Box<Halo<f32>>)>,
+    /// The evicted tile's storage, reused by the next build.
+    spare: Option<Box<Halo<f32>>>,
+    last: usize,
+    next: usize,
+}
+
+impl HaloCache {
+    const SIZE: usize = 64;
+
+    /// The haloed tile of `tile` (`None` if it cannot be built: the caller samples instead).
+    fn get(&mut self, topo: &Topology, ch: &Channel<f32>, tile: TileId) -> Option<&Halo<f32>> {
+        let found = match self.tiles.get(self.last) {
+            Some((t, _)) if *t == tile => Some(self.last),
+            _ => self.tiles.iter().position(|(t, _)| *t == tile),
+        };
+        let i = match found {
+            Some(i) => i,
+            None => {
+                let mut halo = self
+                    .spare
+                    .take()
+                    .unwrap_or_else(|| Box::new(Halo::new(0.0)));
+                if build_halo(topo, ch, tile, Interp::Linear, &mut halo).is_err() {
+                    self.spare = Some(halo);
+                    return None;
+                }
+                if self.tiles.len() < Self::SIZE {
+                    self.tiles.push((tile, halo));
+                    self.tiles.len() - 1
+                } else {
+                    let i = self.next;
+                    self.spare = Some(std::mem::replace(&mut self.tiles[i], (tile, halo)).1);
+                    self.next = (i + 1) % Self::SIZE;
+                    i
+                }
+            }
+        };
+        self.last = i;
+        Some(&self.tiles[i].1)
+    }
 }
 
 fn mix(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
@@ -328,6 +516,72 @@ mod tests {
             })
             .count();
         assert_eq!(white, 200, "the surface line has gaps");
+    }
+
+    /// The fields come from cached leaf tiles and haloed tiles; they must be what locating
+    /// and sampling every pixel on its own gives, bit for bit, across jumps, at the tree's
+    /// edge (the clamp) and with more tiles in a band than the halo cache holds.
+    #[test]
+    fn fields_are_each_pixels_own_location_and_sample() {
+        // Three level-0 tiles along x; around a ball two levels finer, and a slab at level 2
+        // across the whole width (75 level-2 tiles in a row).
+        let spec = TreeSpec::new(DVec3::ZERO, 1.0, 3).unwrap();
+        let roots = [0, 1, 2].map(|x| I64Vec3::new(x, 0, 0));
+        let centre = DVec3::new(6.2, 2.3, 2.4);
+        let mut tree = TileTree::build(spec, &roots, |v| {
+            let near_ball = (v.centre - centre).length() < 2.0;
+            let slab = (v.centre.y - 3.9).abs() < 0.3;
+            v.level < 2 && (near_ball || slab)
+        })
+        .unwrap();
+        assert!(tree.level_stats()[2].tiles > 75);
+        tree.add_channel(ChannelSpec::new(
+            "phi",
+            1.0f32,
+            Restriction::Mean,
+            Interp::Linear,
+        ))
+        .unwrap();
+        tree.fill(
+            |p| ((p - centre).length() - 1.3 + 0.2 * (3.0 * p.x).sin()) as f32,
+            "phi",
+        )
+        .unwrap();
+        let ball = |p: DVec3| (p - DVec3::new(1.0, 1.0, 2.4)).length() - 0.7;
+        let view = SliceView::covering(&tree, 2, 2.43, 611).unwrap();
+        let f = slice_fields(&tree, &view, Some("phi"), &[&ball]).unwrap();
+        let topo = tree.topology();
+        let (box_lo, box_hi) = tree_box(&tree).unwrap();
+        let mut acc = tree.accessor::<f32>("phi").unwrap();
+        let (mut edge, mut levels) = (0, [0usize; 3]);
+        for y in 0..f.h {
+            for x in 0..f.w {
+                let i = y * f.w + x;
+                let p = DVec3::new(
+                    view.min[0] + (x as f64 + 0.5) * f.px[0],
+                    view.max[1] - (y as f64 + 0.5) * f.px[1],
+                    view.position,
+                );
+                let (tile, voxel) = topo.locate(p).unwrap();
+                let g = topo.tile_origin_voxel(tile).unwrap()
+                    + crate::math::voxel_local(voxel as usize);
+                assert_eq!(f.level[i], tile.level, "pixel ({x}, {y})");
+                assert_eq!(f.key[i], voxel_key(tile.level, g), "pixel ({x}, {y})");
+                levels[tile.level as usize] += 1;
+                let half = DVec3::splat(0.5 * spec.voxel_size(tile.level));
+                let q = p.clamp(box_lo + half, box_hi - half);
+                edge += (q != p) as usize;
+                let want = acc.sample(q, Interp::Linear);
+                assert_eq!(
+                    f.phi[i].to_bits(),
+                    want.to_bits(),
+                    "pixel ({x}, {y}) at {p}: {} against {want}",
+                    f.phi[i]
+                );
+                assert_eq!(f.solid[i], ball(p) as f32);
+            }
+        }
+        assert!(edge > 0 && levels.iter().all(|&n| n > 0), "{edge} {levels:?}");
     }
 
     #[test]

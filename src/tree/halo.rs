@@ -380,6 +380,39 @@ impl<'a, T: Value> Accessor<'a, T> {
     }
 }
 
+/// `Accessor::sample(p, Interp::Linear)`, bit for bit, from the haloed tile `halo` of the leaf
+/// tile at `level` whose voxel origin is `origin`, where `c` is `p`'s voxel at that level:
+/// valid when that voxel is the leaf at `p`, none of its 26 neighbours is refined
+/// (`near_finer`), and the halo was built with `Interp::Linear` (its ghosts are the values
+/// `sample` prolongs). For many points per tile (a preview's pixels), where locating each
+/// point's stencil costs more than building the tile's halo once.
+pub(crate) fn sample_linear_halo<T: Value>(
+    spec: &super::TreeSpec,
+    halo: &Halo<T>,
+    level: u8,
+    origin: I64Vec3,
+    c: I64Vec3,
+    p: DVec3,
+) -> T {
+    // The same weights as `sample`'s linear branch, in the same order.
+    let g = (p - spec.origin) / spec.voxel_size(level);
+    let frac = (g - c.as_dvec3()).clamp(DVec3::ZERO, DVec3::ONE);
+    let (base, w) = linear_stencil(c - origin, frac);
+    let mut items = [(0.0f32, halo.values[0]); 8];
+    let mut n = 0;
+    for k in 0..2 {
+        for j in 0..2 {
+            for i in 0..2 {
+                let wt = (w[2][k] * w[1][j] * w[0][i]) as f32;
+                let q = base + I64Vec3::new(i as i64, j as i64, k as i64);
+                items[n] = (wt, halo.get(q.x as i32, q.y as i32, q.z as i32));
+                n += 1;
+            }
+        }
+    }
+    T::blend(&items)
+}
+
 /// The trilinear stencil of a point at fraction `frac` of voxel `c`: the lowest of the 2³
 /// voxel centres around it and the weights per axis.
 #[inline]

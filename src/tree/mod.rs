@@ -33,6 +33,7 @@ mod traverse;
 
 pub use build::{Action, RestructureStats, VoxelInfo};
 pub use channel::{AnyChannel, Block, Channel, ChannelSpec, Restriction, Value, ValueKind};
+pub(crate) use halo::sample_linear_halo;
 pub use halo::{build_halo, Accessor, Halo};
 pub use topology::{
     neighbor_slot, slot_offset, CoordHasher, Face, FaceNeighbor, Level, TileMap, TileSet, Topology,
