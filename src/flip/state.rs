@@ -406,7 +406,12 @@ fn roots(bounds: &Aabb, h0: f64) -> Result<Vec<I64Vec3>, FlipError> {
     Ok(out)
 }
 
+/// The Lipschitz bound of [`wall_distance`] (see [`ReseedOptions::solid_lipschitz`]).
+pub const WALLS_LIPSCHITZ: Option<f64> = Some(1.0);
+
 /// The wall distance of the box: negative outside the box (in the walls), positive inside.
+/// It is the exact Euclidean distance to the box's surface, so it changes by at most its
+/// path length ([`WALLS_LIPSCHITZ`]).
 pub fn wall_distance(bounds: &Aabb, p: DVec3) -> f64 {
     -bounds.signed_distance(p)
 }
@@ -705,6 +710,7 @@ impl LiquidState {
         let fill_opts = ReseedOptions {
             min: params.reseed.target,
             max: u32::MAX,
+            solid_lipschitz: WALLS_LIPSCHITZ,
             ..params.reseed
         };
         if !fill.is_empty() {
@@ -842,13 +848,14 @@ impl LiquidState {
         old_topo: &Topology,
         inset: f64,
         solids: &[Sdf<'_>],
+        lipschitz: Option<f64>,
     ) -> Result<crate::particles::ReseedStats, FlipError> {
         let topo = self.tree.topology();
         self.particles
             .reblock(topo)
             .map_err(|e| FlipError::stage("reblock", e))?;
         self.velocity = resample(old_topo, &self.velocity, topo)?;
-        self.reseed(inset, solids, FREE_SURFACE)
+        self.reseed(inset, solids, lipschitz, FREE_SURFACE)
     }
 
     /// Keeps the pressure of a projection in [`PRESSURE`] for the next step's initial guess.
@@ -929,10 +936,13 @@ impl LiquidState {
         Ok(())
     }
 
+    /// `lipschitz`: see [`ReseedOptions::solid_lipschitz`] (`Some(1.0)` when `solids` are
+    /// the walls and analytic colliders).
     pub(super) fn reseed(
         &mut self,
         inset: f64,
         solids: &[Sdf<'_>],
+        lipschitz: Option<f64>,
         channel: &str,
     ) -> Result<crate::particles::ReseedStats, FlipError> {
         // The free surface, not the liquid clipped to the box: a voxel at a wall is as deep
@@ -948,7 +958,10 @@ impl LiquidState {
             &self.velocity,
             &liquid,
             solids,
-            &self.params.reseed,
+            &ReseedOptions {
+                solid_lipschitz: lipschitz,
+                ..self.params.reseed
+            },
         )
         .map_err(|e| FlipError::stage("reseed", e))
     }
@@ -992,7 +1005,7 @@ impl LiquidState {
                 break;
             }
             changed += 1;
-            self.refit(&old, 0.0, &solids)?;
+            self.refit(&old, 0.0, &solids, WALLS_LIPSCHITZ)?;
         }
         if changed > 0 {
             self.tree.fill(|p| walls(p) as f32, SOLID)?;

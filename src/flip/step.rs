@@ -22,7 +22,7 @@ const SPRAY_DISTANCE: f32 = 1.0;
 use super::state::{
     collider_channel, ensure_collider_channel, surface, volume_expansion, wall_distance,
     with_colliders, FrameReport, LiquidState, StageTimes, TransferKind, COLLIDER, EXPANSION,
-    FREE_SURFACE, LIQUID, PRESSURE, SOLID,
+    FREE_SURFACE, LIQUID, PRESSURE, SOLID, WALLS_LIPSCHITZ,
 };
 use super::FlipError;
 use crate::levelset::{Collider, Primitive};
@@ -257,23 +257,27 @@ impl LiquidState {
         };
         let solid_fn = |p: DVec3| solids.distance(p);
         let solid_sdf: [Sdf<'_>; 1] = [&solid_fn];
+        // The walls and the analytic colliders are exact distances (1-Lipschitz, and so is
+        // their minimum): a particle far from them skips the collider test in advection, a
+        // voxel far from them the per-candidate test in reseeding. A mesh's sign is its
+        // winding number, which an open mesh may flip away from the surface.
+        let lipschitz = if effects
+            .colliders
+            .iter()
+            .all(|c| !matches!(c.shape, Primitive::Mesh(_)))
+        {
+            WALLS_LIPSCHITZ
+        } else {
+            None
+        };
         let params = self.params.clone();
 
         // Advect through the last step's velocity; the largest displacement grows the
         // refinement band below.
         let speed = max_face_speed(self.tree.topology(), &self.velocity)
             .map_err(|e| FlipError::stage("advect", e))?;
-        // The walls and the analytic colliders are exact distances (1-Lipschitz, and so is
-        // their minimum): a particle far from them skips the collider test. A mesh's sign is
-        // its winding number, which an open mesh may flip away from the surface.
         let mut advect_opts = params.advect;
-        if effects
-            .colliders
-            .iter()
-            .all(|c| !matches!(c.shape, Primitive::Mesh(_)))
-        {
-            advect_opts.sdf_lipschitz = Some(1.0);
-        }
+        advect_opts.sdf_lipschitz = lipschitz;
         let a = timed(&mut times.advect, || {
             advect(
                 &mut self.particles,
@@ -327,9 +331,9 @@ impl LiquidState {
         times.refine += t0.elapsed().as_secs_f64();
         let t0 = Instant::now();
         let rs = if r.refined + r.coarsened + r.graded > 0 {
-            self.refit(&old_topo, slack, &solid_sdf)?
+            self.refit(&old_topo, slack, &solid_sdf, lipschitz)?
         } else {
-            self.reseed(slack, &solid_sdf, FREE_SURFACE)?
+            self.reseed(slack, &solid_sdf, lipschitz, FREE_SURFACE)?
         };
         drop(old_topo);
         report.added += rs.added;
@@ -339,7 +343,7 @@ impl LiquidState {
         // Emit: fill the emitters' voxels and set the velocity inside them.
         if !effects.emitters.is_empty() {
             let t0 = Instant::now();
-            self.emit(effects.emitters, t1, &solid_sdf, report)?;
+            self.emit(effects.emitters, t1, &solid_sdf, lipschitz, report)?;
             self.counters.emissions += 1;
             times.emit += t0.elapsed().as_secs_f64();
         }
@@ -532,7 +536,7 @@ impl LiquidState {
         // spray step after step.
         self.velocity = u;
         let t0 = Instant::now();
-        let rs = self.reseed(h_of(&self.tree), &solid_sdf, FREE_SURFACE)?;
+        let rs = self.reseed(h_of(&self.tree), &solid_sdf, lipschitz, FREE_SURFACE)?;
         report.added += rs.added;
         report.deleted += rs.deleted;
         times.reseed += t0.elapsed().as_secs_f64();
@@ -580,12 +584,14 @@ impl LiquidState {
         emitters: &[Emitter],
         t: f64,
         solids: &[Sdf<'_>],
+        lipschitz: Option<f64>,
         report: &mut FrameReport,
     ) -> Result<(), FlipError> {
         let topo = self.tree.topology();
         let fill = ReseedOptions {
             min: self.params.reseed.target,
             max: u32::MAX,
+            solid_lipschitz: lipschitz,
             ..self.params.reseed
         };
         for e in emitters {

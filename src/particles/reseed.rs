@@ -48,6 +48,13 @@ pub struct ReseedOptions {
     /// Candidate positions tried per new particle in one sub-cell before that sub-cell counts
     /// as full (candidates outside the liquid or inside a solid are rejected).
     pub attempts: u32,
+    /// A bound on how fast every solid's SDF changes per unit length (1 for exact distances,
+    /// as for [`super::AdvectOptions::sdf_lipschitz`]). With it, a voxel whose centre is
+    /// farther from a solid's surface than this bound times the half-diagonal is known to lie
+    /// wholly outside the solids (its candidates skip the solid test, which would pass them)
+    /// or wholly inside one (its sub-cells are given up without drawing candidates): the same
+    /// particles and statistics, fewer SDF evaluations. `None`: every candidate is tested.
+    pub solid_lipschitz: Option<f64>,
 }
 
 impl Default for ReseedOptions {
@@ -58,6 +65,7 @@ impl Default for ReseedOptions {
             max: 16,
             seed: 0x5eed,
             attempts: 4,
+            solid_lipschitz: None,
         }
     }
 }
@@ -125,6 +133,17 @@ struct TilePlan {
 
 const NEW: u32 = 1 << 31;
 
+/// What the solids' distance at a voxel's centre proves about the whole voxel.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Solid {
+    /// Outside every solid.
+    Clear,
+    /// Inside a solid.
+    Buried,
+    /// Undecided: each candidate is tested.
+    Test,
+}
+
 fn subcell(p: DVec3, centre: DVec3) -> usize {
     (p.x >= centre.x) as usize
         | ((p.y >= centre.y) as usize) << 1
@@ -158,6 +177,11 @@ pub fn reseed(
     }
     if opts.attempts == 0 {
         return Err(bad("attempts", "must be at least 1".into()));
+    }
+    if let Some(l) = opts.solid_lipschitz {
+        if !(l.is_finite() && l > 0.0) {
+            return Err(bad("solid_lipschitz", format!("must be > 0, got {l}")));
+        }
     }
     let b = particles.blocking_for(topo)?.clone();
     let field = FaceField::new(topo, velocity)?;
@@ -248,8 +272,36 @@ pub fn reseed(
                         let mut full = [false; 8];
                         let mut rng = Rng::new(opts.seed, id.level, g);
                         let lo = centre - DVec3::splat(0.5 * h);
+                        // Every candidate lies in the voxel, within the half-diagonal of the
+                        // centre: a solid's distance there differs from the centre's by at
+                        // most the Lipschitz bound times that (plus a slack far above the
+                        // rounding of the distances).
+                        let solid = match opts.solid_lipschitz {
+                            Some(l) if !solids.is_empty() => {
+                                let reach = l * (0.5 * 3f64.sqrt() * h) + 1e-6 * h;
+                                let mut clear = true;
+                                let mut buried = false;
+                                for sdf in solids {
+                                    let d = sdf(centre);
+                                    clear &= d > reach;
+                                    buried |= d < -reach;
+                                }
+                                if buried {
+                                    Solid::Buried
+                                } else if clear {
+                                    Solid::Clear
+                                } else {
+                                    Solid::Test
+                                }
+                            }
+                            _ => Solid::Test,
+                        };
+                        if solid == Solid::Buried {
+                            // Every candidate of every sub-cell would be rejected.
+                            plan.stats.rejected_subcells += 8;
+                        }
                         let mut added = 0;
-                        while n + added < target {
+                        while solid != Solid::Buried && n + added < target {
                             let Some(s) =
                                 (0..8).filter(|&s| !full[s]).min_by_key(|&s| (count[s], s))
                             else {
@@ -271,7 +323,8 @@ pub fn reseed(
                                 // voxels past the walls that the mirrored level set calls
                                 // liquid (tens of thousands of sub-cells a step).
                                 let accepted = inside
-                                    && solids.iter().all(|sdf| sdf(x) >= 0.0)
+                                    && (solid == Solid::Clear
+                                        || solids.iter().all(|sdf| sdf(x) >= 0.0))
                                     && match (liquid, acc.as_mut()) {
                                         (Liquid::Everywhere, _) => true,
                                         (Liquid::Sdf(f), _) => f(x) < 0.0,
