@@ -72,6 +72,8 @@ pub fn floor_div3_pow5(a: I64Vec3, k: u32) -> I64Vec3 {
         4 => floor_div3(a, 625),
         5 => floor_div3(a, 3125),
         6 => floor_div3(a, 15625),
+        7 => floor_div3(a, 78125),
+        8 => floor_div3(a, 390625),
         _ => floor_div3(a, pow5(k)),
     }
 }

@@ -14,8 +14,8 @@
 use super::reblock::{floor_i64, Locator};
 use super::ParticleError;
 use crate::math::{
-    div_by, exact_inverse, floor_div, floor_div3, pow5, prolongation_weights, DVec3, I64Vec3,
-    Interp, TILE,
+    div_by, exact_inverse, floor_div, floor_div3, floor_div3_pow5, prolongation_weights, DVec3,
+    I64Vec3, Interp, TILE,
 };
 use crate::tree::face::{face_index, FaceChannel};
 use crate::tree::{TileId, Topology, MAX_LEVELS, NONE};
@@ -93,6 +93,56 @@ pub struct FaceSampler<'a> {
     tiles: [[(I64Vec3, u32); 8]; MAX_LEVELS],
 }
 
+/// The coarser faces around one parent voxel (see [`FaceSampler::face_value_memo`]), for one
+/// field: level-`level` faces of component `axis` at `centre + (i − 1, j − 1, k − 1)`,
+/// slot `k·9 + j·3 + i`, computed on first use.
+pub(crate) struct CoarseFaces {
+    level: u8,
+    axis: usize,
+    centre: I64Vec3,
+    vals: [f64; 27],
+    filled: u32,
+}
+
+impl CoarseFaces {
+    pub(crate) const EMPTY: Self = Self {
+        level: 0,
+        axis: 0,
+        centre: I64Vec3::MAX,
+        vals: [0.0; 27],
+        filled: 0,
+    };
+
+    #[inline]
+    fn get(
+        &mut self,
+        s: &mut FaceSampler<'_>,
+        level: u8,
+        axis: usize,
+        centre: I64Vec3,
+        slot: usize,
+    ) -> f64 {
+        if (self.level, self.axis, self.centre) != (level, axis, centre) {
+            *self = Self {
+                level,
+                axis,
+                centre,
+                ..Self::EMPTY
+            };
+        }
+        if self.filled >> slot & 1 == 0 {
+            let o = I64Vec3::new(
+                slot as i64 % 3 - 1,
+                slot as i64 / 3 % 3 - 1,
+                slot as i64 / 9 - 1,
+            );
+            self.vals[slot] = s.face_value(level, axis, centre + o);
+            self.filled |= 1 << slot;
+        }
+        self.vals[slot]
+    }
+}
+
 /// The lower corner of the 8 faces of component `axis` around `x` (level-voxel units; faces
 /// of axis `axis` sit at integer coordinates along it and at half voxels across it) and the
 /// fractions of `x` between them: the one staggered lattice both samplers read.
@@ -129,6 +179,21 @@ impl FaceSampler<'_> {
     /// The level-`level` face field (see the module docs) at the lower face along `axis` of
     /// voxel `g`.
     pub fn face_value(&mut self, level: u8, axis: usize, g: I64Vec3) -> f64 {
+        self.face_value_memo(level, axis, g, None)
+    }
+
+    /// [`Self::face_value`], with the coarser faces an interpolated face reads kept in `memo`:
+    /// the faces of one missing tile all interpolate from the at most 3×3×3 coarser faces
+    /// around the tile's parent voxel (the tile's coordinate), 4 to 8 of them per face; a
+    /// remembered value is the one the call would return, summed in the same order, so the
+    /// result has the same bits.
+    pub(crate) fn face_value_memo(
+        &mut self,
+        level: u8,
+        axis: usize,
+        g: I64Vec3,
+        mut memo: Option<&mut CoarseFaces>,
+    ) -> f64 {
         if level >= self.field.topo.num_levels() {
             return 0.0;
         }
@@ -151,14 +216,15 @@ impl FaceSampler<'_> {
             return 0.0;
         }
         // Outside the level-0 tiles on both sides: the background, without descending the
-        // 8^level prolongation stencils that would all end there.
-        let p5 = pow5(level as u32);
+        // 8^level prolongation stencils that would all end there. The level-0 tile of a
+        // level-l voxel is its coordinate divided by 5^(l+1) (nested floors are one floor):
+        // divisions by constants, where dividing by 5^l and then by 5 took six divisions by
+        // a run-time value per face at a resolution jump.
+        let k = level as u32 + 1;
         let mut below = g;
         below[axis] -= 1;
-        if self.tile(0, floor_div3(floor_div3(g, p5), TILE)).is_none()
-            && self
-                .tile(0, floor_div3(floor_div3(below, p5), TILE))
-                .is_none()
+        if self.tile(0, floor_div3_pow5(g, k)).is_none()
+            && self.tile(0, floor_div3_pow5(below, k)).is_none()
         {
             return 0.0;
         }
@@ -188,7 +254,11 @@ impl FaceSampler<'_> {
                         continue;
                     }
                     let q = tc + I64Vec3::new(i as i64 - 1, j as i64 - 1, k as i64 - 1);
-                    acc += wx * wy * wz * self.face_value(level - 1, axis, q);
+                    let v = match memo.as_deref_mut() {
+                        Some(m) => m.get(self, level - 1, axis, tc, k * 9 + j * 3 + i),
+                        None => self.face_value(level - 1, axis, q),
+                    };
+                    acc += wx * wy * wz * v;
                 }
             }
         }
@@ -407,6 +477,8 @@ pub(crate) struct TileCache {
     /// Per voxel of the box: bit 1, a point located in it samples this level if bit 2 of its
     /// own voxel holds (a tile of this level lies in the point's stencil).
     raw: Vec<u8>,
+    /// Scratch of the erosion that turns `raw` into `ok` (kept between fills).
+    erosion: [Vec<u8>; 2],
     origin: DVec3,
     h: f64,
     /// [`exact_inverse`] of `h`.
@@ -423,6 +495,7 @@ impl TileCache {
             vals: Vec::new(),
             ok: Vec::new(),
             raw: Vec::new(),
+            erosion: [Vec::new(), Vec::new()],
             origin: DVec3::ZERO,
             h: 1.0,
             inv_h: Some(1.0),
@@ -471,6 +544,8 @@ impl TileCache {
         for (f, s) in list.iter_mut().flatten().enumerate() {
             let blocks = s.field.faces.level(id.level);
             for axis in 0..3 {
+                // One memo per missing neighbour tile, of this field and axis.
+                let mut memos = [CoarseFaces::EMPTY; 27];
                 let out = &mut self.vals[(f * 3 + axis) * n3..(f * 3 + axis + 1) * n3];
                 for z in 0..n {
                     let cz = z - r;
@@ -489,11 +564,18 @@ impl TileCache {
                                     *o = blk[face_index(axis, cx - dx * TILE, ly, lz)] as f64;
                                 }
                             } else {
+                                let memo = &mut memos
+                                    [crate::tree::neighbor_slot(I64Vec3::new(dx, dy, dz))];
                                 for (o, cx) in cells.iter_mut().zip(x0..) {
                                     // Interpolated coarse values are not f32: keep all their
                                     // bits.
                                     let c = I64Vec3::new(cx, cy, cz);
-                                    *o = s.face_value(id.level, axis, tile_origin + c);
+                                    *o = s.face_value_memo(
+                                        id.level,
+                                        axis,
+                                        tile_origin + c,
+                                        Some(memo),
+                                    );
                                 }
                             }
                         }
@@ -573,16 +655,29 @@ impl TileCache {
         // The 3×3×3 erosion of HERE, one axis at a time (x, then y, then z), then STENCIL.
         let nvu = nv as usize;
         let at = |x: usize, y: usize, z: usize| (z * nvu + y) * nvu + x;
-        let mut er: Vec<u8> = self.raw.iter().map(|&b| b & HERE).collect();
-        for (step, len) in [(1, nvu), (nvu, nvu), (nvu * nvu, nvu)] {
-            let prev = er.clone();
-            for (i, e) in er.iter_mut().enumerate() {
-                let k = i / step % len;
-                *e = if k == 0 || k + 1 == len {
-                    0
-                } else {
-                    prev[i - step] & prev[i] & prev[i + step]
-                };
+        // The coordinate along the pass's axis comes from the loop counters: dividing the
+        // flat index by the axis's stride took a division per voxel and pass, most of the
+        // set-up's time.
+        let mut er = std::mem::take(&mut self.erosion[0]);
+        let mut prev = std::mem::take(&mut self.erosion[1]);
+        er.clear();
+        er.extend(self.raw.iter().map(|&b| b & HERE));
+        for (axis, step) in [1, nvu, nvu * nvu].into_iter().enumerate() {
+            std::mem::swap(&mut er, &mut prev);
+            er.resize(prev.len(), 0);
+            let mut i = 0;
+            for z in 0..nvu {
+                for y in 0..nvu {
+                    for x in 0..nvu {
+                        let k = [x, y, z][axis];
+                        er[i] = if k == 0 || k + 1 == nvu {
+                            0
+                        } else {
+                            prev[i - step] & prev[i] & prev[i + step]
+                        };
+                        i += 1;
+                    }
+                }
             }
         }
         self.ok.clear();
@@ -595,6 +690,7 @@ impl TileCache {
                 }
             }
         }
+        self.erosion = [er, prev];
     }
 
     /// Position `p` in the level's voxel units, as [`FaceSampler`] computes it.
