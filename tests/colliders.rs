@@ -95,6 +95,60 @@ fn transforms_keep_distances_exact() {
     }
 }
 
+/// The analytic primitives claim the Lipschitz bound 1 (advection and reseeding skip their
+/// tests on it), moved, rotated and scaled: no pair of points has a larger distance change.
+#[test]
+fn analytic_distances_are_one_lipschitz() {
+    let motion = Motion {
+        base: Transform {
+            translation: DVec3::new(0.2, -0.1, 0.3),
+            rotation: DQuat::from_axis_angle(DVec3::new(-1.0, 0.5, 2.0).normalize(), 0.7),
+            scale: 1.3,
+        },
+        velocity: DVec3::new(0.5, 0.0, -0.2),
+        angular_velocity: DVec3::new(0.0, 2.0, 1.0),
+        scale_rate: 0.4,
+    };
+    let shapes = [
+        Primitive::Sphere { radius: 0.7 },
+        Primitive::Box {
+            half: DVec3::new(0.5, 0.3, 0.8),
+        },
+        Primitive::Capsule {
+            half_height: 0.6,
+            radius: 0.25,
+        },
+        Primitive::Cylinder {
+            half_height: 0.4,
+            radius: 0.5,
+        },
+        Primitive::Torus {
+            major: 0.9,
+            minor: 0.2,
+        },
+        Primitive::Plane {
+            normal: DVec3::new(0.3, 2.0, -1.0),
+        },
+    ];
+    let pts = points();
+    for shape in shapes {
+        let c = Collider { shape, motion };
+        assert_eq!(c.lipschitz(), Some(1.0), "{:?}", c.shape);
+        let mut worst = 0f64;
+        for (i, &p) in pts.iter().enumerate() {
+            // Near pairs (a voxel apart) and far ones.
+            for q in [
+                p + DVec3::new(0.01, -0.02, 0.015),
+                pts[(i * 7 + 3) % pts.len()],
+            ] {
+                let ratio = (c.distance(p, 0.7) - c.distance(q, 0.7)).abs() / (p - q).length();
+                worst = worst.max(ratio);
+            }
+        }
+        assert!(worst <= 1.0 + 1e-9, "{:?}: {worst}", c.shape);
+    }
+}
+
 #[test]
 fn rotating_collider_velocity_is_omega_cross_r() {
     let omega = DVec3::new(0.2, 1.5, -0.4);

@@ -184,6 +184,9 @@ fn cube_with_a_hole_still_has_an_inside() {
         "{wrong} wrong signs"
     );
     assert!(worst_far_side < 1e-6, "{worst_far_side}");
+    // The sign may flip away from the surface: no Lipschitz bound, so advection and
+    // reseeding never skip a mesh's distance test on one.
+    assert_eq!(c.lipschitz(), None);
 }
 
 #[test]

@@ -117,6 +117,107 @@ fn reblock_puts_every_particle_in_its_leaf_and_is_deterministic() {
     assert_eq!(&q, p);
 }
 
+/// With exact distances, the solid test at each voxel's centre decides whole voxels only
+/// where it proves the answer: reseeding with `solid_lipschitz` gives the particles and
+/// statistics of the per-candidate tests, with far fewer distance evaluations, and no
+/// particle is born inside a solid (walls and spheres cut voxels of every level at every
+/// angle, some just at a corner).
+#[test]
+fn reseed_solid_skip_gives_the_tested_particles() {
+    use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
+    let t = tree();
+    let topo = t.topology();
+    let u = FaceChannel::new("u", topo, 0.0);
+    let walls = floe::math::Aabb::new(DVec3::splat(0.7), DVec3::new(4.3, 4.1, 4.37));
+    let mut balls = Vec::new();
+    for k in 0..4 {
+        for j in 0..4 {
+            for i in 0..4 {
+                let c = DVec3::new(
+                    0.9 + 1.13 * i as f64,
+                    0.8 + 1.07 * j as f64,
+                    1.1 + 0.97 * k as f64,
+                );
+                balls.push((c, 0.12 + 0.05 * ((i + 2 * j + 3 * k) % 5) as f64));
+            }
+        }
+    }
+    let evals = AtomicUsize::new(0);
+    let wall = |x: DVec3| {
+        evals.fetch_add(1, Relaxed);
+        -walls.signed_distance(x)
+    };
+    let ball = |x: DVec3| {
+        evals.fetch_add(1, Relaxed);
+        balls
+            .iter()
+            .map(|&(c, r)| (x - c).length() - r)
+            .fold(f64::INFINITY, f64::min)
+    };
+    let run = |lipschitz| {
+        let mut p = Particles::new();
+        p.reblock(topo).unwrap();
+        evals.store(0, Relaxed);
+        let opts = ReseedOptions {
+            solid_lipschitz: lipschitz,
+            ..ReseedOptions::default()
+        };
+        let s = reseed(
+            &mut p,
+            topo,
+            &u,
+            &Liquid::Everywhere,
+            &[&wall, &ball],
+            &opts,
+        )
+        .unwrap();
+        (p, s, evals.load(Relaxed))
+    };
+    let (tested, stats, all) = run(None);
+    let (skipped, stats2, few) = run(Some(1.0));
+    assert!(
+        stats.added > 1000 && stats.rejected_subcells > 500,
+        "{stats:?}"
+    );
+    assert_eq!(stats, stats2);
+    assert_eq!(tested, skipped, "the skip changed the particles");
+    assert!(
+        few * 3 < all,
+        "{few} distance evaluations with the skip, {all} without"
+    );
+    for x in skipped.positions() {
+        let x = x.as_dvec3();
+        assert!(
+            wall(x) >= 0.0 && ball(x) >= 0.0,
+            "a particle inside a solid at {x}"
+        );
+    }
+    // A bound claimed for a distance that changes faster than it is wrong: the skip then
+    // differs (a solid three times as steep, its zero set unchanged).
+    let steep = |x: DVec3| 3.0 * ball(x);
+    let wrong = ReseedOptions {
+        solid_lipschitz: Some(1.0),
+        ..ReseedOptions::default()
+    };
+    let mut p = Particles::new();
+    p.reblock(topo).unwrap();
+    reseed(
+        &mut p,
+        topo,
+        &u,
+        &Liquid::Everywhere,
+        &[&wall, &steep],
+        &wrong,
+    )
+    .unwrap();
+    assert_ne!(p, tested);
+    let bad = ReseedOptions {
+        solid_lipschitz: Some(0.0),
+        ..ReseedOptions::default()
+    };
+    assert!(reseed(&mut p, topo, &u, &Liquid::Everywhere, &[&wall], &bad).is_err());
+}
+
 #[test]
 fn reseed_and_delete_keep_counts_in_band_at_every_level_only_in_liquid() {
     let t = tree();

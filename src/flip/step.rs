@@ -25,7 +25,7 @@ use super::state::{
     FREE_SURFACE, LIQUID, PRESSURE, SOLID, WALLS_LIPSCHITZ,
 };
 use super::FlipError;
-use crate::levelset::{Collider, Primitive};
+use crate::levelset::Collider;
 use crate::math::{Aabb, DVec3, Vec3, TILE};
 use crate::particles::{
     advect, g2p_with_pic, max_face_speed, p2g, reseed, Liquid, ReseedOptions, Sdf, Transfer,
@@ -259,17 +259,14 @@ impl LiquidState {
         let solid_sdf: [Sdf<'_>; 1] = [&solid_fn];
         // The walls and the analytic colliders are exact distances (1-Lipschitz, and so is
         // their minimum): a particle far from them skips the collider test in advection, a
-        // voxel far from them the per-candidate test in reseeding. A mesh's sign is its
-        // winding number, which an open mesh may flip away from the surface.
-        let lipschitz = if effects
-            .colliders
-            .iter()
-            .all(|c| !matches!(c.shape, Primitive::Mesh(_)))
-        {
-            WALLS_LIPSCHITZ
-        } else {
-            None
-        };
+        // voxel far from them the per-candidate test in reseeding. A mesh has no bound
+        // (`Collider::lipschitz`), and then neither has the minimum.
+        let lipschitz = WALLS_LIPSCHITZ.and_then(|walls| {
+            effects
+                .colliders
+                .iter()
+                .try_fold(walls, |l, c| Some(l.max(c.lipschitz()?)))
+        });
         let params = self.params.clone();
 
         // Advect through the last step's velocity; the largest displacement grows the

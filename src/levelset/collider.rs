@@ -207,6 +207,17 @@ impl Collider {
         let tr = self.motion.at(t);
         tr.scale * self.shape.distance(tr.to_local(p))
     }
+    /// A bound on how fast [`Self::distance`] changes per unit length: 1 for the analytic
+    /// primitives (exact Euclidean distances, and rigid motion with uniform scale keeps them
+    /// exact); `None` for a mesh, whose sign is its winding number, which an open mesh may
+    /// flip away from the surface. Tests that skip the distance where a bound proves the
+    /// answer (advection, reseeding) need it.
+    pub fn lipschitz(&self) -> Option<f64> {
+        match self.shape {
+            Primitive::Mesh(_) => None,
+            _ => Some(1.0),
+        }
+    }
     /// Whether the collider's surface at time `t` comes within distance `r` of world point
     /// `p`. For a mesh this stops at the first triangle in reach and skips the sign.
     pub fn surface_within(&self, p: DVec3, t: f64, r: f64) -> bool {
