@@ -630,10 +630,11 @@ impl LiquidState {
         // The union's distance is exact outside the shapes and a bound inside where two
         // overlap, which is all refinement and seeding read (the surface is rebuilt from the
         // particles below).
+        let placed: Vec<_> = fill.iter().map(|f| f.at(0.0)).collect();
         let shape = |p: DVec3| -> f64 {
-            let d = fill
+            let d = placed
                 .iter()
-                .fold(f64::INFINITY, |d, f| d.min(f.distance(p, 0.0)));
+                .fold(f64::INFINITY, |d, f| d.min(f.distance(p)));
             if d.is_finite() {
                 d.max(-wall_distance(&b, p))
             } else {
@@ -654,7 +655,8 @@ impl LiquidState {
         // whose surface would otherwise be the only zero crossing of the level.
         let continued = |tree: &mut TileTree, f: &(dyn Fn(DVec3) -> f64 + Sync)| {
             tree.fill(|p| f(p) as f32, FREE_SURFACE)?;
-            tree.fill(|p| f(p) as f32, LIQUID)?;
+            // The same values: a copy, not a second evaluation of the shapes.
+            merge_into(tree, FREE_SURFACE, LIQUID, |x, y| *x = y)?;
             mirror_through_walls(tree, FREE_SURFACE, &b)
                 .and_then(|()| redistance(tree, FREE_SURFACE, &narrow_band(&params)).map(|_| ()))
                 .map_err(|e| FlipError::stage("source", e))?;
@@ -676,8 +678,8 @@ impl LiquidState {
                         Restriction::Mean,
                         Interp::Linear,
                     ))?;
-                    for f in &fill {
-                        continued(tree, &|p| f.distance(p, 0.0).max(-wall_distance(&b, p)))?;
+                    for f in &placed {
+                        continued(tree, &|p| f.distance(p).max(-wall_distance(&b, p)))?;
                         merge_into(tree, FREE_SURFACE, UNION, |x, y| *x = x.min(y))?;
                     }
                     merge_into(tree, UNION, FREE_SURFACE, |x, y| *x = y)?;

@@ -25,7 +25,7 @@ use super::state::{
     FREE_SURFACE, LIQUID, PRESSURE, SOLID, WALLS_LIPSCHITZ,
 };
 use super::FlipError;
-use crate::levelset::Collider;
+use crate::levelset::{Collider, Placed};
 use crate::math::{Aabb, DVec3, Vec3, TILE};
 use crate::particles::{
     advect, g2p_with_pic, max_face_speed, p2g, reseed, Liquid, ReseedOptions, Sdf, Transfer,
@@ -69,20 +69,18 @@ pub struct Effects<'a> {
     pub refine: Option<&'a dyn VoxelVote>,
 }
 
-/// The solids of a step at time `t`: the walls and the colliders, as one signed distance.
+/// The solids of a step at one time: the walls and the colliders placed at that time, as one
+/// signed distance.
 struct Solids<'a> {
     bounds: Aabb,
-    colliders: &'a [Collider],
-    t: f64,
+    colliders: Vec<Placed<'a>>,
 }
 
 impl Solids<'_> {
     fn distance(&self, p: DVec3) -> f64 {
         self.colliders
             .iter()
-            .fold(wall_distance(&self.bounds, p), |d, c| {
-                d.min(c.distance(p, self.t))
-            })
+            .fold(wall_distance(&self.bounds, p), |d, c| d.min(c.distance(p)))
     }
 }
 
@@ -252,8 +250,7 @@ impl LiquidState {
         let t1 = self.time + dt;
         let solids = Solids {
             bounds: self.bounds,
-            colliders: effects.colliders,
-            t: t1,
+            colliders: effects.colliders.iter().map(|c| c.at(t1)).collect(),
         };
         let solid_fn = |p: DVec3| solids.distance(p);
         let solid_sdf: [Sdf<'_>; 1] = [&solid_fn];
@@ -290,10 +287,11 @@ impl LiquidState {
 
         // Kill: a non-finite position is dropped by the re-block.
         if !effects.kill.is_empty() {
+            let kill: Vec<Placed<'_>> = effects.kill.iter().map(|k| k.at(t1)).collect();
             timed(&mut times.emit, || {
                 self.particles.positions_mut().par_iter_mut().for_each(|p| {
                     let x = p.as_dvec3();
-                    if effects.kill.iter().any(|k| k.distance(x, t1) < 0.0) {
+                    if kill.iter().any(|k| k.distance(x) < 0.0) {
                         *p = Vec3::NAN;
                     }
                 })
@@ -570,7 +568,8 @@ impl LiquidState {
         for (i, c) in colliders.iter().enumerate() {
             let name = collider_channel(i);
             if bands.iter().any(|b| b.channel == name) {
-                self.tree.fill(|p| c.distance(p, t) as f32, &name)?;
+                let c = c.at(t);
+                self.tree.fill(|p| c.distance(p) as f32, &name)?;
             }
         }
         Ok(())
@@ -595,7 +594,8 @@ impl LiquidState {
             let v = e.velocity;
             let mut field = FaceChannel::new("emit", topo, 0.0);
             field.fill(topo, |axis, _| v[axis] as f32);
-            let shape = |p: DVec3| e.shape.distance(p, t);
+            let placed = e.shape.at(t);
+            let shape = |p: DVec3| placed.distance(p);
             let rs = reseed(
                 &mut self.particles,
                 topo,
@@ -649,6 +649,7 @@ fn collider_velocity(
     let topo = tree.topology();
     let spec = *topo.spec();
     let solid = tree.channel::<f32>(SOLID)?;
+    let placed: Vec<Placed<'_>> = colliders.iter().map(|c| c.at(t)).collect();
     let mut u = FaceChannel::new("collider_velocity", topo, 0.0);
     for l in 0..topo.num_levels() {
         let h = spec.voxel_size(l);
@@ -666,8 +667,8 @@ fn collider_velocity(
                     let (axis, c) = face_local(f);
                     let p = face_centre(&spec, l, axis, o + c);
                     let mut best = ((2.0 * h).min(wall_distance(bounds, p)), 0.0);
-                    for col in colliders {
-                        let d = col.distance(p, t);
+                    for (col, at) in colliders.iter().zip(&placed) {
+                        let d = at.distance(p);
                         if d < best.0 {
                             best = (d, col.velocity(p, t)[axis]);
                         }

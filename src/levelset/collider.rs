@@ -204,8 +204,18 @@ impl Collider {
     }
     /// Exact signed distance at world point `p` and time `t`.
     pub fn distance(&self, p: DVec3, t: f64) -> f64 {
+        self.at(t).distance(p)
+    }
+    /// The collider placed at time `t`, for many distances at one time: the placement (a
+    /// quaternion exponential) is computed once, not per point; the same bits as
+    /// [`Self::distance`].
+    pub fn at(&self, t: f64) -> Placed<'_> {
         let tr = self.motion.at(t);
-        tr.scale * self.shape.distance(tr.to_local(p))
+        Placed {
+            shape: &self.shape,
+            inverse: tr.rotation.inverse(),
+            tr,
+        }
     }
     /// A bound on how fast [`Self::distance`] changes per unit length: 1 for the analytic
     /// primitives (exact Euclidean distances, and rigid motion with uniform scale keeps them
@@ -237,6 +247,24 @@ impl Collider {
     }
 }
 
+/// A collider at one time (see [`Collider::at`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Placed<'a> {
+    shape: &'a Primitive,
+    tr: Transform,
+    /// `tr.rotation.inverse()`, as [`Transform::to_local`] computes it.
+    inverse: DQuat,
+}
+
+impl Placed<'_> {
+    /// [`Collider::distance`] at the placement's time.
+    #[inline]
+    pub fn distance(&self, p: DVec3) -> f64 {
+        let local = self.inverse * (p - self.tr.translation) / self.tr.scale;
+        self.tr.scale * self.shape.distance(local)
+    }
+}
+
 /// Writes the collider's distance at time `t` into every voxel (level of detail included) of
 /// the `f32` channel `name`, creating it (background +∞-like 1e30, Mean, Linear) if missing.
 pub fn sample_collider(
@@ -257,7 +285,10 @@ pub fn sample_collider(
     match &collider.shape {
         // Per tile, each voxel's nearest-triangle search starts from its neighbour's.
         Primitive::Mesh(mesh) => sample_mesh_sdf(tree, name, mesh, &collider.motion.at(t))?,
-        _ => tree.fill(|p| collider.distance(p, t) as f32, name)?,
+        _ => {
+            let c = collider.at(t);
+            tree.fill(|p| c.distance(p) as f32, name)?
+        }
     }
     Ok(())
 }

@@ -34,7 +34,9 @@ mod ops;
 mod particles;
 mod redistance;
 
-pub use collider::{collider_tree, sample_collider, Collider, DQuat, Motion, Primitive, Transform};
+pub use collider::{
+    collider_tree, sample_collider, Collider, DQuat, Motion, Placed, Primitive, Transform,
+};
 pub use extend::{extend, ExtendOptions, Side};
 pub use mesh_sdf::{sample_mesh_sdf, MeshSdf, EXACT_VOXELS, FAR_FIELD_BETA, FAR_RELATIVE};
 pub use ops::{csg, measure, offset, smooth, CsgOp, Measures};

@@ -78,7 +78,10 @@ pub(super) fn ops(out: &mut Vec<Op>) {
         let time = ctx.time;
         let sdfs: Vec<_> = colliders
             .iter()
-            .map(|e| move |p| e.collider.distance(p, time))
+            .map(|e| {
+                let c = e.collider.at(time);
+                move |p| c.distance(p)
+            })
             .collect();
         let solids: Vec<SolidSdf<'_>> = sdfs.iter().map(|f| f as SolidSdf<'_>).collect();
         let liquid = (!channel.is_empty()).then_some(&*channel);
