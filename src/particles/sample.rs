@@ -963,6 +963,45 @@ mod tests {
         assert!(hits_in > 5_000, "{hits_in}");
     }
 
+    /// The memo of coarser faces gives `face_value`'s bits for every face of the missing
+    /// tiles around each tile (a memo per neighbour, as the cache fill keeps them, and one
+    /// shared memo that every new parent voxel resets).
+    #[test]
+    fn memoised_faces_equal_face_value_bit_for_bit() {
+        let t = tree();
+        let topo = t.topology();
+        let u = channel(topo, 1.3);
+        let field = FaceField::new(topo, &u).unwrap();
+        let mut s = field.sampler();
+        let mut shared = CoarseFaces::EMPTY;
+        let mut interpolated = 0;
+        for l in 1..topo.num_levels() {
+            for id in topo.level_tiles(l) {
+                let tc = topo.tile_origin_voxel(id).unwrap() / TILE;
+                for axis in 0..3 {
+                    let mut memos = [CoarseFaces::EMPTY; 27];
+                    for slot in 0..27 {
+                        let d = crate::tree::slot_offset(slot);
+                        if topo.find_tile(l, tc + d).is_some() {
+                            continue;
+                        }
+                        for c in 0..TILE * TILE * TILE {
+                            let g = (tc + d) * TILE
+                                + I64Vec3::new(c % TILE, c / TILE % TILE, c / (TILE * TILE));
+                            let want = s.face_value(l, axis, g).to_bits();
+                            let a = s.face_value_memo(l, axis, g, Some(&mut memos[slot]));
+                            let b = s.face_value_memo(l, axis, g, Some(&mut shared));
+                            assert_eq!(a.to_bits(), want, "level {l} axis {axis} face {g}");
+                            assert_eq!(b.to_bits(), want, "level {l} axis {axis} face {g}");
+                            interpolated += (want != 0) as usize;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(interpolated > 10_000, "{interpolated}");
+    }
+
     #[test]
     fn an_empty_cache_answers_nothing() {
         let t = tree();
