@@ -980,7 +980,7 @@ mod tests {
                 let tc = topo.tile_origin_voxel(id).unwrap() / TILE;
                 for axis in 0..3 {
                     let mut memos = [CoarseFaces::EMPTY; 27];
-                    for slot in 0..27 {
+                    for (slot, memo) in memos.iter_mut().enumerate() {
                         let d = crate::tree::slot_offset(slot);
                         if topo.find_tile(l, tc + d).is_some() {
                             continue;
@@ -989,7 +989,7 @@ mod tests {
                             let g = (tc + d) * TILE
                                 + I64Vec3::new(c % TILE, c / TILE % TILE, c / (TILE * TILE));
                             let want = s.face_value(l, axis, g).to_bits();
-                            let a = s.face_value_memo(l, axis, g, Some(&mut memos[slot]));
+                            let a = s.face_value_memo(l, axis, g, Some(memo));
                             let b = s.face_value_memo(l, axis, g, Some(&mut shared));
                             assert_eq!(a.to_bits(), want, "level {l} axis {axis} face {g}");
                             assert_eq!(b.to_bits(), want, "level {l} axis {axis} face {g}");
