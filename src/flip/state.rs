@@ -406,7 +406,12 @@ fn roots(bounds: &Aabb, h0: f64) -> Result<Vec<I64Vec3>, FlipError> {
     Ok(out)
 }
 
+/// The Lipschitz bound of [`wall_distance`] (see [`ReseedOptions::solid_lipschitz`]).
+pub const WALLS_LIPSCHITZ: Option<f64> = Some(1.0);
+
 /// The wall distance of the box: negative outside the box (in the walls), positive inside.
+/// It is the exact Euclidean distance to the box's surface, so it changes by at most its
+/// path length ([`WALLS_LIPSCHITZ`]).
 pub fn wall_distance(bounds: &Aabb, p: DVec3) -> f64 {
     -bounds.signed_distance(p)
 }
@@ -625,10 +630,11 @@ impl LiquidState {
         // The union's distance is exact outside the shapes and a bound inside where two
         // overlap, which is all refinement and seeding read (the surface is rebuilt from the
         // particles below).
+        let placed: Vec<_> = fill.iter().map(|f| f.at(0.0)).collect();
         let shape = |p: DVec3| -> f64 {
-            let d = fill
+            let d = placed
                 .iter()
-                .fold(f64::INFINITY, |d, f| d.min(f.distance(p, 0.0)));
+                .fold(f64::INFINITY, |d, f| d.min(f.distance(p)));
             if d.is_finite() {
                 d.max(-wall_distance(&b, p))
             } else {
@@ -649,7 +655,8 @@ impl LiquidState {
         // whose surface would otherwise be the only zero crossing of the level.
         let continued = |tree: &mut TileTree, f: &(dyn Fn(DVec3) -> f64 + Sync)| {
             tree.fill(|p| f(p) as f32, FREE_SURFACE)?;
-            tree.fill(|p| f(p) as f32, LIQUID)?;
+            // The same values: a copy, not a second evaluation of the shapes.
+            merge_into(tree, FREE_SURFACE, LIQUID, |x, y| *x = y)?;
             mirror_through_walls(tree, FREE_SURFACE, &b)
                 .and_then(|()| redistance(tree, FREE_SURFACE, &narrow_band(&params)).map(|_| ()))
                 .map_err(|e| FlipError::stage("source", e))?;
@@ -671,8 +678,8 @@ impl LiquidState {
                         Restriction::Mean,
                         Interp::Linear,
                     ))?;
-                    for f in &fill {
-                        continued(tree, &|p| f.distance(p, 0.0).max(-wall_distance(&b, p)))?;
+                    for f in &placed {
+                        continued(tree, &|p| f.distance(p).max(-wall_distance(&b, p)))?;
                         merge_into(tree, FREE_SURFACE, UNION, |x, y| *x = x.min(y))?;
                     }
                     merge_into(tree, UNION, FREE_SURFACE, |x, y| *x = y)?;
@@ -705,6 +712,7 @@ impl LiquidState {
         let fill_opts = ReseedOptions {
             min: params.reseed.target,
             max: u32::MAX,
+            solid_lipschitz: WALLS_LIPSCHITZ,
             ..params.reseed
         };
         if !fill.is_empty() {
@@ -842,13 +850,14 @@ impl LiquidState {
         old_topo: &Topology,
         inset: f64,
         solids: &[Sdf<'_>],
+        lipschitz: Option<f64>,
     ) -> Result<crate::particles::ReseedStats, FlipError> {
         let topo = self.tree.topology();
         self.particles
             .reblock(topo)
             .map_err(|e| FlipError::stage("reblock", e))?;
         self.velocity = resample(old_topo, &self.velocity, topo)?;
-        self.reseed(inset, solids, FREE_SURFACE)
+        self.reseed(inset, solids, lipschitz, FREE_SURFACE)
     }
 
     /// Keeps the pressure of a projection in [`PRESSURE`] for the next step's initial guess.
@@ -929,10 +938,13 @@ impl LiquidState {
         Ok(())
     }
 
+    /// `lipschitz`: see [`ReseedOptions::solid_lipschitz`] (`Some(1.0)` when `solids` are
+    /// the walls and analytic colliders).
     pub(super) fn reseed(
         &mut self,
         inset: f64,
         solids: &[Sdf<'_>],
+        lipschitz: Option<f64>,
         channel: &str,
     ) -> Result<crate::particles::ReseedStats, FlipError> {
         // The free surface, not the liquid clipped to the box: a voxel at a wall is as deep
@@ -948,7 +960,10 @@ impl LiquidState {
             &self.velocity,
             &liquid,
             solids,
-            &self.params.reseed,
+            &ReseedOptions {
+                solid_lipschitz: lipschitz,
+                ..self.params.reseed
+            },
         )
         .map_err(|e| FlipError::stage("reseed", e))
     }
@@ -992,7 +1007,7 @@ impl LiquidState {
                 break;
             }
             changed += 1;
-            self.refit(&old, 0.0, &solids)?;
+            self.refit(&old, 0.0, &solids, WALLS_LIPSCHITZ)?;
         }
         if changed > 0 {
             self.tree.fill(|p| walls(p) as f32, SOLID)?;

@@ -22,10 +22,10 @@ const SPRAY_DISTANCE: f32 = 1.0;
 use super::state::{
     collider_channel, ensure_collider_channel, surface, volume_expansion, wall_distance,
     with_colliders, FrameReport, LiquidState, StageTimes, TransferKind, COLLIDER, EXPANSION,
-    FREE_SURFACE, LIQUID, PRESSURE, SOLID,
+    FREE_SURFACE, LIQUID, PRESSURE, SOLID, WALLS_LIPSCHITZ,
 };
 use super::FlipError;
-use crate::levelset::{Collider, Primitive};
+use crate::levelset::{Collider, Placed};
 use crate::math::{Aabb, DVec3, Vec3, TILE};
 use crate::particles::{
     advect, g2p_with_pic, max_face_speed, p2g, reseed, Liquid, ReseedOptions, Sdf, Transfer,
@@ -69,20 +69,18 @@ pub struct Effects<'a> {
     pub refine: Option<&'a dyn VoxelVote>,
 }
 
-/// The solids of a step at time `t`: the walls and the colliders, as one signed distance.
+/// The solids of a step at one time: the walls and the colliders placed at that time, as one
+/// signed distance.
 struct Solids<'a> {
     bounds: Aabb,
-    colliders: &'a [Collider],
-    t: f64,
+    colliders: Vec<Placed<'a>>,
 }
 
 impl Solids<'_> {
     fn distance(&self, p: DVec3) -> f64 {
         self.colliders
             .iter()
-            .fold(wall_distance(&self.bounds, p), |d, c| {
-                d.min(c.distance(p, self.t))
-            })
+            .fold(wall_distance(&self.bounds, p), |d, c| d.min(c.distance(p)))
     }
 }
 
@@ -252,28 +250,28 @@ impl LiquidState {
         let t1 = self.time + dt;
         let solids = Solids {
             bounds: self.bounds,
-            colliders: effects.colliders,
-            t: t1,
+            colliders: effects.colliders.iter().map(|c| c.at(t1)).collect(),
         };
         let solid_fn = |p: DVec3| solids.distance(p);
         let solid_sdf: [Sdf<'_>; 1] = [&solid_fn];
+        // The walls and the analytic colliders are exact distances (1-Lipschitz, and so is
+        // their minimum): a particle far from them skips the collider test in advection, a
+        // voxel far from them the per-candidate test in reseeding. A mesh has no bound
+        // (`Collider::lipschitz`), and then neither has the minimum.
+        let lipschitz = WALLS_LIPSCHITZ.and_then(|walls| {
+            effects
+                .colliders
+                .iter()
+                .try_fold(walls, |l, c| Some(l.max(c.lipschitz()?)))
+        });
         let params = self.params.clone();
 
         // Advect through the last step's velocity; the largest displacement grows the
         // refinement band below.
         let speed = max_face_speed(self.tree.topology(), &self.velocity)
             .map_err(|e| FlipError::stage("advect", e))?;
-        // The walls and the analytic colliders are exact distances (1-Lipschitz, and so is
-        // their minimum): a particle far from them skips the collider test. A mesh's sign is
-        // its winding number, which an open mesh may flip away from the surface.
         let mut advect_opts = params.advect;
-        if effects
-            .colliders
-            .iter()
-            .all(|c| !matches!(c.shape, Primitive::Mesh(_)))
-        {
-            advect_opts.sdf_lipschitz = Some(1.0);
-        }
+        advect_opts.sdf_lipschitz = lipschitz;
         let a = timed(&mut times.advect, || {
             advect(
                 &mut self.particles,
@@ -289,10 +287,11 @@ impl LiquidState {
 
         // Kill: a non-finite position is dropped by the re-block.
         if !effects.kill.is_empty() {
+            let kill: Vec<Placed<'_>> = effects.kill.iter().map(|k| k.at(t1)).collect();
             timed(&mut times.emit, || {
                 self.particles.positions_mut().par_iter_mut().for_each(|p| {
                     let x = p.as_dvec3();
-                    if effects.kill.iter().any(|k| k.distance(x, t1) < 0.0) {
+                    if kill.iter().any(|k| k.distance(x) < 0.0) {
                         *p = Vec3::NAN;
                     }
                 })
@@ -327,9 +326,9 @@ impl LiquidState {
         times.refine += t0.elapsed().as_secs_f64();
         let t0 = Instant::now();
         let rs = if r.refined + r.coarsened + r.graded > 0 {
-            self.refit(&old_topo, slack, &solid_sdf)?
+            self.refit(&old_topo, slack, &solid_sdf, lipschitz)?
         } else {
-            self.reseed(slack, &solid_sdf, FREE_SURFACE)?
+            self.reseed(slack, &solid_sdf, lipschitz, FREE_SURFACE)?
         };
         drop(old_topo);
         report.added += rs.added;
@@ -339,7 +338,7 @@ impl LiquidState {
         // Emit: fill the emitters' voxels and set the velocity inside them.
         if !effects.emitters.is_empty() {
             let t0 = Instant::now();
-            self.emit(effects.emitters, t1, &solid_sdf, report)?;
+            self.emit(effects.emitters, t1, &solid_sdf, lipschitz, report)?;
             self.counters.emissions += 1;
             times.emit += t0.elapsed().as_secs_f64();
         }
@@ -532,7 +531,7 @@ impl LiquidState {
         // spray step after step.
         self.velocity = u;
         let t0 = Instant::now();
-        let rs = self.reseed(h_of(&self.tree), &solid_sdf, FREE_SURFACE)?;
+        let rs = self.reseed(h_of(&self.tree), &solid_sdf, lipschitz, FREE_SURFACE)?;
         report.added += rs.added;
         report.deleted += rs.deleted;
         times.reseed += t0.elapsed().as_secs_f64();
@@ -569,7 +568,8 @@ impl LiquidState {
         for (i, c) in colliders.iter().enumerate() {
             let name = collider_channel(i);
             if bands.iter().any(|b| b.channel == name) {
-                self.tree.fill(|p| c.distance(p, t) as f32, &name)?;
+                let c = c.at(t);
+                self.tree.fill(|p| c.distance(p) as f32, &name)?;
             }
         }
         Ok(())
@@ -580,19 +580,22 @@ impl LiquidState {
         emitters: &[Emitter],
         t: f64,
         solids: &[Sdf<'_>],
+        lipschitz: Option<f64>,
         report: &mut FrameReport,
     ) -> Result<(), FlipError> {
         let topo = self.tree.topology();
         let fill = ReseedOptions {
             min: self.params.reseed.target,
             max: u32::MAX,
+            solid_lipschitz: lipschitz,
             ..self.params.reseed
         };
         for e in emitters {
             let v = e.velocity;
             let mut field = FaceChannel::new("emit", topo, 0.0);
             field.fill(topo, |axis, _| v[axis] as f32);
-            let shape = |p: DVec3| e.shape.distance(p, t);
+            let placed = e.shape.at(t);
+            let shape = |p: DVec3| placed.distance(p);
             let rs = reseed(
                 &mut self.particles,
                 topo,
@@ -646,6 +649,7 @@ fn collider_velocity(
     let topo = tree.topology();
     let spec = *topo.spec();
     let solid = tree.channel::<f32>(SOLID)?;
+    let placed: Vec<Placed<'_>> = colliders.iter().map(|c| c.at(t)).collect();
     let mut u = FaceChannel::new("collider_velocity", topo, 0.0);
     for l in 0..topo.num_levels() {
         let h = spec.voxel_size(l);
@@ -663,8 +667,8 @@ fn collider_velocity(
                     let (axis, c) = face_local(f);
                     let p = face_centre(&spec, l, axis, o + c);
                     let mut best = ((2.0 * h).min(wall_distance(bounds, p)), 0.0);
-                    for col in colliders {
-                        let d = col.distance(p, t);
+                    for (col, at) in colliders.iter().zip(&placed) {
+                        let d = at.distance(p);
                         if d < best.0 {
                             best = (d, col.velocity(p, t)[axis]);
                         }

@@ -204,8 +204,29 @@ impl Collider {
     }
     /// Exact signed distance at world point `p` and time `t`.
     pub fn distance(&self, p: DVec3, t: f64) -> f64 {
+        self.at(t).distance(p)
+    }
+    /// The collider placed at time `t`, for many distances at one time: the placement (a
+    /// quaternion exponential) is computed once, not per point; the same bits as
+    /// [`Self::distance`].
+    pub fn at(&self, t: f64) -> Placed<'_> {
         let tr = self.motion.at(t);
-        tr.scale * self.shape.distance(tr.to_local(p))
+        Placed {
+            shape: &self.shape,
+            inverse: tr.rotation.inverse(),
+            tr,
+        }
+    }
+    /// A bound on how fast [`Self::distance`] changes per unit length: 1 for the analytic
+    /// primitives (exact Euclidean distances, and rigid motion with uniform scale keeps them
+    /// exact); `None` for a mesh, whose sign is its winding number, which an open mesh may
+    /// flip away from the surface. Tests that skip the distance where a bound proves the
+    /// answer (advection, reseeding) need it.
+    pub fn lipschitz(&self) -> Option<f64> {
+        match self.shape {
+            Primitive::Mesh(_) => None,
+            _ => Some(1.0),
+        }
     }
     /// Whether the collider's surface at time `t` comes within distance `r` of world point
     /// `p`. For a mesh this stops at the first triangle in reach and skips the sign.
@@ -223,6 +244,24 @@ impl Collider {
         let r = p - tr.translation;
         let growth = self.motion.base.scale * self.motion.scale_rate / tr.scale;
         self.motion.velocity + self.motion.angular_velocity.cross(r) + growth * r
+    }
+}
+
+/// A collider at one time (see [`Collider::at`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Placed<'a> {
+    shape: &'a Primitive,
+    tr: Transform,
+    /// `tr.rotation.inverse()`, as [`Transform::to_local`] computes it.
+    inverse: DQuat,
+}
+
+impl Placed<'_> {
+    /// [`Collider::distance`] at the placement's time.
+    #[inline]
+    pub fn distance(&self, p: DVec3) -> f64 {
+        let local = self.inverse * (p - self.tr.translation) / self.tr.scale;
+        self.tr.scale * self.shape.distance(local)
     }
 }
 
@@ -246,7 +285,10 @@ pub fn sample_collider(
     match &collider.shape {
         // Per tile, each voxel's nearest-triangle search starts from its neighbour's.
         Primitive::Mesh(mesh) => sample_mesh_sdf(tree, name, mesh, &collider.motion.at(t))?,
-        _ => tree.fill(|p| collider.distance(p, t) as f32, name)?,
+        _ => {
+            let c = collider.at(t);
+            tree.fill(|p| c.distance(p) as f32, name)?
+        }
     }
     Ok(())
 }
