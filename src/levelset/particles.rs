@@ -4,7 +4,8 @@
 
 use super::{redistance, LevelSetError, RedistanceOptions};
 use crate::math::{
-    floor_div3, voxel_index, voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE, TILE_VOXELS,
+    floor_div3, floor_div3_pow5, voxel_index, voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3,
+    TILE, TILE_VOXELS,
 };
 use crate::tree::{Accessor, Block, TileId, TileTree};
 use glam::IVec3;
@@ -137,6 +138,9 @@ pub fn particles_to_levelset(
     let levels = tree.topology().num_levels();
     let spec = *tree.spec();
     let finest = levels - 1;
+    // Every particle's voxel at the finest addressable level, once for all levels: a level's
+    // voxel follows from it by an exact integer division (what `voxel_coord` does per call).
+    let fine = finest_coords(&spec, positions);
     for l in 0..levels {
         // Coarser levels only need the sign and a rough distance (redistancing follows), so
         // their spheres are aggregated per occupied voxel of the level (see
@@ -150,7 +154,7 @@ pub fn particles_to_levelset(
                 },
             )
         } else {
-            let (p, r) = aggregate(positions, radii, opts.radius, opts.coarse, &spec, l);
+            let (p, r) = aggregate(positions, &fine, radii, opts.radius, opts.coarse, &spec, l);
             (Cow::Owned(p), Cow::Owned(r))
         };
         let erosion = if l == finest { opts.erosion } else { 0.0 };
@@ -160,6 +164,7 @@ pub fn particles_to_levelset(
             tree,
             l,
             &pts,
+            (l == finest).then_some(&fine[..]),
             &rad,
             erosion,
             opts.full_count,
@@ -268,10 +273,27 @@ fn mirror_source(spec: &crate::tree::TreeSpec, l: u8, b: &Aabb, c: DVec3) -> Opt
     spec.voxel_coord(l, m)
 }
 
+/// Per point, [`crate::tree::TreeSpec::finest_coord`]: its voxel at the finest addressable
+/// level, from which [`level_coord`] gives its voxel at any level.
+fn finest_coords(spec: &crate::tree::TreeSpec, points: &[Vec3]) -> Vec<Option<I64Vec3>> {
+    points
+        .par_iter()
+        .map(|p| spec.finest_coord(p.as_dvec3()))
+        .collect()
+}
+
+/// The voxel of `level` holding the point whose finest addressable voxel is `fine`: the same
+/// as [`crate::tree::TreeSpec::voxel_coord`] of the point.
+#[inline]
+fn level_coord(fine: Option<I64Vec3>, level: u8) -> Option<I64Vec3> {
+    fine.map(|f| floor_div3_pow5(f, (crate::tree::MAX_LEVELS - 1 - level as usize) as u32))
+}
+
 /// One sphere per occupied voxel of `level`, at the mean of its particles (f64 sums in index
-/// order), sized by `coarse`.
+/// order), sized by `coarse`; `fine` holds the particles' [`finest_coords`].
 fn aggregate(
     positions: &[Vec3],
+    fine: &[Option<I64Vec3>],
     radii: Option<&[f32]>,
     radius: f32,
     coarse: CoarseSpheres,
@@ -279,10 +301,7 @@ fn aggregate(
     level: u8,
 ) -> (Vec<Vec3>, Vec<f32>) {
     let h = spec.voxel_size(level) as f32;
-    let keys: Vec<Option<I64Vec3>> = positions
-        .par_iter()
-        .map(|p| spec.voxel_coord(level, p.as_dvec3()))
-        .collect();
+    let keys: Vec<Option<I64Vec3>> = fine.par_iter().map(|&f| level_coord(f, level)).collect();
     let cells = Cells::new(&keys);
     drop(keys);
     let order = &cells.order;
@@ -494,12 +513,13 @@ impl Cells {
 /// instead, and with `skip_interior` those only off the interior (see
 /// [`ParticleOptions::skip_interior`]). With `mirror`, the voxels that
 /// [`mirror_through_walls`] overwrites from a voxel inside the box are left at the band (their
-/// value is never read).
+/// value is never read). `fine`, if given, holds the points' [`finest_coords`].
 #[allow(clippy::too_many_arguments)]
 fn union_of_spheres(
     tree: &TileTree,
     l: u8,
     pts: &[Vec3],
+    fine: Option<&[Option<I64Vec3>]>,
     rad: &[f32],
     erosion: f32,
     full_count: u32,
@@ -518,8 +538,16 @@ fn union_of_spheres(
     // within its tile.
     // (Into vectors of the exact length: `unzip` would collect chunks and append them.)
     let (mut keys, mut within): (Vec<Option<I64Vec3>>, Vec<u8>) = (Vec::new(), Vec::new());
-    pts.par_iter()
-        .map(|p| match spec.voxel_coord(l, p.as_dvec3()) {
+    let own;
+    let fine = match fine {
+        Some(f) => f,
+        None => {
+            own = finest_coords(&spec, pts);
+            &own
+        }
+    };
+    fine.par_iter()
+        .map(|&f| match level_coord(f, l) {
             Some(v) => {
                 let t = floor_div3(v, 5);
                 let q = v - t * TILE;
@@ -671,6 +699,7 @@ fn union_of_spheres(
                         axes: std::array::from_fn(|d| {
                             std::array::from_fn(|i| centres[[i, i * 5, i * 25][d]][d])
                         }),
+                        axis_x: std::array::from_fn(|i| if i < 5 { centres[i].x } else { 0.0 }),
                         lo_corner,
                         inv_h: 1.0 / h,
                         kernel,
@@ -771,6 +800,8 @@ struct AveragedTile<'a> {
     /// The tile's voxel centres along each axis (a centre's coordinate depends on its axis
     /// only).
     axes: [[f32; 5]; 3],
+    /// `axes[0]` in eight lanes (lanes 5..8 unread: [`RowLanes::squares_x`] masks them).
+    axis_x: [f32; 8],
     lo_corner: Vec3,
     inv_h: f32,
     kernel: f32,
@@ -797,11 +828,11 @@ fn averaged_sums(tile: &AveragedTile, bins: &Cells, t: I64Vec3, k: i64, sums: &m
         // SAFETY: the CPU has AVX2 (checked just above).
         return unsafe { averaged_sums_avx2(tile, bins, t, k, sums) };
     }
-    averaged_sums_any(tile, bins, t, k, sums)
+    averaged_sums_any::<ScalarRows>(tile, bins, t, k, sums)
 }
 
-/// [`averaged_sums_any`] compiled with AVX2: a row's eight lanes in one register (separate
-/// multiplies and adds, no FMA, so the sums are the same bit for bit).
+/// [`averaged_sums_any`] compiled with AVX2, a row's eight lanes in one register by
+/// [`Avx2Rows`] (separate multiplies and adds, no FMA, so the sums are the same bit for bit).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn averaged_sums_avx2(
@@ -811,11 +842,140 @@ unsafe fn averaged_sums_avx2(
     k: i64,
     sums: &mut RowSums,
 ) {
-    averaged_sums_any(tile, bins, t, k, sums)
+    averaged_sums_any::<Avx2Rows>(tile, bins, t, k, sums)
+}
+
+/// The two lane-wise steps of [`averaged_sums_any`]: a sphere's squared x offsets to a tile's
+/// five voxel columns, and the weights of one row added to its sums. Both give the IEEE
+/// results of the scalar expressions of [`ScalarRows`], lane by lane and in the same order.
+trait RowLanes {
+    /// Lanes 0..5: `(axis[i] − px)²`; lanes 5..8: `f32::MAX` (weight 0 at any row).
+    fn squares_x(axis: &[f32; 8], px: f32) -> [f32; 8];
+    /// `w = s > 0 ? s·s·s : 0` with `s = 1 − ((sqx + sy) + sz)·inv_k2` per lane, then
+    /// `sums[0] += w` and `sums[c] += w·q[c]` for the four other components.
+    fn add_row(
+        sums: &mut RowSums,
+        row: usize,
+        sqx: &[f32; 8],
+        syz: [f32; 2],
+        inv_k2: f32,
+        q: [f32; 5],
+    );
+}
+
+/// [`RowLanes`] as plain lane loops (what the compiler vectorises as it can).
+struct ScalarRows;
+
+impl RowLanes for ScalarRows {
+    #[inline(always)]
+    fn squares_x(axis: &[f32; 8], px: f32) -> [f32; 8] {
+        std::array::from_fn(|i| {
+            let e = axis[i] - px;
+            if i < 5 {
+                e * e
+            } else {
+                f32::MAX
+            }
+        })
+    }
+
+    #[inline(always)]
+    fn add_row(
+        sums: &mut RowSums,
+        row: usize,
+        sqx: &[f32; 8],
+        syz: [f32; 2],
+        inv_k2: f32,
+        q: [f32; 5],
+    ) {
+        let [sy, sz] = syz;
+        let w: [f32; 8] = std::array::from_fn(|i| {
+            let s = 1.0 - (sqx[i] + sy + sz) * inv_k2;
+            if s > 0.0 {
+                s * s * s
+            } else {
+                0.0
+            }
+        });
+        for (c, &q) in q.iter().enumerate() {
+            let e = &mut sums[c][row];
+            if c == 0 {
+                for i in 0..8 {
+                    e[i] += w[i];
+                }
+            } else {
+                for i in 0..8 {
+                    e[i] += w[i] * q;
+                }
+            }
+        }
+    }
+}
+
+/// [`RowLanes`] in AVX registers, written out: left to the compiler, the lanes known to be
+/// `f32::MAX` turned the row into a chain of shuffles and blends.
+#[cfg(target_arch = "x86_64")]
+struct Avx2Rows;
+
+#[cfg(target_arch = "x86_64")]
+impl RowLanes for Avx2Rows {
+    #[inline(always)]
+    fn squares_x(axis: &[f32; 8], px: f32) -> [f32; 8] {
+        use std::arch::x86_64::*;
+        let mut out = [0.0f32; 8];
+        // SAFETY: only inlined into `averaged_sums_avx2` (AVX2 checked by its caller); the
+        // loads and stores are of eight f32 arrays.
+        unsafe {
+            let e = _mm256_sub_ps(_mm256_loadu_ps(axis.as_ptr()), _mm256_set1_ps(px));
+            let sq = _mm256_mul_ps(e, e);
+            let v = _mm256_blend_ps::<0b1110_0000>(sq, _mm256_set1_ps(f32::MAX));
+            _mm256_storeu_ps(out.as_mut_ptr(), v);
+        }
+        out
+    }
+
+    #[inline(always)]
+    fn add_row(
+        sums: &mut RowSums,
+        row: usize,
+        sqx: &[f32; 8],
+        syz: [f32; 2],
+        inv_k2: f32,
+        q: [f32; 5],
+    ) {
+        use std::arch::x86_64::*;
+        // SAFETY: as in `squares_x`; every pointer is to one `[f32; 8]` of `sums` or `sqx`.
+        unsafe {
+            let d = _mm256_add_ps(
+                _mm256_add_ps(_mm256_loadu_ps(sqx.as_ptr()), _mm256_set1_ps(syz[0])),
+                _mm256_set1_ps(syz[1]),
+            );
+            let s = _mm256_sub_ps(
+                _mm256_set1_ps(1.0),
+                _mm256_mul_ps(d, _mm256_set1_ps(inv_k2)),
+            );
+            let s3 = _mm256_mul_ps(_mm256_mul_ps(s, s), s);
+            // `s > 0` false (or unordered): +0, as the scalar select.
+            let w = _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(s, _mm256_setzero_ps()), s3);
+            let e = sums[0][row].as_mut_ptr();
+            _mm256_storeu_ps(e, _mm256_add_ps(_mm256_loadu_ps(e), w));
+            for c in 1..5 {
+                let e = sums[c][row].as_mut_ptr();
+                let wq = _mm256_mul_ps(w, _mm256_set1_ps(q[c]));
+                _mm256_storeu_ps(e, _mm256_add_ps(_mm256_loadu_ps(e), wq));
+            }
+        }
+    }
 }
 
 #[inline(always)]
-fn averaged_sums_any(tile: &AveragedTile, bins: &Cells, t: I64Vec3, k: i64, sums: &mut RowSums) {
+fn averaged_sums_any<L: RowLanes>(
+    tile: &AveragedTile,
+    bins: &Cells,
+    t: I64Vec3,
+    k: i64,
+    sums: &mut RowSums,
+) {
     let inv_k2 = 1.0 / (tile.kernel * tile.kernel);
     // d² = (x² + y²) + z² is at least y² + z² and z² in f32 too (rounding is monotonic), so
     // rows and planes whose lower bound is past the kernel hold no weight.
@@ -855,8 +1015,8 @@ fn averaged_sums_any(tile: &AveragedTile, bins: &Cells, t: I64Vec3, k: i64, sums
                         let e = tile.axes[d][i] - p[d];
                         e * e
                     };
-                    let sqx: [f32; 8] =
-                        std::array::from_fn(|i| if i < 5 { sq(0, i) } else { f32::MAX });
+                    let sqx = L::squares_x(&tile.axis_x, p.x);
+                    let q = [1.0, p.x, p.y, p.z, r];
                     for z in a.z as usize..=c.z as usize {
                         let sz = sq(2, z);
                         if outside(sz) {
@@ -868,26 +1028,7 @@ fn averaged_sums_any(tile: &AveragedTile, bins: &Cells, t: I64Vec3, k: i64, sums
                             if tile.rows[row] == 0 || outside(sy + sz) {
                                 continue;
                             }
-                            let w: [f32; 8] = std::array::from_fn(|i| {
-                                let s = 1.0 - (sqx[i] + sy + sz) * inv_k2;
-                                if s > 0.0 {
-                                    s * s * s
-                                } else {
-                                    0.0
-                                }
-                            });
-                            for (c, q) in [1.0, p.x, p.y, p.z, r].into_iter().enumerate() {
-                                let e = &mut sums[c][row];
-                                if c == 0 {
-                                    for i in 0..8 {
-                                        e[i] += w[i];
-                                    }
-                                } else {
-                                    for i in 0..8 {
-                                        e[i] += w[i] * q;
-                                    }
-                                }
-                            }
+                            L::add_row(sums, row, &sqx, [sy, sz], inv_k2, q);
                         }
                     }
                 }
@@ -982,8 +1123,10 @@ mod tests {
         let r = 0.5 * h as f32;
         let rad = vec![r; pts.len()];
         let kernel = 2.0 * h as f32;
-        let full = union_of_spheres(&tree, 0, &pts, &rad, 0.0, 8, kernel, false, None).unwrap();
-        let skipped = union_of_spheres(&tree, 0, &pts, &rad, 0.0, 8, kernel, true, None).unwrap();
+        let full =
+            union_of_spheres(&tree, 0, &pts, None, &rad, 0.0, 8, kernel, false, None).unwrap();
+        let skipped =
+            union_of_spheres(&tree, 0, &pts, None, &rad, 0.0, 8, kernel, true, None).unwrap();
         let occupied: HashSet<I64Vec3> = pts
             .iter()
             .filter_map(|p| spec.voxel_coord(0, p.as_dvec3()))
@@ -1047,7 +1190,8 @@ mod tests {
             }
         }
         let kernel = 2.0 * h as f32;
-        let got = union_of_spheres(&tree, 0, &pts, &rad, 0.0, 8, kernel, false, None).unwrap();
+        let got =
+            union_of_spheres(&tree, 0, &pts, None, &rad, 0.0, 8, kernel, false, None).unwrap();
         let key = |p: Vec3| floor_div3(spec.voxel_coord(0, p.as_dvec3()).unwrap(), 5);
         let mut order: Vec<usize> = (0..pts.len()).collect();
         order.sort_by_key(|&i| {
@@ -1092,6 +1236,82 @@ mod tests {
             }
         }
         assert!(averaged > 1000, "{averaged}");
+    }
+
+    /// The AVX2 row lanes give the scalar lanes' sums bit for bit, with weights inside and
+    /// outside the kernel, negative coordinates and sums that cancel to zero.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_rows_equal_the_scalar_rows() {
+        if !std::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let mut x = 31u64;
+        let mut rnd = || {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        let mut a: RowSums = [[[0.0; 8]; 25]; 5];
+        let mut b = a;
+        let inv_k2 = 1.0 / (0.04f32 * 0.04);
+        let mut lanes = 0;
+        for n in 0..20000 {
+            let axis: [f32; 8] = std::array::from_fn(|i| 0.02 * i as f32 + 0.3 * rnd());
+            let px = 0.05 * rnd();
+            let (sx, vx) = (
+                ScalarRows::squares_x(&axis, px),
+                Avx2Rows::squares_x(&axis, px),
+            );
+            assert_eq!(sx.map(f32::to_bits), vx.map(f32::to_bits));
+            let syz = [0.001 * (rnd() + 0.5), 0.001 * (rnd() + 0.5)];
+            let q = [1.0, rnd(), -rnd(), rnd(), 0.01 * (rnd() + 0.5)];
+            let row = n % 25;
+            ScalarRows::add_row(&mut a, row, &sx, syz, inv_k2, q);
+            Avx2Rows::add_row(&mut b, row, &vx, syz, inv_k2, q);
+            lanes += sx
+                .iter()
+                .filter(|&&d| (d + syz[0] + syz[1]) * inv_k2 < 1.0)
+                .count();
+        }
+        for (ca, cb) in a.iter().zip(&b) {
+            for (ra, rb) in ca.iter().zip(cb) {
+                assert_eq!(ra.map(f32::to_bits), rb.map(f32::to_bits));
+            }
+        }
+        assert!(lanes > 10000, "{lanes}");
+    }
+
+    /// A level's voxel from the finest addressable one is the tree's own `voxel_coord` at every
+    /// level, on both sides of the origin and at voxel faces.
+    #[test]
+    fn level_coords_from_the_finest_equal_voxel_coord() {
+        use crate::tree::TreeSpec;
+        let spec = TreeSpec::new(DVec3::new(-0.3, 0.1, 0.0), 0.5, 4).unwrap();
+        let mut x = 5u64;
+        let mut rnd = || {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 40) as f32 / (1u64 << 24) as f32 * 8.0 - 4.0
+        };
+        let mut pts: Vec<Vec3> = (0..3000).map(|_| Vec3::new(rnd(), rnd(), rnd())).collect();
+        // Points on voxel faces of levels 0 and 3.
+        pts.extend((0..40).map(|i| Vec3::splat(-0.3 + 0.5 * (i as f32 - 20.0))));
+        pts.extend((0..40).map(|i| Vec3::new(0.004 * i as f32 - 0.3, 0.1, 0.0)));
+        pts.push(Vec3::splat(f32::INFINITY));
+        let fine = finest_coords(&spec, &pts);
+        for l in 0..4 {
+            for (p, &f) in pts.iter().zip(&fine) {
+                assert_eq!(
+                    level_coord(f, l),
+                    spec.voxel_coord(l, p.as_dvec3()),
+                    "{p} {l}"
+                );
+            }
+        }
+        assert!(fine.last().unwrap().is_none());
     }
 
     /// The counting sort groups exactly as the comparison sort of `(cell, index)` pairs, over
