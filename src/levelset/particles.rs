@@ -819,9 +819,10 @@ type RowSums = [[[f32; 8]; 25]; 5];
 /// particles added in bin order (the order of the scalar loop this replaces, so the sums are
 /// the same bit for bit). A sphere adds to whole rows of the tile: a voxel beyond the kernel
 /// gets weight 0, and adding `+0` or `−0` leaves every sum as it is (a sum starting at `+0`
-/// never becomes `−0`), so only the rows and planes the kernel reaches are visited. The
-/// filters (masks, the tile's bounds, the rows' and planes' lower bounds) only skip spheres
-/// and rows that add nothing: each keeps half a voxel of margin or compares exactly.
+/// never becomes `−0`), so only the planes the kernel reaches are visited, and in them every
+/// row of the sphere's box (a row past the kernel adds `+0`). The filters (masks, the tile's
+/// bounds, the planes' lower bounds) only skip spheres and rows that add nothing: each keeps
+/// half a voxel of margin or compares exactly.
 fn averaged_sums(tile: &AveragedTile, bins: &Cells, t: I64Vec3, k: i64, sums: &mut RowSums) {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
@@ -977,8 +978,8 @@ fn averaged_sums_any<L: RowLanes>(
     sums: &mut RowSums,
 ) {
     let inv_k2 = 1.0 / (tile.kernel * tile.kernel);
-    // d² = (x² + y²) + z² is at least y² + z² and z² in f32 too (rounding is monotonic), so
-    // rows and planes whose lower bound is past the kernel hold no weight.
+    // d² = (x² + y²) + z² is at least z² in f32 too (rounding is monotonic), so planes whose
+    // lower bound is past the kernel hold no weight.
     let outside = |d2: f32| 1.0 - d2 * inv_k2 <= 0.0;
     let width = 2 * k + 1;
     let masked = !tile.masks.is_empty();
@@ -1024,8 +1025,11 @@ fn averaged_sums_any<L: RowLanes>(
                         }
                         for y in a.y as usize..=c.y as usize {
                             let row = z * 5 + y;
+                            // A row past the kernel gets weights +0, which leave its sums as
+                            // they are: adding them costs less than the mispredicted test of
+                            // `outside(sy + sz)` (a third of the rows, varying by sphere).
                             let sy = sq(1, y);
-                            if tile.rows[row] == 0 || outside(sy + sz) {
+                            if tile.rows[row] == 0 {
                                 continue;
                             }
                             L::add_row(sums, row, &sqx, [sy, sz], inv_k2, q);
