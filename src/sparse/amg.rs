@@ -10,9 +10,9 @@
 //! The cycle smooths with damped Jacobi, the same number of sweeps before and after the coarse
 //! correction, and restricts with `Pᵀ`, so the preconditioner is symmetric and CG stays valid.
 
-use super::matrix::RowParts;
+use super::matrix::{RowParts, RowScratch};
 use super::pcg::{positive_inverse_diagonal, Preconditioner};
-use super::vector::{dot, for_each_block_mut, norm2};
+use super::vector::{copy_dot, dot, for_each_block_mut, for_each_block_mut_with, norm2};
 use super::{BlockPartition, Scalar, SegmentedMatrix, SparseError, MAX_BLOCK};
 use rayon::prelude::*;
 use std::borrow::Cow;
@@ -250,6 +250,15 @@ impl<T: Scalar> Preconditioner for AmgPreconditioner<'_, T> {
         self.work = work;
     }
 
+    fn apply_dot(&mut self, r: &[f64], z: &mut [f64]) -> f64 {
+        let mut work = std::mem::take(&mut self.work);
+        work[0].b.copy_from_slice(r);
+        self.cycle(0, &mut work);
+        let rz = copy_dot(&work[0].x, r, z);
+        self.work = work;
+        rz
+    }
+
     fn dimension(&self) -> Option<usize> {
         self.work.first().map(|w| w.b.len())
     }
@@ -259,14 +268,14 @@ impl<T: Scalar> Preconditioner for AmgPreconditioner<'_, T> {
 fn jacobi_sweep<T: Scalar>(lv: &Level<'_, T>, b: &[f64], x: &[f64], x_new: &mut [f64]) {
     let part = lv.a.row_partition();
     let bands = lv.a.bands();
-    for_each_block_mut(part.offsets(), x_new, &|i, out: &mut [f64]| {
-        let mut acc = [0.0f64; 256];
-        lv.a.block_row_times(bands, i, x, &mut acc);
+    let f = |i, out: &mut [f64], scratch: &mut RowScratch| {
+        let acc = lv.a.block_row_times(bands, i, x, scratch);
         let o = part.offset(i);
         for (k, (y, s)) in out.iter_mut().zip(acc.iter()).enumerate() {
             *y = x[o + k] + lv.omega * lv.inv_diag[o + k] * (b[o + k] - s);
         }
-    });
+    };
+    for_each_block_mut_with(part.offsets(), x_new, &RowScratch::new, &f);
 }
 
 /// Estimate of `ρ(D⁻¹A)` by power iteration with the Rayleigh quotient `xᵀAx / xᵀDx`, from a

@@ -2,7 +2,7 @@
 //! parallel lock-free assembly, SpMV (with a band form of the blocks that lie on a few
 //! diagonals, built on first use), diagonal extraction and the symmetry check.
 
-use super::vector::{for_each_block_mut, recycle};
+use super::vector::{for_each_block_mut, for_each_block_mut_with, recycle};
 use super::{BlockPartition, Scalar, SparseError};
 use rayon::prelude::*;
 use std::sync::OnceLock;
@@ -60,6 +60,29 @@ impl<T: Scalar> Clone for SegmentedMatrix<T> {
     /// whose values are then changed in place never runs on stale bands.
     fn clone(&self) -> Self {
         self.with_values(self.values.clone())
+    }
+}
+
+/// Work arrays of [`SegmentedMatrix::block_row_times`], made once per run of blocks (see
+/// [`for_each_block_mut_with`]) rather than once per block: clearing them whole for every block
+/// cost as much as a 125-row block's arithmetic. 256 entries so that u8 local indices need no
+/// bounds checks; a block clears (or overwrites) only the entries it reads.
+pub(crate) struct RowScratch {
+    /// The block row's result (the first `rows.size(i)` entries).
+    pub(crate) acc: [f64; 256],
+    /// The x block in f64, for a dense block run from its payload.
+    xl: [f64; 256],
+    /// A dense block's band sums, added to `acc` as one term per row.
+    sum: [f64; 256],
+}
+
+impl RowScratch {
+    pub(crate) fn new() -> Self {
+        Self {
+            acc: [0.0; 256],
+            xl: [0.0; 256],
+            sum: [0.0; 256],
+        }
     }
 }
 
@@ -760,9 +783,8 @@ impl<T: Scalar> SegmentedMatrix<T> {
     ) -> Result<(), SparseError> {
         self.check_vectors(x.len(), y.len())?;
         let bands = self.bands();
-        for_each_block_mut(self.rows.offsets(), y, &|i, yb: &mut [Y]| {
-            let mut acc = [0.0f64; 256];
-            self.block_row_times(bands, i, x, &mut acc);
+        let f = |i, yb: &mut [Y], scratch: &mut RowScratch| {
+            let acc = self.block_row_times(bands, i, x, scratch);
             if b == 0.0 {
                 for (y, &s) in yb.iter_mut().zip(acc.iter()) {
                     *y = Y::from_f64(a * s);
@@ -772,27 +794,32 @@ impl<T: Scalar> SegmentedMatrix<T> {
                     *y = Y::from_f64(a * s + b * y.to_f64());
                 }
             }
-        });
+        };
+        for_each_block_mut_with(self.rows.offsets(), y, &RowScratch::new, &f);
         Ok(())
     }
 
-    /// `acc[r] += sum_j A(row r of block row i, j) x_j`, with `bands` = [`Self::bands`]. The
-    /// accumulator has 256 entries so that indexing it by a u8 local row needs no bounds
-    /// check.
+    /// `sum_j A(row r of block row i, j) x_j` for the rows `r` of block row `i`, with `bands`
+    /// = [`Self::bands`], in `scratch` (whose accumulator is cleared here, its first
+    /// `rows.size(i)` entries only: see [`RowScratch`]).
     #[inline]
-    pub(crate) fn block_row_times<X: Scalar>(
+    pub(crate) fn block_row_times<'s, X: Scalar>(
         &self,
         bands: &Bands<T>,
         i: usize,
         x: &[X],
-        acc: &mut [f64; 256],
-    ) {
+        scratch: &'s mut RowScratch,
+    ) -> &'s [f64] {
+        let nr = self.rows.size(i);
+        scratch.acc[..nr].fill(0.0);
         #[cfg(target_arch = "x86_64")]
         if std::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { self.block_row_times_avx2(bands, i, x, acc) };
+            unsafe { self.block_row_times_avx2(bands, i, x, scratch) };
+            return &scratch.acc[..nr];
         }
-        self.block_row_times_any(bands, i, x, acc)
+        self.block_row_times_any(bands, i, x, scratch);
+        &scratch.acc[..nr]
     }
 
     /// [`Self::block_row_times_any`] compiled with AVX2: the band loops convert, multiply and
@@ -805,9 +832,9 @@ impl<T: Scalar> SegmentedMatrix<T> {
         bands: &Bands<T>,
         i: usize,
         x: &[X],
-        acc: &mut [f64; 256],
+        scratch: &mut RowScratch,
     ) {
-        self.block_row_times_any(bands, i, x, acc)
+        self.block_row_times_any(bands, i, x, scratch)
     }
 
     #[inline(always)]
@@ -816,9 +843,10 @@ impl<T: Scalar> SegmentedMatrix<T> {
         bands: &Bands<T>,
         i: usize,
         x: &[X],
-        acc: &mut [f64; 256],
+        scratch: &mut RowScratch,
     ) {
         let nr = self.rows.size(i);
+        let RowScratch { acc, xl, sum } = scratch;
         // Built by `bands` (which the callers get first).
         let local_ptr = self.local_ptr();
         for b in self.block_row_ptr[i]..self.block_row_ptr[i + 1] {
@@ -834,16 +862,17 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 if !bs.is_empty() && all_finite(xb) {
                     // Band by band in increasing diagonal (see `Bands` for why this is the
                     // payload's sum bit for bit), reading x in place.
-                    let mut s = [0.0f64; 128];
-                    add_bands(bs, &bands.vals, xb, &mut s);
-                    for (a, &s) in acc[..nr].iter_mut().zip(&s) {
+                    let s = &mut sum[..nr];
+                    s.fill(0.0);
+                    add_bands(bs, &bands.vals, xb, s);
+                    for (a, &s) in acc[..nr].iter_mut().zip(s.iter()) {
                         *a += s;
                     }
                     continue;
                 }
                 // The x block is copied to a 256-entry array so that u8 indices need no
-                // bounds checks in the inner loop.
-                let mut xl = [0.0f64; 256];
+                // bounds checks in the inner loop (its entries past the block are whatever
+                // an earlier block left: local columns lie inside their block).
                 for (d, s) in xl.iter_mut().zip(xb) {
                     *d = s.to_f64();
                 }
@@ -1047,9 +1076,12 @@ mod tests {
     fn times<T: Scalar>(a: &SegmentedMatrix<T>, bands: &Bands<T>, x: &[f64]) -> Vec<f64> {
         let mut y = Vec::with_capacity(a.num_rows());
         for i in 0..a.rows.num_blocks() {
-            let mut acc = [0.0f64; 256];
-            a.block_row_times(bands, i, x, &mut acc);
-            y.extend_from_slice(&acc[..a.rows.size(i)]);
+            let mut scratch = RowScratch::new();
+            // Stale values in the scratch (as a run of blocks leaves them) must not matter.
+            scratch.acc.fill(f64::NAN);
+            scratch.xl.fill(f64::NAN);
+            scratch.sum.fill(f64::NAN);
+            y.extend_from_slice(a.block_row_times(bands, i, x, &mut scratch));
         }
         y
     }

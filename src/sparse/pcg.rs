@@ -1,7 +1,7 @@
 //! Preconditioned conjugate gradients with pluggable preconditioners, and the Jacobi
 //! preconditioner. Failures (cap reached, NaN/Inf, a non-SPD matrix) are typed errors.
 
-use super::vector::{axpy, dot, norm2, xpby};
+use super::vector::{cg_update, dot, norm2, xpby};
 use super::{Scalar, SegmentedMatrix, SparseError};
 use rayon::prelude::*;
 
@@ -9,6 +9,13 @@ use rayon::prelude::*;
 pub trait Preconditioner {
     /// `z = M⁻¹ r` (both of the system's length).
     fn apply(&mut self, r: &[f64], z: &mut [f64]);
+
+    /// `z = M⁻¹ r` and returns `r·z` (as [`dot`] sums it). A preconditioner that ends by
+    /// copying its result into `z` can form the product in the same pass.
+    fn apply_dot(&mut self, r: &[f64], z: &mut [f64]) -> f64 {
+        self.apply(r, z);
+        dot(r, z)
+    }
 
     /// The system size the preconditioner was built for (`None`: any size). [`pcg`] checks it
     /// against the matrix before iterating.
@@ -163,10 +170,9 @@ pub fn pcg<T: Scalar, P: Preconditioner>(
         });
     }
     let mut z = vec![0.0; n];
-    precond.apply(&r, &mut z);
+    let mut rz = precond.apply_dot(&r, &mut z);
     let mut p = z.clone();
     let mut q = vec![0.0; n];
-    let mut rz = dot(&r, &z);
     check_rz(rz, 0)?;
     for it in 1..=opts.max_iter {
         a.spmv(&p, &mut q)?;
@@ -184,9 +190,8 @@ pub fn pcg<T: Scalar, P: Preconditioner>(
             });
         }
         let alpha = rz / pq;
-        axpy(alpha, &p, x);
-        axpy(-alpha, &q, &mut r);
-        rel = norm2(&r) / bnorm;
+        // x += α p, r -= α q and |r|² in one pass (bit for bit the three separate kernels).
+        rel = cg_update(alpha, &p, &q, x, &mut r).sqrt() / bnorm;
         if !rel.is_finite() {
             return Err(SparseError::NonFinite {
                 iteration: it,
@@ -200,8 +205,7 @@ pub fn pcg<T: Scalar, P: Preconditioner>(
                 converged: true,
             });
         }
-        precond.apply(&r, &mut z);
-        let rz_new = dot(&r, &z);
+        let rz_new = precond.apply_dot(&r, &mut z);
         check_rz(rz_new, it)?;
         xpby(&z, rz_new / rz, &mut p);
         rz = rz_new;

@@ -47,6 +47,54 @@ pub fn axpy(a: f64, x: &[f64], y: &mut [f64]) {
         });
 }
 
+/// CG's update in one pass: `x <- x + a p`, `r <- r - a q`, returning `|r|²` of the new
+/// `r`. Bit for bit [`axpy`]`(a, p, x)`, [`axpy`]`(-a, q, r)` and [`dot`]`(r, r)` (the same
+/// chunks and the same sums in the same order), reading the four vectors once instead of
+/// three passes over six. Panics if the lengths differ (see [`dot`]).
+pub fn cg_update(a: f64, p: &[f64], q: &[f64], x: &mut [f64], r: &mut [f64]) -> f64 {
+    let n = x.len();
+    assert!(
+        p.len() == n && q.len() == n && r.len() == n,
+        "cg_update: vectors of different lengths"
+    );
+    let partial: Vec<f64> = x
+        .par_chunks_mut(REDUCE_CHUNK)
+        .zip(r.par_chunks_mut(REDUCE_CHUNK))
+        .zip(p.par_chunks(REDUCE_CHUNK).zip(q.par_chunks(REDUCE_CHUNK)))
+        .map(|((x, r), (p, q))| {
+            for (x, &p) in x.iter_mut().zip(p) {
+                *x += a * p;
+            }
+            r.iter_mut()
+                .zip(q)
+                .map(|(r, &q)| {
+                    *r += -a * q;
+                    *r * *r
+                })
+                .sum::<f64>()
+        })
+        .collect();
+    partial.iter().sum()
+}
+
+/// `y <- x` and `sum_i r_i x_i` in one pass (bit for bit a copy followed by [`dot`]`(r, x)`).
+/// Panics if the lengths differ (see [`dot`]).
+pub fn copy_dot(x: &[f64], r: &[f64], y: &mut [f64]) -> f64 {
+    assert!(
+        x.len() == y.len() && r.len() == y.len(),
+        "copy_dot: vectors of different lengths"
+    );
+    let partial: Vec<f64> = y
+        .par_chunks_mut(REDUCE_CHUNK)
+        .zip(x.par_chunks(REDUCE_CHUNK).zip(r.par_chunks(REDUCE_CHUNK)))
+        .map(|(y, (x, r))| {
+            y.copy_from_slice(x);
+            r.iter().zip(x.iter()).map(|(&r, &x)| r * x).sum::<f64>()
+        })
+        .collect();
+    partial.iter().sum()
+}
+
 /// `y <- x + b y`. Panics if the lengths differ (see [`dot`]).
 pub fn xpby(x: &[f64], b: f64, y: &mut [f64]) {
     assert_eq!(x.len(), y.len(), "xpby: vectors of different lengths");
@@ -68,32 +116,59 @@ where
     V: Send,
     F: Fn(usize, &mut [V]) + Sync,
 {
+    for_each_block_mut_with(offsets, data, &|| (), &|b, s, _: &mut ()| f(b, s));
+}
+
+/// [`for_each_block_mut`] with a scratch value `init()` per leaf task (a run of up to
+/// [`GRAIN`] consecutive blocks), handed to `f(block, slice, scratch)` for every block of the
+/// run in turn: a kernel's per-block work arrays are then cleared once per run rather than
+/// once per block (which, for a 2 KB accumulator and a 125-row block, costs as much as the
+/// block's arithmetic). The runs are fixed by `offsets` alone, not by the thread count.
+pub(crate) fn for_each_block_mut_with<V, S, I, F>(
+    offsets: &[usize],
+    data: &mut [V],
+    init: &I,
+    f: &F,
+) where
+    V: Send,
+    I: Fn() -> S + Sync,
+    F: Fn(usize, &mut [V], &mut S) + Sync,
+{
     debug_assert_eq!(*offsets.last().unwrap_or(&0), data.len());
     let nb = offsets.len().saturating_sub(1);
-    split_rec(offsets, 0, nb, 0, data, f);
+    split_rec(offsets, 0, nb, 0, data, init, f);
 }
 
 /// Blocks per leaf task of the recursive split.
 const GRAIN: usize = 8;
 
-fn split_rec<V, F>(offsets: &[usize], b0: usize, b1: usize, base: usize, data: &mut [V], f: &F)
-where
+fn split_rec<V, S, I, F>(
+    offsets: &[usize],
+    b0: usize,
+    b1: usize,
+    base: usize,
+    data: &mut [V],
+    init: &I,
+    f: &F,
+) where
     V: Send,
-    F: Fn(usize, &mut [V]) + Sync,
+    I: Fn() -> S + Sync,
+    F: Fn(usize, &mut [V], &mut S) + Sync,
 {
     if b1 - b0 <= GRAIN {
+        let mut scratch = init();
         let mut rest = data;
         for b in b0..b1 {
             let (head, tail) = rest.split_at_mut(offsets[b + 1] - offsets[b]);
-            f(b, head);
+            f(b, head, &mut scratch);
             rest = tail;
         }
     } else {
         let mid = (b0 + b1) / 2;
         let (left, right) = data.split_at_mut(offsets[mid] - base);
         rayon::join(
-            || split_rec(offsets, b0, mid, base, left, f),
-            || split_rec(offsets, mid, b1, offsets[mid], right, f),
+            || split_rec(offsets, b0, mid, base, left, init, f),
+            || split_rec(offsets, mid, b1, offsets[mid], right, init, f),
         );
     }
 }
