@@ -180,6 +180,8 @@ impl<'a, T: Scalar> AmgPreconditioner<'a, T> {
             b: vec![0.0; n],
             t: Vec::new(),
         });
+        // The finest level's right-hand side is the caller's vector (see `cycle`).
+        work[0].b = Vec::new();
         Ok(Self {
             levels,
             coarse,
@@ -208,10 +210,12 @@ impl<'a, T: Scalar> AmgPreconditioner<'a, T> {
         total as f64 / fine.max(1) as f64
     }
 
-    fn cycle(&self, l: usize, work: &mut [Work]) {
+    /// One V-cycle from level `l` down for the right-hand side `b` (the caller's residual at
+    /// the finest level, read in place; below, the level's own `Work::b`), leaving the
+    /// result in `work[0].x`.
+    fn cycle(&self, l: usize, b: &[f64], work: &mut [Work]) {
         if l == self.levels.len() {
-            let w = &mut work[0];
-            self.coarse.solve(&w.b, &mut w.x);
+            self.coarse.solve(b, &mut work[0].x);
             return;
         }
         let lv = &self.levels[l];
@@ -219,23 +223,24 @@ impl<'a, T: Scalar> AmgPreconditioner<'a, T> {
         // Pre-smoothing from x = 0: the first sweep is x = ω D⁻¹ b.
         here.x
             .par_iter_mut()
-            .zip(here.b.par_iter().zip(&lv.inv_diag))
+            .zip(b.par_iter().zip(&lv.inv_diag))
             .for_each(|(x, (b, d))| *x = lv.omega * d * b);
         for _ in 1..self.sweeps {
-            jacobi_sweep(lv, &here.b, &here.x, &mut here.t);
+            jacobi_sweep(lv, b, &here.x, &mut here.t);
             std::mem::swap(&mut here.x, &mut here.t);
         }
         // Coarse correction with the residual restricted by Pᵀ.
-        here.t.copy_from_slice(&here.b);
-        lv.a.spmv_scaled(-1.0, &here.x, 1.0, &mut here.t)
+        lv.a.residual(b, &here.x, &mut here.t)
             .expect("level sizes agree");
-        lv.r.spmv(&here.t, &mut below[0].b)
-            .expect("level sizes agree");
-        self.cycle(l + 1, below);
+        // Taken out for the recursion, which reads it while it writes the levels below.
+        let mut bc = std::mem::take(&mut below[0].b);
+        lv.r.spmv(&here.t, &mut bc).expect("level sizes agree");
+        self.cycle(l + 1, &bc, below);
+        below[0].b = bc;
         lv.p.spmv_scaled(self.coarse_scale, &below[0].x, 1.0, &mut here.x)
             .expect("level sizes agree");
         for _ in 0..self.sweeps {
-            jacobi_sweep(lv, &here.b, &here.x, &mut here.t);
+            jacobi_sweep(lv, b, &here.x, &mut here.t);
             std::mem::swap(&mut here.x, &mut here.t);
         }
     }
@@ -244,23 +249,21 @@ impl<'a, T: Scalar> AmgPreconditioner<'a, T> {
 impl<T: Scalar> Preconditioner for AmgPreconditioner<'_, T> {
     fn apply(&mut self, r: &[f64], z: &mut [f64]) {
         let mut work = std::mem::take(&mut self.work);
-        work[0].b.copy_from_slice(r);
-        self.cycle(0, &mut work);
+        self.cycle(0, r, &mut work);
         z.copy_from_slice(&work[0].x);
         self.work = work;
     }
 
     fn apply_dot(&mut self, r: &[f64], z: &mut [f64]) -> f64 {
         let mut work = std::mem::take(&mut self.work);
-        work[0].b.copy_from_slice(r);
-        self.cycle(0, &mut work);
+        self.cycle(0, r, &mut work);
         let rz = copy_dot(&work[0].x, r, z);
         self.work = work;
         rz
     }
 
     fn dimension(&self) -> Option<usize> {
-        self.work.first().map(|w| w.b.len())
+        self.work.first().map(|w| w.x.len())
     }
 }
 

@@ -799,6 +799,30 @@ impl<T: Scalar> SegmentedMatrix<T> {
         Ok(())
     }
 
+    /// `r = b - A x` in one pass (bit for bit `r = b` followed by
+    /// [`spmv_scaled`](Self::spmv_scaled)`(-1, x, 1, r)`).
+    pub fn residual(&self, b: &[f64], x: &[f64], r: &mut [f64]) -> Result<(), SparseError> {
+        self.check_vectors(x.len(), r.len())?;
+        if b.len() != r.len() {
+            return Err(SparseError::DimensionMismatch {
+                what: "residual right-hand side",
+                expected: r.len(),
+                got: b.len(),
+            });
+        }
+        let bands = self.bands();
+        let f = |i, rb: &mut [f64], scratch: &mut RowScratch| {
+            let acc = self.block_row_times(bands, i, x, scratch);
+            let bb = &b[self.rows.range(i)];
+            for ((r, &s), &b) in rb.iter_mut().zip(acc).zip(bb) {
+                // As spmv_scaled's `a * s + b * y` with a = -1, b = 1.
+                *r = -s + b;
+            }
+        };
+        for_each_block_mut_with(self.rows.offsets(), r, &RowScratch::new, &f);
+        Ok(())
+    }
+
     /// `sum_j A(row r of block row i, j) x_j` for the rows `r` of block row `i`, with `bands`
     /// = [`Self::bands`], in `scratch` (whose accumulator is cleared here, its first
     /// `rows.size(i)` entries only: see [`RowScratch`]).
