@@ -119,8 +119,8 @@ where
     for_each_block_mut_with(offsets, data, &|| (), &|b, s, _: &mut ()| f(b, s));
 }
 
-/// [`for_each_block_mut`] with a scratch value `init()` per leaf task (a run of up to
-/// [`GRAIN`] consecutive blocks), handed to `f(block, slice, scratch)` for every block of the
+/// [`for_each_block_mut`] with a scratch value `init()` per leaf task (a run of consecutive
+/// blocks, see [`GRAIN`]), handed to `f(block, slice, scratch)` for every block of the
 /// run in turn: a kernel's per-block work arrays are then cleared once per run rather than
 /// once per block (which, for a 2 KB accumulator and a 125-row block, costs as much as the
 /// block's arithmetic). The runs are fixed by `offsets` alone, not by the thread count.
@@ -139,8 +139,14 @@ pub(crate) fn for_each_block_mut_with<V, S, I, F>(
     split_rec(offsets, 0, nb, 0, data, init, f);
 }
 
-/// Blocks per leaf task of the recursive split.
+/// A run of blocks becomes one leaf task of the recursive split when it has at most this
+/// many blocks, or at most [`LEAF_LEN`] values however many blocks it has: a partition of the
+/// tree's tiles holds many empty blocks (the pressure system at 128³: 262 k unknowns in 22 k
+/// blocks, its coarse levels 466 in 20 k), whose split tasks and scratch arrays would
+/// otherwise cost more than their blocks.
 const GRAIN: usize = 8;
+/// See [`GRAIN`].
+const LEAF_LEN: usize = 2048;
 
 fn split_rec<V, S, I, F>(
     offsets: &[usize],
@@ -155,7 +161,7 @@ fn split_rec<V, S, I, F>(
     I: Fn() -> S + Sync,
     F: Fn(usize, &mut [V], &mut S) + Sync,
 {
-    if b1 - b0 <= GRAIN {
+    if b1 - b0 <= GRAIN || offsets[b1] - offsets[b0] <= LEAF_LEN {
         let mut scratch = init();
         let mut rest = data;
         for b in b0..b1 {
@@ -270,3 +276,74 @@ fn advise_huge<T>(v: &[T]) {
 
 #[cfg(not(target_os = "linux"))]
 fn advise_huge<T>(_: &[T]) {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn wave(n: usize, k: u64) -> Vec<f64> {
+        (0..n as u64)
+            .map(|i| {
+                let h = (i + k).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+                ((h >> 40) as f64) / (1u64 << 24) as f64 - 0.5
+            })
+            .collect()
+    }
+
+    fn bits(v: &[f64]) -> Vec<u64> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// The fused CG kernels give the separate kernels' vectors and sums bit for bit, over
+    /// several reduction chunks and a partial last one.
+    #[test]
+    fn fused_kernels_match_the_separate_ones_bit_for_bit() {
+        let n = 3 * REDUCE_CHUNK + 77;
+        let (p, q) = (wave(n, 1), wave(n, 2));
+        let a = 0.37;
+        let (mut x1, mut r1) = (wave(n, 3), wave(n, 4));
+        let (mut x2, mut r2) = (x1.clone(), r1.clone());
+        axpy(a, &p, &mut x1);
+        axpy(-a, &q, &mut r1);
+        let rr1 = dot(&r1, &r1);
+        let rr2 = cg_update(a, &p, &q, &mut x2, &mut r2);
+        assert_eq!(bits(&x1), bits(&x2));
+        assert_eq!(bits(&r1), bits(&r2));
+        assert_eq!(rr1.to_bits(), rr2.to_bits());
+        let mut z = vec![f64::NAN; n];
+        let rz = copy_dot(&x1, &r1, &mut z);
+        assert_eq!(bits(&z), bits(&x1));
+        assert_eq!(rz.to_bits(), dot(&r1, &x1).to_bits());
+    }
+
+    /// Every block is visited once with its own slice, whether the runs end on the block
+    /// count or on the values (many empty blocks, then large ones); a scratch value is made
+    /// once per run, not once per block.
+    #[test]
+    fn block_runs_cover_every_block_once_and_share_a_scratch() {
+        let mut sizes = vec![0usize; 5000];
+        sizes.extend([3000, 1, 0, 125, 4096, 7]);
+        sizes.extend(std::iter::repeat_n(125, 40));
+        let mut offsets = vec![0];
+        for s in &sizes {
+            offsets.push(offsets.last().unwrap() + s);
+        }
+        let mut data = vec![usize::MAX; *offsets.last().unwrap()];
+        let made = std::sync::atomic::AtomicUsize::new(0);
+        for_each_block_mut_with(
+            &offsets,
+            &mut data,
+            &|| made.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
+            &|b, s: &mut [usize], _| {
+                assert_eq!(s.len(), sizes[b]);
+                s.iter_mut().for_each(|v| *v = b);
+            },
+        );
+        for (b, w) in offsets.windows(2).enumerate() {
+            assert!(data[w[0]..w[1]].iter().all(|&v| v == b));
+        }
+        // The 5000 empty blocks make one run (of 0 values), not 625 runs of 8.
+        let runs = made.into_inner();
+        assert!(runs < 40, "{runs} runs");
+    }
+}
