@@ -2,7 +2,7 @@
 //! parallel lock-free assembly, SpMV (with a band form of the blocks that lie on a few
 //! diagonals, built on first use), diagonal extraction and the symmetry check.
 
-use super::vector::{for_each_block_mut, recycle};
+use super::vector::{for_each_block_mut, for_each_block_mut_with, recycle};
 use super::{BlockPartition, Scalar, SparseError};
 use rayon::prelude::*;
 use std::sync::OnceLock;
@@ -60,6 +60,29 @@ impl<T: Scalar> Clone for SegmentedMatrix<T> {
     /// whose values are then changed in place never runs on stale bands.
     fn clone(&self) -> Self {
         self.with_values(self.values.clone())
+    }
+}
+
+/// Work arrays of [`SegmentedMatrix::block_row_times`], made once per run of blocks (see
+/// [`for_each_block_mut_with`]) rather than once per block: clearing them whole for every block
+/// cost as much as a 125-row block's arithmetic. 256 entries so that u8 local indices need no
+/// bounds checks; a block clears (or overwrites) only the entries it reads.
+pub(crate) struct RowScratch {
+    /// The block row's result (the first `rows.size(i)` entries).
+    pub(crate) acc: [f64; 256],
+    /// The x block in f64, for a dense block run from its payload.
+    xl: [f64; 256],
+    /// A dense block's band sums, added to `acc` as one term per row.
+    sum: [f64; 256],
+}
+
+impl RowScratch {
+    pub(crate) fn new() -> Self {
+        Self {
+            acc: [0.0; 256],
+            xl: [0.0; 256],
+            sum: [0.0; 256],
+        }
     }
 }
 
@@ -760,9 +783,8 @@ impl<T: Scalar> SegmentedMatrix<T> {
     ) -> Result<(), SparseError> {
         self.check_vectors(x.len(), y.len())?;
         let bands = self.bands();
-        for_each_block_mut(self.rows.offsets(), y, &|i, yb: &mut [Y]| {
-            let mut acc = [0.0f64; 256];
-            self.block_row_times(bands, i, x, &mut acc);
+        let f = |i, yb: &mut [Y], scratch: &mut RowScratch| {
+            let acc = self.block_row_times(bands, i, x, scratch);
             if b == 0.0 {
                 for (y, &s) in yb.iter_mut().zip(acc.iter()) {
                     *y = Y::from_f64(a * s);
@@ -772,27 +794,56 @@ impl<T: Scalar> SegmentedMatrix<T> {
                     *y = Y::from_f64(a * s + b * y.to_f64());
                 }
             }
-        });
+        };
+        for_each_block_mut_with(self.rows.offsets(), y, &RowScratch::new, &f);
         Ok(())
     }
 
-    /// `acc[r] += sum_j A(row r of block row i, j) x_j`, with `bands` = [`Self::bands`]. The
-    /// accumulator has 256 entries so that indexing it by a u8 local row needs no bounds
-    /// check.
+    /// `r = b - A x` in one pass (bit for bit `r = b` followed by
+    /// [`spmv_scaled`](Self::spmv_scaled)`(-1, x, 1, r)`).
+    pub fn residual(&self, b: &[f64], x: &[f64], r: &mut [f64]) -> Result<(), SparseError> {
+        self.check_vectors(x.len(), r.len())?;
+        if b.len() != r.len() {
+            return Err(SparseError::DimensionMismatch {
+                what: "residual right-hand side",
+                expected: r.len(),
+                got: b.len(),
+            });
+        }
+        let bands = self.bands();
+        let f = |i, rb: &mut [f64], scratch: &mut RowScratch| {
+            let acc = self.block_row_times(bands, i, x, scratch);
+            let bb = &b[self.rows.range(i)];
+            for ((r, &s), &b) in rb.iter_mut().zip(acc).zip(bb) {
+                // As spmv_scaled's `a * s + b * y` with a = -1, b = 1.
+                *r = -s + b;
+            }
+        };
+        for_each_block_mut_with(self.rows.offsets(), r, &RowScratch::new, &f);
+        Ok(())
+    }
+
+    /// `sum_j A(row r of block row i, j) x_j` for the rows `r` of block row `i`, with `bands`
+    /// = [`Self::bands`], in `scratch` (whose accumulator is cleared here, its first
+    /// `rows.size(i)` entries only: see [`RowScratch`]).
     #[inline]
-    pub(crate) fn block_row_times<X: Scalar>(
+    pub(crate) fn block_row_times<'s, X: Scalar>(
         &self,
         bands: &Bands<T>,
         i: usize,
         x: &[X],
-        acc: &mut [f64; 256],
-    ) {
+        scratch: &'s mut RowScratch,
+    ) -> &'s [f64] {
+        let nr = self.rows.size(i);
+        scratch.acc[..nr].fill(0.0);
         #[cfg(target_arch = "x86_64")]
         if std::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { self.block_row_times_avx2(bands, i, x, acc) };
+            unsafe { self.block_row_times_avx2(bands, i, x, scratch) };
+            return &scratch.acc[..nr];
         }
-        self.block_row_times_any(bands, i, x, acc)
+        self.block_row_times_any(bands, i, x, scratch);
+        &scratch.acc[..nr]
     }
 
     /// [`Self::block_row_times_any`] compiled with AVX2: the band loops convert, multiply and
@@ -805,9 +856,9 @@ impl<T: Scalar> SegmentedMatrix<T> {
         bands: &Bands<T>,
         i: usize,
         x: &[X],
-        acc: &mut [f64; 256],
+        scratch: &mut RowScratch,
     ) {
-        self.block_row_times_any(bands, i, x, acc)
+        self.block_row_times_any(bands, i, x, scratch)
     }
 
     #[inline(always)]
@@ -816,9 +867,10 @@ impl<T: Scalar> SegmentedMatrix<T> {
         bands: &Bands<T>,
         i: usize,
         x: &[X],
-        acc: &mut [f64; 256],
+        scratch: &mut RowScratch,
     ) {
         let nr = self.rows.size(i);
+        let RowScratch { acc, xl, sum } = scratch;
         // Built by `bands` (which the callers get first).
         let local_ptr = self.local_ptr();
         for b in self.block_row_ptr[i]..self.block_row_ptr[i + 1] {
@@ -834,16 +886,17 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 if !bs.is_empty() && all_finite(xb) {
                     // Band by band in increasing diagonal (see `Bands` for why this is the
                     // payload's sum bit for bit), reading x in place.
-                    let mut s = [0.0f64; 128];
-                    add_bands(bs, &bands.vals, xb, &mut s);
-                    for (a, &s) in acc[..nr].iter_mut().zip(&s) {
+                    let s = &mut sum[..nr];
+                    s.fill(0.0);
+                    add_bands(bs, &bands.vals, xb, s);
+                    for (a, &s) in acc[..nr].iter_mut().zip(s.iter()) {
                         *a += s;
                     }
                     continue;
                 }
                 // The x block is copied to a 256-entry array so that u8 indices need no
-                // bounds checks in the inner loop.
-                let mut xl = [0.0f64; 256];
+                // bounds checks in the inner loop (its entries past the block are whatever
+                // an earlier block left: local columns lie inside their block).
                 for (d, s) in xl.iter_mut().zip(xb) {
                     *d = s.to_f64();
                 }
@@ -879,6 +932,28 @@ impl<T: Scalar> SegmentedMatrix<T> {
                 }
             }
         }
+    }
+
+    /// `max_i w_i Σ_j |a_ij|` (with `w` = `inv_diag` = `1 / a_ii`, the infinity norm of
+    /// `D⁻¹A`): a cheap upper bound of `ρ(D⁻¹A)`, one pass over the values. A maximum is
+    /// exact, so the bound does not depend on the thread count.
+    pub fn jacobi_row_bound(&self, inv_diag: &[f64]) -> f64 {
+        assert_eq!(inv_diag.len(), self.num_rows(), "one weight per row");
+        (0..self.rows.num_blocks())
+            .into_par_iter()
+            .map(|i| {
+                let mut sums = [0.0f64; 256];
+                let (e0, e1) = (
+                    self.block_entry[self.block_row_ptr[i]],
+                    self.block_entry[self.block_row_ptr[i + 1]],
+                );
+                for (&r, &v) in self.local_row[e0..e1].iter().zip(&self.values[e0..e1]) {
+                    sums[r as usize] += v.to_f64().abs();
+                }
+                let w = &inv_diag[self.rows.range(i)];
+                sums.iter().zip(w).fold(0.0f64, |m, (s, w)| m.max(s * w))
+            })
+            .reduce(|| 0.0, f64::max)
     }
 
     /// The diagonal (missing entries are 0). Needs a square matrix with equal partitions.
@@ -1042,14 +1117,68 @@ mod tests {
         .unwrap()
     }
 
+    /// `residual` is `b` followed by `spmv_scaled(-1, x, 1, ·)` bit for bit.
+    #[test]
+    fn residual_is_the_scaled_spmv_bit_for_bit() {
+        let a = holey_stencil(13, 0.8);
+        let n = a.num_rows();
+        let x: Vec<f64> = (0..n).map(|i| hash(3 * i) - 0.5).collect();
+        let b: Vec<f64> = (0..n).map(|i| hash(5 * i + 1) - 0.5).collect();
+        let mut want = b.clone();
+        a.spmv_scaled(-1.0, &x, 1.0, &mut want).unwrap();
+        let mut got = vec![f64::NAN; n];
+        a.residual(&b, &x, &mut got).unwrap();
+        assert_eq!(bits(&got), bits(&want));
+        assert!(a.residual(&b[1..], &x, &mut got).is_err());
+    }
+
+    /// The row-sum bound is at least every power-iteration Rayleigh quotient `xᵀAx / xᵀDx`
+    /// and, for the Dirichlet Poisson matrix, just above the largest eigenvalue of `D⁻¹A`
+    /// (2 - 2 sin²(π / 2(n + 1)) in 1-D terms: below 2, near it).
+    #[test]
+    fn the_row_bound_bounds_the_jacobi_spectrum() {
+        let a = crate::sparse::TiledGrid::new(12)
+            .unwrap()
+            .poisson_dirichlet::<f64>()
+            .unwrap();
+        let inv_diag: Vec<f64> = a.diagonal().unwrap().iter().map(|d| 1.0 / d).collect();
+        let bound = a.jacobi_row_bound(&inv_diag);
+        assert!((bound - 2.0).abs() < 1e-12, "{bound}");
+        // Power iteration from a positive pseudo-random start, as `amg::spectral_radius`.
+        let n = a.num_rows();
+        let mut x: Vec<f64> = (0..n).map(|i| hash(i) + 0.5).collect();
+        let mut y = vec![0.0; n];
+        let mut rho = 0.0f64;
+        for _ in 0..200 {
+            a.spmv(&x, &mut y).unwrap();
+            let xax: f64 = x.iter().zip(&y).map(|(x, y)| x * y).sum();
+            let xdx: f64 = x.iter().zip(&inv_diag).map(|(x, d)| x * x / d).sum();
+            rho = rho.max(xax / xdx);
+            let s = y
+                .iter()
+                .zip(&inv_diag)
+                .map(|(y, d)| (y * d).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            x.iter_mut()
+                .zip(&y)
+                .zip(&inv_diag)
+                .for_each(|((x, y), d)| *x = y * d / s);
+        }
+        assert!(rho > 1.8 && rho <= bound, "rho {rho} bound {bound}");
+    }
+
     /// `A x` row block by row block with the given bands (an empty band set runs every block
     /// from its payload).
     fn times<T: Scalar>(a: &SegmentedMatrix<T>, bands: &Bands<T>, x: &[f64]) -> Vec<f64> {
         let mut y = Vec::with_capacity(a.num_rows());
         for i in 0..a.rows.num_blocks() {
-            let mut acc = [0.0f64; 256];
-            a.block_row_times(bands, i, x, &mut acc);
-            y.extend_from_slice(&acc[..a.rows.size(i)]);
+            let mut scratch = RowScratch::new();
+            // Stale values in the scratch (as a run of blocks leaves them) must not matter.
+            scratch.acc.fill(f64::NAN);
+            scratch.xl.fill(f64::NAN);
+            scratch.sum.fill(f64::NAN);
+            y.extend_from_slice(a.block_row_times(bands, i, x, &mut scratch));
         }
         y
     }
