@@ -581,7 +581,10 @@ mod tests {
                 assert_eq!(f.solid[i], ball(p) as f32);
             }
         }
-        assert!(edge > 0 && levels.iter().all(|&n| n > 0), "{edge} {levels:?}");
+        assert!(
+            edge > 0 && levels.iter().all(|&n| n > 0),
+            "{edge} {levels:?}"
+        );
     }
 
     #[test]

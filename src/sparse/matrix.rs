@@ -934,28 +934,6 @@ impl<T: Scalar> SegmentedMatrix<T> {
         }
     }
 
-    /// `max_i w_i Σ_j |a_ij|` (with `w` = `inv_diag` = `1 / a_ii`, the infinity norm of
-    /// `D⁻¹A`): a cheap upper bound of `ρ(D⁻¹A)`, one pass over the values. A maximum is
-    /// exact, so the bound does not depend on the thread count.
-    pub fn jacobi_row_bound(&self, inv_diag: &[f64]) -> f64 {
-        assert_eq!(inv_diag.len(), self.num_rows(), "one weight per row");
-        (0..self.rows.num_blocks())
-            .into_par_iter()
-            .map(|i| {
-                let mut sums = [0.0f64; 256];
-                let (e0, e1) = (
-                    self.block_entry[self.block_row_ptr[i]],
-                    self.block_entry[self.block_row_ptr[i + 1]],
-                );
-                for (&r, &v) in self.local_row[e0..e1].iter().zip(&self.values[e0..e1]) {
-                    sums[r as usize] += v.to_f64().abs();
-                }
-                let w = &inv_diag[self.rows.range(i)];
-                sums.iter().zip(w).fold(0.0f64, |m, (s, w)| m.max(s * w))
-            })
-            .reduce(|| 0.0, f64::max)
-    }
-
     /// The diagonal (missing entries are 0). Needs a square matrix with equal partitions.
     pub fn diagonal(&self) -> Result<Vec<f64>, SparseError> {
         self.check_square()?;
@@ -1130,42 +1108,6 @@ mod tests {
         a.residual(&b, &x, &mut got).unwrap();
         assert_eq!(bits(&got), bits(&want));
         assert!(a.residual(&b[1..], &x, &mut got).is_err());
-    }
-
-    /// The row-sum bound is at least every power-iteration Rayleigh quotient `xᵀAx / xᵀDx`
-    /// and, for the Dirichlet Poisson matrix, just above the largest eigenvalue of `D⁻¹A`
-    /// (2 - 2 sin²(π / 2(n + 1)) in 1-D terms: below 2, near it).
-    #[test]
-    fn the_row_bound_bounds_the_jacobi_spectrum() {
-        let a = crate::sparse::TiledGrid::new(12)
-            .unwrap()
-            .poisson_dirichlet::<f64>()
-            .unwrap();
-        let inv_diag: Vec<f64> = a.diagonal().unwrap().iter().map(|d| 1.0 / d).collect();
-        let bound = a.jacobi_row_bound(&inv_diag);
-        assert!((bound - 2.0).abs() < 1e-12, "{bound}");
-        // Power iteration from a positive pseudo-random start, as `amg::spectral_radius`.
-        let n = a.num_rows();
-        let mut x: Vec<f64> = (0..n).map(|i| hash(i) + 0.5).collect();
-        let mut y = vec![0.0; n];
-        let mut rho = 0.0f64;
-        for _ in 0..200 {
-            a.spmv(&x, &mut y).unwrap();
-            let xax: f64 = x.iter().zip(&y).map(|(x, y)| x * y).sum();
-            let xdx: f64 = x.iter().zip(&inv_diag).map(|(x, d)| x * x / d).sum();
-            rho = rho.max(xax / xdx);
-            let s = y
-                .iter()
-                .zip(&inv_diag)
-                .map(|(y, d)| (y * d).powi(2))
-                .sum::<f64>()
-                .sqrt();
-            x.iter_mut()
-                .zip(&y)
-                .zip(&inv_diag)
-                .for_each(|((x, y), d)| *x = y * d / s);
-        }
-        assert!(rho > 1.8 && rho <= bound, "rho {rho} bound {bound}");
     }
 
     /// `A x` row block by row block with the given bands (an empty band set runs every block
