@@ -283,19 +283,10 @@ impl<'a, T: Value> Accessor<'a, T> {
         match kind {
             Interp::Linear => {
                 let (base, w) = linear_stencil(c, frac);
-                let mut items = [(0.0f32, self.background); 8];
-                let mut n = 0;
-                for k in 0..2 {
-                    for j in 0..2 {
-                        for i in 0..2 {
-                            let wt = (w[2][k] * w[1][j] * w[0][i]) as f32;
-                            let v = base + I64Vec3::new(i as i64, j as i64, k as i64);
-                            items[n] = (wt, self.stencil_value(s, v, kind, lo, &mut memo));
-                            n += 1;
-                        }
-                    }
-                }
-                T::blend(&items)
+                let fill = self.background;
+                blend_linear(base, &w, fill, |v| {
+                    self.stencil_value(s, v, kind, lo, &mut memo)
+                })
             }
             _ => {
                 let w = [
@@ -398,14 +389,27 @@ pub(crate) fn sample_linear_halo<T: Value>(
     let g = (p - spec.origin) / spec.voxel_size(level);
     let frac = (g - c.as_dvec3()).clamp(DVec3::ZERO, DVec3::ONE);
     let (base, w) = linear_stencil(c - origin, frac);
-    let mut items = [(0.0f32, halo.values[0]); 8];
+    blend_linear(base, &w, halo.values[0], |q| {
+        halo.get(q.x as i32, q.y as i32, q.z as i32)
+    })
+}
+
+/// The trilinear blend of the 2³ values `value(base + (i, j, k))`, weights `w` per axis, in
+/// the order every linear sample uses (z slowest), so that they agree bit for bit.
+#[inline(always)]
+fn blend_linear<T: Value>(
+    base: I64Vec3,
+    w: &[[f64; 2]; 3],
+    fill: T,
+    mut value: impl FnMut(I64Vec3) -> T,
+) -> T {
+    let mut items = [(0.0f32, fill); 8];
     let mut n = 0;
     for k in 0..2 {
         for j in 0..2 {
             for i in 0..2 {
                 let wt = (w[2][k] * w[1][j] * w[0][i]) as f32;
-                let q = base + I64Vec3::new(i as i64, j as i64, k as i64);
-                items[n] = (wt, halo.get(q.x as i32, q.y as i32, q.z as i32));
+                items[n] = (wt, value(base + I64Vec3::new(i as i64, j as i64, k as i64)));
                 n += 1;
             }
         }
