@@ -230,9 +230,10 @@ fn slice_fields(
     solids: &[SolidSdf<'_>],
 ) -> Result<SliceFields, String> {
     let height = view.validate()?;
-    if let Some(name) = liquid {
-        tree.accessor::<f32>(name).map_err(|e| e.to_string())?;
-    }
+    let channel = match liquid {
+        Some(n) => Some(tree.channel::<f32>(n).map_err(|e| e.to_string())?),
+        None => None,
+    };
     let (w, h) = (view.width as usize, height as usize);
     let [ua, va] = plane_axes(view.axis);
     let px = [
@@ -255,10 +256,6 @@ fn slice_fields(
     let mut level = vec![u8::MAX; w * h];
     let mut phi = vec![f32::INFINITY; w * h];
     let mut solid = vec![f32::INFINITY; w * h];
-    let channel = match liquid {
-        Some(n) => Some(tree.channel::<f32>(n).map_err(|e| e.to_string())?),
-        None => None,
-    };
     // Bands of rows, so that the haloed tiles a band's pixels share are built once per band.
     const BAND: usize = 8;
     key.par_chunks_mut(w * BAND)
