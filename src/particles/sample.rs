@@ -131,12 +131,7 @@ impl CoarseFaces {
             };
         }
         if self.filled >> slot & 1 == 0 {
-            let o = I64Vec3::new(
-                slot as i64 % 3 - 1,
-                slot as i64 / 3 % 3 - 1,
-                slot as i64 / 9 - 1,
-            );
-            self.vals[slot] = s.face_value(level, axis, centre + o);
+            self.vals[slot] = s.face_value(level, axis, centre + crate::tree::slot_offset(slot));
             self.filled |= 1 << slot;
         }
         self.vals[slot]
