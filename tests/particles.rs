@@ -781,6 +781,72 @@ fn rigid_rotation_returns_particles_to_their_start() {
     }
 }
 
+/// Tiles in slow flow take their own substeps (`AdvectOptions::cfl`): a fast jet far from
+/// the particles raises the step's maximum speed, and so its substeps, but changes no bit of
+/// particles whose reach holds only slow flow; their paths stay accurate.
+#[test]
+fn a_far_fast_jet_changes_no_bit_of_particles_in_slow_flow() {
+    // Uniform 0.2 voxels over [0,5]³ (125 level-1 tiles): no jumps.
+    let spec = TreeSpec::new(DVec3::ZERO, 1.0, 2).unwrap();
+    let t = TileTree::build(spec, &[I64Vec3::ZERO], |v| v.level == 0).unwrap();
+    let topo = t.topology();
+    let w = 1.0;
+    let field = |jet: f64| {
+        let mut u = FaceChannel::new("u", topo, 0.0);
+        u.fill(topo, |a, x| {
+            let d = x - C;
+            let fast = if a == 0 && x.y > 4.2 { jet } else { 0.0 };
+            ([-w * d.y, w * d.x, 0.0][a] + fast) as f32
+        });
+        u.restrict(topo);
+        u
+    };
+    // 500 particles in the tile [2,3)³.
+    let start = points(500, DVec3::splat(2.0), DVec3::splat(3.0), 11);
+    let dt = 0.3;
+    let run = |u: &FaceChannel| {
+        let mut p =
+            Particles::from_positions(start.clone(), vec![Vec3::ZERO; start.len()]).unwrap();
+        p.add_scalar("id", 0.0).unwrap();
+        for (i, x) in p.scalar_mut("id").unwrap().iter_mut().enumerate() {
+            *x = i as f32;
+        }
+        p.reblock(topo).unwrap();
+        let s = advect(&mut p, topo, u, dt, &[], &AdvectOptions::default()).unwrap();
+        // In the start's order (the re-block sorted them).
+        let mut out = vec![Vec3::NAN; start.len()];
+        for (x, &i) in p.positions().iter().zip(p.scalar("id").unwrap()) {
+            out[i as usize] = *x;
+        }
+        (out, s)
+    };
+    let (calm, s_calm) = run(&field(0.0));
+    let (jet, s_jet) = run(&field(10.0));
+    // CFL 1 on 0.2 voxels: the per-axis largest |u_x|, |u_y| are 2.5 and 2.5 without the jet
+    // (6 substeps), about 8.3 and 2.5 with it (13).
+    assert_eq!(s_calm.substeps, 6);
+    assert_eq!(s_jet.substeps, 13);
+    // The tile's reach (4 voxels past it) sees |u_x|, |u_y| ≤ 1.3: 3 substeps.
+    assert_eq!(s_jet.particle_substeps, 3 * start.len() as u64);
+    assert_eq!(s_calm.particle_substeps, s_jet.particle_substeps);
+    assert!(calm
+        .iter()
+        .zip(&jet)
+        .all(|(a, b)| a.to_array() == b.to_array()));
+    // The rotation by w·dt about the z axis through C, to RK2's accuracy.
+    let (sn, cs) = (w * dt).sin_cos();
+    let worst = start
+        .iter()
+        .zip(&jet)
+        .map(|(x0, x)| {
+            let d = x0.as_dvec3() - C;
+            let r = C + DVec3::new(cs * d.x - sn * d.y, sn * d.x + cs * d.y, d.z);
+            (x.as_dvec3() - r).length()
+        })
+        .fold(0.0, f64::max);
+    assert!(worst < 1e-3, "worst error {worst}");
+}
+
 #[test]
 fn colliders_keep_particles_outside() {
     let t = tree();

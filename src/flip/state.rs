@@ -326,6 +326,9 @@ pub struct FrameReport {
     pub capped: bool,
     /// Advection substeps, summed over the steps.
     pub advect_substeps: u32,
+    /// Advection substeps summed over the particles and the steps (below `advect_substeps`
+    /// times the particles where tiles in slow flow took fewer, see `AdvectOptions::cfl`).
+    pub particle_substeps: u64,
     /// Largest grid speed seen at the start of a step (m/s).
     pub max_speed: f64,
     pub particles: usize,

@@ -284,6 +284,7 @@ impl LiquidState {
         })
         .map_err(|e| FlipError::stage("advect", e))?;
         report.advect_substeps += a.substeps;
+        report.particle_substeps += a.particle_substeps;
 
         // Kill: a non-finite position is dropped by the re-block.
         if !effects.kill.is_empty() {

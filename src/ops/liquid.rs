@@ -538,7 +538,7 @@ fn stats_op() -> Op {
         "Statistics of the liquid's last frame, as named values for io.write_csv (simulated time, steps, \
          advection substeps, particles, leaf voxels in all and per level, tiles, volume, \
          largest grid speed, pressure iterations, viscosity iterations, seconds in all and per \
-         stage) and as separate outputs.",
+         stage, advection substeps summed over the particles) and as separate outputs.",
     )
     .input(liquid_port("the liquid"))
     .output(PortSpec::new("columns", PortType::StringArray).doc("the column names"))
@@ -594,6 +594,8 @@ fn stats_op() -> Op {
             cols.push(format!("seconds_{name}"));
             vals.push(secs);
         }
+        cols.push("particle_substeps".to_string());
+        vals.push(r.particle_substeps as f64);
         Ok(vec![
             Value::StringArray(Arc::new(cols)),
             Value::FloatArray(Arc::new(vals)),

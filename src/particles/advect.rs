@@ -22,7 +22,9 @@ pub enum Scheme {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct AdvectOptions {
     /// Substeps are chosen so that no particle moves more than `cfl` finest voxels per
-    /// substep at the maximum grid speed (default 1, the seed's setting).
+    /// substep (default 1, the seed's setting): at the maximum grid speed, or, for the
+    /// particles of a tile whose reach over the step holds no resolution jump, at the
+    /// maximum speed within that reach.
     pub cfl: f64,
     /// Upper bound on the substeps of one call (the time step is then covered with larger
     /// substeps, and [`AdvectStats::capped`] says so).
@@ -52,7 +54,11 @@ impl Default for AdvectOptions {
 /// What an advection did.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct AdvectStats {
+    /// Substeps at the maximum grid speed: the most any particle took.
     pub substeps: u32,
+    /// Substeps summed over the particles (at most `substeps` times their number; fewer
+    /// where tiles took their own, see [`AdvectOptions::cfl`]).
+    pub particle_substeps: u64,
     /// The maximum grid speed the substeps were chosen from.
     pub max_speed: f64,
     /// Whether `max_substeps` limited the substep count.
@@ -76,7 +82,8 @@ const CACHE_RADIUS: i64 = 4;
 
 /// Moves the particles through the velocity field `velocity` (the interpolant of
 /// [`FaceField`]) for time `dt`, in substeps at the CFL number of `opts` measured on the
-/// maximum grid speed ([`max_face_speed`]) and the finest voxel size of the tree. After every
+/// maximum grid speed ([`max_face_speed`]) and the finest voxel size of the tree, or, tile by
+/// tile, on a bound of the speed within the tile's reach (below). After every
 /// substep a particle inside a collider (`sdf < 0` for any of `colliders`) is projected out
 /// along the finite-difference gradient of the SDF (with [`AdvectOptions::sdf_lipschitz`],
 /// only particles that may have reached a collider are tested). The particles must be blocked for `topo`;
@@ -150,7 +157,7 @@ pub fn advect(
         .map(|id| (id, b.tile(id).len()))
         .collect();
     let slices = split_lengths(particles.positions_mut(), tiles.iter().map(|t| t.1));
-    let projected: usize = slices
+    let (projected, particle_substeps) = slices
         .into_par_iter()
         .zip(tiles.par_iter())
         .map_init(
@@ -160,6 +167,29 @@ pub fn advect(
                 if cached {
                     cache.fill([Some(&mut *s), None, None], id, radius);
                 }
+                // The tile's own substeps. Where every point of the box less its outer
+                // layer (`radius - 1` voxels past the tile) samples the box, a particle there
+                // moves no faster than the box's bound (every sample is a convex blend of
+                // faces). If that bound times `dt` is within the layer, no particle of the
+                // tile can leave it before the step ends (it would have to move faster first),
+                // and at that speed `cfl` voxels per substep take fewer substeps where the flow
+                // is slow. (A collider projection may move a particle past the reach; it keeps
+                // the tile's substeps.)
+                let (substeps, ds) = match cached
+                    .then(|| cache.speed_bound())
+                    .flatten()
+                    .filter(|&b| dt * b <= (radius - 1) as f64 * cache.voxel_size())
+                {
+                    Some(bound) => {
+                        let wanted = (dt * bound / (opts.cfl * h)).ceil().max(1.0);
+                        if wanted < substeps as f64 {
+                            (wanted as u32, dt / wanted)
+                        } else {
+                            (substeps, ds)
+                        }
+                    }
+                    None => (substeps, ds),
+                };
                 let mut sample = |x: DVec3| {
                     if cached {
                         if let Some(u) = cache.sample_first(x) {
@@ -252,12 +282,13 @@ pub fn advect(
                         }
                     }
                 }
-                projected
+                (projected, substeps as u64 * chunk.len() as u64)
             },
         )
-        .sum();
+        .reduce(|| (0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
     Ok(AdvectStats {
         substeps,
+        particle_substeps,
         max_speed,
         capped,
         projected,

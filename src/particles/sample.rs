@@ -474,6 +474,9 @@ pub(crate) struct TileCache {
     raw: Vec<u8>,
     /// Scratch of the erosion that turns `raw` into `ok` (kept between fills).
     erosion: [Vec<u8>; 2],
+    /// Whether every voxel inside the box's outer layer is `ok`: then every point the cache
+    /// accepts is a blend of the box's values alone ([`TileCache::speed_bound`]).
+    all_ok: bool,
     origin: DVec3,
     h: f64,
     /// [`exact_inverse`] of `h`.
@@ -491,6 +494,7 @@ impl TileCache {
             ok: Vec::new(),
             raw: Vec::new(),
             erosion: [Vec::new(), Vec::new()],
+            all_ok: false,
             origin: DVec3::ZERO,
             h: 1.0,
             inv_h: Some(1.0),
@@ -511,6 +515,7 @@ impl TileCache {
         let Some(first) = samplers.next() else {
             self.nf = 0;
             self.n = 0;
+            self.all_ok = false;
             return;
         };
         let topo = first.field.topo;
@@ -677,15 +682,45 @@ impl TileCache {
         }
         self.ok.clear();
         self.ok.resize(nvu * nvu * nvu, false);
+        let mut all_ok = true;
         for z in 1..nvu - 1 {
             for y in 1..nvu - 1 {
                 for x in 1..nvu - 1 {
                     let i = at(x, y, z);
                     self.ok[i] = self.raw[i] & STENCIL != 0 && er[i] != 0;
+                    all_ok &= self.ok[i];
                 }
             }
         }
+        self.all_ok = all_ok;
         self.erosion = [er, prev];
+    }
+
+    /// A bound on the speed of the first field at every point inside the box's outer layer,
+    /// in the form of [`super::transfer::max_face_speed`] (the length of the per-axis largest
+    /// magnitudes), if every such point is sampled from the box: each sample is then a convex
+    /// blend of box values ([`blend`]'s trilinear weights). `None` where some voxel there
+    /// samples another level or the sampler (a resolution jump inside the box), or a value is
+    /// not finite.
+    pub(crate) fn speed_bound(&self) -> Option<f64> {
+        if self.nf == 0 || !self.all_ok {
+            return None;
+        }
+        let n3 = (self.n * self.n * self.n) as usize;
+        let mut m = [0.0f64; 3];
+        for (axis, ma) in m.iter_mut().enumerate() {
+            *ma = self.vals[axis * n3..(axis + 1) * n3]
+                .iter()
+                .fold(0.0, |a, &v| a.max(v.abs()));
+        }
+        // `max` skips NaN; the advection has checked the faces (`max_face_speed`), and an
+        // infinite bound is no bound.
+        Some(DVec3::from_array(m).length()).filter(|b| b.is_finite())
+    }
+
+    /// The voxel size of the cached tile's level.
+    pub(crate) fn voxel_size(&self) -> f64 {
+        self.h
     }
 
     /// Position `p` in the level's voxel units, as [`FaceSampler`] computes it.
