@@ -36,7 +36,9 @@ use crate::math::{
     floor_div3, prolongation_weights, voxel_index, I64Vec3, Interp, TILE, TILE_VOXELS,
 };
 use crate::pde::{cover, Cover};
-use crate::tree::face::{face_index, face_local, owns_upper, FaceBlock, FaceChannel, AXIS_FACES};
+use crate::tree::face::{
+    face_index, face_local, owns_upper, FaceBlock, FaceChannel, AXIS_FACES, FACE_BLOCK,
+};
 use crate::tree::{neighbor_slot, Channel, Level, TileId, TileTree, Topology, NONE};
 use rayon::prelude::*;
 
@@ -156,13 +158,24 @@ fn normalise(known: &mut FaceChannel, levels: u8, threshold: f32) {
 
 /// Rebuilds level-of-detail values and flags: restricted velocities, and a flag of 1 on a
 /// level-of-detail face exactly when all 25 fine faces under it are known (the mean of 0/1
-/// flags is 1 only then, exactly, in f64 → f32).
+/// flags is 1 only then, exactly, in f64 → f32). Only owned faces change: the mirrors keep
+/// what they held (the layers read owned faces only) until [`sync_all`]. The flags of the
+/// finest level are 0/1 already (restriction writes coarser levels only), so only the coarser
+/// ones are normalised.
 fn restrict_all(topo: &Topology, velocities: &mut [&mut FaceChannel], known: &mut FaceChannel) {
     for v in velocities.iter_mut() {
-        v.restrict(topo);
+        v.restrict_owned(topo);
     }
-    known.restrict(topo);
-    normalise(known, topo.num_levels(), 1.0);
+    known.restrict_owned(topo);
+    normalise(known, topo.num_levels().saturating_sub(1), 1.0);
+}
+
+/// The mirror refresh that [`restrict_all`] leaves out, once at the end.
+fn sync_all(topo: &Topology, velocities: &mut [&mut FaceChannel], known: &mut FaceChannel) {
+    for v in velocities.iter_mut() {
+        v.sync_mirrors(topo);
+    }
+    known.sync_mirrors(topo);
 }
 
 /// 1.0 on every face whose velocity is known: a face that touches a liquid leaf voxel
@@ -212,8 +225,9 @@ pub fn known_faces(tree: &TileTree, liquid_phi: &str) -> Result<FaceChannel, Fli
                 }
             });
     }
+    // The finest level holds 0/1 flags only (restriction writes coarser levels).
     known.restrict(topo);
-    normalise(&mut known, topo.num_levels(), 1.0);
+    normalise(&mut known, topo.num_levels().saturating_sub(1), 1.0);
     Ok(known)
 }
 
@@ -320,6 +334,7 @@ pub fn extrapolate_faces_many(
         stats.layers = stats.layers.max(layers);
     }
     restrict_all(topo, velocities, known);
+    sync_all(topo, velocities, known);
     Ok(stats)
 }
 
@@ -409,6 +424,43 @@ enum Source {
     Ghost(usize),
 }
 
+/// Whether any, and whether all, of a tile's owned faces are known (`owns`: which upper
+/// planes it owns); mirror planes are not looked at.
+fn owned_known(k: &FaceBlock, owns: [bool; 3]) -> (bool, bool) {
+    let (mut any, mut all) = (false, true);
+    for (&k, &p) in k.iter().zip(UPPER_PLANE.iter()) {
+        if p != 0 && !owns[p as usize - 1] {
+            continue;
+        }
+        let known = k >= 1.0;
+        any |= known;
+        all &= known;
+    }
+    (any, all)
+}
+
+/// Per block slot: axis + 1 for a face of the upper plane (slot 5 along its axis), else 0.
+static UPPER_PLANE: [u8; FACE_BLOCK] = upper_plane_table();
+
+const fn upper_plane_table() -> [u8; FACE_BLOCK] {
+    let mut t = [0u8; FACE_BLOCK];
+    let mut i = 0;
+    while i < FACE_BLOCK {
+        let axis = i / AXIS_FACES;
+        let r = i % AXIS_FACES;
+        let along = match axis {
+            0 => r % 6,
+            1 => (r / 5) % 6,
+            _ => r / 25,
+        };
+        if along == 5 {
+            t[i] = axis as u8 + 1;
+        }
+        i += 1;
+    }
+    t
+}
+
 /// Jacobi layers on one level of every field; returns the faces filled and the layers that
 /// filled any.
 fn extrapolate_level(
@@ -448,19 +500,48 @@ fn extrapolate_level(
                 })
         })
         .collect();
+    // Per tile, over its owned faces only (the mirrors may be stale here, see `restrict_all`;
+    // a known mirror's owner is a neighbour whose own flag counts): whether any face is known
+    // (the first layer's front) and whether all are (the tile can fill nothing: it gets no
+    // layer buffers and no coarse fallbacks, and is read from the incoming level).
+    let (any_known, all_known): (Vec<bool>, Vec<bool>) = orig_k
+        .par_iter()
+        .zip(owns.par_iter())
+        .map(|(b, &o)| owned_known(b, o))
+        .unzip();
+    // Past a jump a tile reads the coarse level's faces within two coarse voxels of its
+    // parent voxel, all in the parent tile's neighbourhood: where none of those is known, no
+    // coarse fallback is either (the cache below would hold only unknown slots).
+    let coarse_near: Vec<bool> = match coarse {
+        Some((cl, ck)) => {
+            let any: Vec<bool> = ck.par_iter().map(|b| b.iter().any(|&k| k >= 1.0)).collect();
+            (0..cl.len())
+                .into_par_iter()
+                .map(|p| {
+                    cl.neighbors[p]
+                        .iter()
+                        .any(|&m| m != NONE && any[m as usize])
+                })
+                .collect()
+        }
+        None => Vec::new(),
+    };
+    let needs_ghosts: Vec<bool> = (0..n)
+        .map(|t| at_jump[t] && !all_known[t] && coarse_near[level.parent[t] as usize])
+        .collect();
     // The coarse values past the jump do not change during this level's layers: computed once
-    // per tile at a jump (`ghost_of` its index there), with a flag per slot saying whether a
-    // known coarse face contributes; values of tile g, field f, slot s at
-    // (g · nf + f) · GHOSTS + s.
+    // per tile at a jump that may read a known one (`ghost_of` its index there), with a flag
+    // per slot saying whether a known coarse face contributes; values of tile g, field f,
+    // slot s at (g · nf + f) · GHOSTS + s.
     let mut ghost_of = vec![NO_GHOSTS as u32; n];
     let mut jumps = 0u32;
-    for (t, &j) in at_jump.iter().enumerate() {
+    for (t, &j) in needs_ghosts.iter().enumerate() {
         if j {
             ghost_of[t] = jumps;
             jumps += 1;
         }
     }
-    let jump_tiles: Vec<usize> = (0..n).filter(|&t| at_jump[t]).collect();
+    let jump_tiles: Vec<usize> = (0..n).filter(|&t| needs_ghosts[t]).collect();
     let mut ghost_v = vec![0.0f32; jump_tiles.len() * nf * GHOSTS];
     let mut ghost_k = vec![false; jump_tiles.len() * GHOSTS];
     if let Some((cl, ck)) = coarse {
@@ -469,10 +550,6 @@ fn extrapolate_level(
             .zip(ghost_k.par_chunks_mut(GHOSTS))
             .zip(jump_tiles.par_iter())
             .for_each(|((gv, gk), &t)| {
-                // Ghosts are read only for unknown faces, and known flags stay known.
-                if orig_k[t].iter().all(|&k| k >= 1.0) {
-                    return;
-                }
                 let origin = level.coords[t] * TILE;
                 let mut vals = [0.0f32; MAX_FIELDS];
                 for d in 0..3 {
@@ -520,16 +597,12 @@ fn extrapolate_level(
             });
     }
     let (mut filled, mut done) = (0usize, 0u32);
-    // Per tile: whether it holds a known face (the first layer's front). A layer fills faces
-    // only in tiles next to the front, so only those tiles get double buffers (a layer reads
-    // `cur` only and writes `next`; the fields of slot s are adjacent, field f at s · nf + f):
-    // `slot_of` maps a tile to its slot, and a tile joins when it first becomes active. Its
-    // buffers start as its incoming faces, which every tile outside still holds, so a layer
-    // reads `cur` for a tile with a slot and the incoming level for any other.
-    let any_known: Vec<bool> = orig_k
-        .par_iter()
-        .map(|b| b.iter().any(|&k| k >= 1.0))
-        .collect();
+    // A layer fills faces only in tiles next to the front, so only those tiles get double
+    // buffers (a layer reads `cur` only and writes `next`; the fields of slot s are adjacent,
+    // field f at s · nf + f): `slot_of` maps a tile to its slot, and a tile joins when it
+    // first becomes active. Its buffers start as its incoming faces, which every tile outside
+    // still holds, so a layer reads `cur` for a tile with a slot and the incoming level for
+    // any other.
     let mut slot_of = vec![NO_SLOT; n];
     let mut tiles: Vec<u32> = Vec::new();
     let mut cur_v: Vec<FaceBlock> = Vec::new();
@@ -548,17 +621,17 @@ fn extrapolate_level(
         // filled nothing then: it is skipped (interior tiles, the settled parts of the front).
         if layer == 1 {
             active.par_iter_mut().enumerate().for_each(|(t, a)| {
-                *a = at_jump[t]
-                    || level.neighbors[t]
-                        .iter()
-                        .any(|&m| m != NONE && any_known[m as usize])
+                *a = !all_known[t]
+                    && (needs_ghosts[t]
+                        || level.neighbors[t]
+                            .iter()
+                            .any(|&m| m != NONE && any_known[m as usize]))
             });
         } else {
             active.iter_mut().for_each(|a| *a = false);
             for (s, _) in stale.iter().enumerate().filter(|(_, &st)| st) {
-                active[tiles[s] as usize] = true;
                 for &m in &level.neighbors[tiles[s] as usize] {
-                    if m != NONE {
+                    if m != NONE && !all_known[m as usize] {
                         active[m as usize] = true;
                     }
                 }

@@ -391,7 +391,6 @@ impl LiquidState {
             None => None,
         };
         times.pressure += t0.elapsed().as_secs_f64();
-        let topo = self.tree.topology();
 
         // The velocity before the update, extrapolated like the new one (FLIP's difference
         // must be taken between two fields defined at the same places).
@@ -402,17 +401,17 @@ impl LiquidState {
         let mut known = known_faces(&self.tree, LIQUID)?;
         mark_spray_faces(&self.tree, SOLID, &grid.weight, &mut known, SPRAY_DISTANCE)?;
         let mut old = if matches!(params.transfer, TransferKind::Flip { .. }) {
-            let mut old = u.clone();
-            for l in 0..topo.num_levels() {
-                // Undo gravity: `old` is P2G's field.
-                old.level_mut(l).par_iter_mut().for_each(|b| {
-                    for a in 0..3 {
-                        let ga = g[a] as f32;
-                        b[a * 150..(a + 1) * 150].iter_mut().for_each(|x| *x -= ga);
-                    }
-                });
-            }
-            Some(old)
+            // Undo gravity: `old` is P2G's field (the same subtraction as on a copy of `u`).
+            let ga = [0, 1, 2].map(|a| g[a] as f32);
+            Some(u.map_blocks("old velocity", |b, o| {
+                for (a, &ga) in ga.iter().enumerate() {
+                    let r = a * 150..(a + 1) * 150;
+                    o[r.clone()]
+                        .iter_mut()
+                        .zip(&b[r])
+                        .for_each(|(o, &x)| *o = x - ga);
+                }
+            }))
         } else {
             None
         };

@@ -92,6 +92,29 @@ impl FaceChannel {
         }
     }
 
+    /// A channel named `name` whose every block is `f(block)` of this one's, written in
+    /// one pass (a clone then a pass over the copy reads and writes every block twice).
+    pub fn map_blocks(&self, name: &str, f: impl Fn(&FaceBlock, &mut FaceBlock) + Sync) -> Self {
+        let levels = self
+            .levels
+            .iter()
+            .map(|blocks| {
+                blocks
+                    .par_iter()
+                    .map(|b| {
+                        let mut out = [0.0f32; FACE_BLOCK];
+                        f(b, &mut out);
+                        out
+                    })
+                    .collect()
+            })
+            .collect();
+        Self {
+            name: name.to_string(),
+            levels,
+        }
+    }
+
     pub fn name(&self) -> &str {
         &self.name
     }
@@ -175,30 +198,48 @@ impl FaceChannel {
     /// Copies every same-level neighbour's slot-0 plane into the mirror slot-5 plane, so each
     /// tile holds all six faces of its voxels.
     pub fn sync_mirrors(&mut self, topology: &Topology) {
+        // Two phases keep it lock-free: gather the planes from a shared view, then write. A
+        // round writes only slot-5 planes and reads only slot-0 ones, so the level can go in
+        // rounds of `SYNC_ROUND` tiles through one small buffer that stays in cache (a
+        // buffer for the whole level was megabytes of fresh pages on every call).
+        let up = [0, 1, 2].map(|a| {
+            let mut d = I64Vec3::ZERO;
+            d[a] = 1;
+            neighbor_slot(d)
+        });
+        let mut planes: Vec<[f32; 75]> = Vec::with_capacity(SYNC_ROUND);
         for (l, blocks) in self.levels.iter_mut().enumerate() {
             let level = &topology.levels[l];
-            // Two phases keep it lock-free: gather the planes from a shared view, then write.
-            let planes: Vec<[Option<[f32; 25]>; 3]> = (0..blocks.len())
-                .into_par_iter()
-                .map(|t| {
-                    std::array::from_fn(|axis| {
-                        let mut d = I64Vec3::ZERO;
-                        d[axis] = 1;
-                        let n = level.neighbors[t][neighbor_slot(d)];
-                        (n != NONE).then(|| plane(&blocks[n as usize], axis, 0))
-                    })
-                })
-                .collect();
-            blocks
-                .par_iter_mut()
-                .zip(planes.par_iter())
-                .for_each(|(b, p)| {
-                    for (axis, p) in p.iter().enumerate() {
-                        if let Some(p) = p {
-                            set_plane(b, axis, 5, p);
+            for start in (0..blocks.len()).step_by(SYNC_ROUND) {
+                let end = (start + SYNC_ROUND).min(blocks.len());
+                planes.clear();
+                let shared: &[FaceBlock] = blocks;
+                planes.par_extend((start..end).into_par_iter().map(|t| {
+                    let mut p = [0.0f32; 75];
+                    for (axis, &slot) in up.iter().enumerate() {
+                        let n = level.neighbors[t][slot];
+                        if n != NONE {
+                            let out: &mut [f32; 25] =
+                                (&mut p[axis * 25..axis * 25 + 25]).try_into().unwrap();
+                            copy_plane_out(&shared[n as usize], axis, 0, out);
                         }
                     }
-                });
+                    p
+                }));
+                blocks[start..end]
+                    .par_iter_mut()
+                    .zip(planes.par_iter())
+                    .enumerate()
+                    .for_each(|(i, (b, p))| {
+                        for (axis, &slot) in up.iter().enumerate() {
+                            if level.neighbors[start + i][slot] != NONE {
+                                let src: &[f32; 25] =
+                                    p[axis * 25..axis * 25 + 25].try_into().unwrap();
+                                copy_plane_in(b, axis, 5, src);
+                            }
+                        }
+                    });
+            }
         }
     }
 
@@ -206,6 +247,14 @@ impl FaceChannel {
     /// the mean of the 25 level-(l+1) faces covering it (exact for linear fields). Faces between
     /// two leaves are left alone. Mirrors are refreshed at the end.
     pub fn restrict(&mut self, topology: &Topology) {
+        self.restrict_owned(topology);
+        self.sync_mirrors(topology);
+    }
+
+    /// [`Self::restrict`] without the mirror refresh: only owned faces change, and mirror
+    /// planes keep whatever they held. For a caller that reads owned faces only until its own
+    /// final [`Self::sync_mirrors`] (the extrapolation restricts after every level).
+    pub fn restrict_owned(&mut self, topology: &Topology) {
         for l in (0..self.levels.len().saturating_sub(1)).rev() {
             let (coarse, fine) = self.levels.split_at_mut(l + 1);
             let fine = &fine[0];
@@ -214,7 +263,6 @@ impl FaceChannel {
                 restrict_tile(level, t as u32, fine, b);
             });
         }
-        self.sync_mirrors(topology);
     }
 
     /// Value of the lower face along `axis` of the level-`level` voxel `g` (global voxel
@@ -242,22 +290,56 @@ impl FaceChannel {
 
 /// The 25 faces of plane `k` (0..=5) along `axis`, indexed `j * 5 + i` over the other two axes
 /// in cyclic order (axis+1 fastest).
+#[cfg(test)]
 fn plane(b: &FaceBlock, axis: usize, k: i64) -> [f32; 25] {
     let idx = &PLANE_INDEX[axis][k as usize];
     std::array::from_fn(|m| b[idx[m] as usize])
 }
 
-fn set_plane(b: &mut FaceBlock, axis: usize, k: i64, p: &[f32; 25]) {
-    for (&i, &v) in PLANE_INDEX[axis][k as usize].iter().zip(p) {
-        b[i as usize] = v;
+/// Tiles per round of [`FaceChannel::sync_mirrors`] (its plane buffer is 300 bytes a tile).
+const SYNC_ROUND: usize = 1024;
+
+/// Block index of the first face of plane `k` along `axis` and the layout of the plane as
+/// `runs` runs of `len` faces, `gap` apart, consecutive faces of a run `step` apart: the
+/// x planes of an x block are 25 faces 6 apart, a y plane is 5 runs of 5, a z plane one
+/// run of 25. [`copy_plane_out`] and [`copy_plane_in`] use this order (not [`plane`]'s);
+/// they only move a plane between blocks.
+#[inline]
+fn plane_runs(axis: usize, k: usize) -> (usize, usize, usize, usize, usize) {
+    match axis {
+        0 => (k, 1, 25, 0, 6),
+        1 => (AXIS_FACES + k * 5, 5, 5, 30, 1),
+        _ => (2 * AXIS_FACES + k * 25, 1, 25, 0, 1),
+    }
+}
+
+#[inline]
+fn copy_plane_out(b: &FaceBlock, axis: usize, k: usize, out: &mut [f32; 25]) {
+    let (first, runs, len, gap, step) = plane_runs(axis, k);
+    for r in 0..runs {
+        for m in 0..len {
+            out[r * len + m] = b[first + r * gap + m * step];
+        }
+    }
+}
+
+#[inline]
+fn copy_plane_in(b: &mut FaceBlock, axis: usize, k: usize, p: &[f32; 25]) {
+    let (first, runs, len, gap, step) = plane_runs(axis, k);
+    for r in 0..runs {
+        for m in 0..len {
+            b[first + r * gap + m * step] = p[r * len + m];
+        }
     }
 }
 
 /// Block index of face `j * 5 + i` of plane `k` along `axis` (the other two coordinates in
 /// cyclic order, axis+1 fastest), tabled once: the mirrors are copied plane by plane in
 /// every restriction, on every tile.
+#[cfg(test)]
 static PLANE_INDEX: [[[u16; 25]; 6]; 3] = plane_table();
 
+#[cfg(test)]
 const fn plane_table() -> [[[u16; 25]; 6]; 3] {
     let mut t = [[[0u16; 25]; 6]; 3];
     let mut axis = 0;
@@ -283,9 +365,16 @@ const fn plane_table() -> [[[u16; 25]; 6]; 3] {
 }
 
 fn plane_mean(b: &FaceBlock, axis: usize, k: i64) -> f32 {
+    // [`plane`]'s order written out (the sum's order fixes its rounding): face j · 5 + i has
+    // coordinate i along axis + 1 and j along axis + 2.
+    let k = k as usize;
     let mut s = 0.0f64;
-    for &i in &PLANE_INDEX[axis][k as usize] {
-        s += b[i as usize] as f64;
+    match axis {
+        0 => (0..25).for_each(|m| s += b[k + 6 * m] as f64),
+        1 => {
+            (0..5).for_each(|x| (0..5).for_each(|z| s += b[AXIS_FACES + 5 * k + x + 30 * z] as f64))
+        }
+        _ => (0..25).for_each(|m| s += b[2 * AXIS_FACES + 25 * k + m] as f64),
     }
     (s / 25.0) as f32
 }
