@@ -666,3 +666,47 @@ fn bad_inputs_are_errors_naming_the_problem() {
     // The inputs were left alone by the failed calls.
     assert!(u.level(1).iter().flatten().all(|&v| v == 0.0));
 }
+
+/// The layers, the coarse fallbacks and the restrictions read owned faces only (the
+/// extrapolation refreshes the mirror planes once, at its end): garbage in the incoming mirror
+/// planes of the velocity (a huge value) and of the flags (flipped) changes no bit of the
+/// result, on a tree with jumps.
+#[test]
+fn incoming_mirror_planes_are_never_read() {
+    let tree = sphere_tree(3);
+    let topo = tree.topology();
+    let opts = ExtrapolateOptions::default();
+    let known0 = known_faces(&tree, "phi").unwrap();
+    let mut u0 = FaceChannel::new("velocity", topo, 0.0);
+    u0.fill(topo, |axis, p| {
+        ((p.x * 1.3 - p.y * p.z) * (axis as f64 + 0.7)).cos() as f32
+    });
+    let bits = |c: &FaceChannel| -> Vec<u32> {
+        (0..topo.num_levels())
+            .flat_map(|l| c.level(l).iter().flatten().map(|v| v.to_bits()))
+            .collect()
+    };
+    let (mut a, mut ka) = (u0.clone(), known0.clone());
+    let sa = extrapolate_faces(topo, &mut a, &mut ka, &opts).unwrap();
+    let (mut b, mut kb) = (u0.clone(), known0.clone());
+    let mut spoiled = 0;
+    for l in 0..topo.num_levels() {
+        for id in topo.level_tiles(l) {
+            for i in 0..FACE_BLOCK {
+                let (axis, c) = face_local(i);
+                if c[axis] == 5 && !owns_upper(topo, id, axis).unwrap() {
+                    b.block_mut(id).unwrap()[i] = 1e30;
+                    let k = &mut kb.block_mut(id).unwrap()[i];
+                    *k = 1.0 - *k;
+                    spoiled += 1;
+                }
+            }
+        }
+    }
+    let sb = extrapolate_faces(topo, &mut b, &mut kb, &opts).unwrap();
+    assert!(spoiled > 1000, "{spoiled}");
+    assert!(sa.filled > 0 && sa.layers > 1, "{sa:?}");
+    assert_eq!(sa, sb);
+    assert!(bits(&a) == bits(&b), "the velocities differ");
+    assert!(bits(&ka) == bits(&kb), "the known flags differ");
+}

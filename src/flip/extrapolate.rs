@@ -117,6 +117,35 @@ fn owner(level: &Level, t: u32, axis: usize, c: I64Vec3) -> Option<(u32, usize)>
     Some((n, face_index(axis, c5.x, c5.y, c5.z)))
 }
 
+/// [`owner`] of the face one step along `d` by `s` from face `c` (slot `i`) of tile `t`, a
+/// step out of the tile's owned faces: the common case, the same face plane in the face
+/// neighbour that way (the coordinate along `d` wraps between 0 and 4), is read off directly.
+#[inline]
+fn owner_across(
+    level: &Level,
+    t: u32,
+    axis: usize,
+    c: I64Vec3,
+    i: usize,
+    d: usize,
+    s: i64,
+) -> Option<(u32, usize)> {
+    if c[axis] <= 4 {
+        let n = level.neighbors[t as usize][neighbor_slot(unit(d) * s)];
+        if n != NONE {
+            let stride = [
+                1,
+                if axis == 0 { 6 } else { 5 },
+                if axis == 2 { 25 } else { 30 },
+            ];
+            return Some((n, (i as i64 - s * 4 * stride[d]) as usize));
+        }
+    }
+    let mut q = c;
+    q[d] += s;
+    owner(level, t, axis, q)
+}
+
 /// Like [`owner`] for any global lattice coordinate of the level (hash lookup when the tile is
 /// not a 26-neighbour of `hint`).
 fn owner_global(level: &Level, hint: u32, axis: usize, g: I64Vec3) -> Option<(u32, usize)> {
@@ -706,9 +735,7 @@ fn extrapolate_level(
                                             let j = (i as i64 + s * stride[d]) as usize;
                                             (kt[j] >= 1.0).then_some(Source::Face(t, j))
                                         } else {
-                                            let mut q3 = c;
-                                            q3[d] = q;
-                                            match owner(level, t, axis, q3) {
+                                            match owner_across(level, t, axis, c, i, d, s) {
                                                 Some((o, j)) => (k_of(o)[j] >= 1.0)
                                                     .then_some(Source::Face(o, j)),
                                                 // Past a jump, the coarse fallback; at the
@@ -880,4 +907,68 @@ pub fn mark_spray_faces(
             .sum::<usize>();
     }
     Ok(marked)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn upper_plane_table_marks_slot_5_along_each_axis() {
+        for (i, &p) in UPPER_PLANE.iter().enumerate() {
+            let (axis, c) = face_local(i);
+            assert_eq!(p, if c[axis] == 5 { axis as u8 + 1 } else { 0 }, "slot {i}");
+        }
+        // Owned faces: slots 0..=4 along the axis always, slot 5 only where owned.
+        let mut k = [0.0f32; FACE_BLOCK];
+        assert_eq!(owned_known(&k, [true; 3]), (false, false));
+        for (i, v) in k.iter_mut().enumerate() {
+            let (axis, c) = face_local(i);
+            *v = if c[axis] == 5 { 0.0 } else { 1.0 };
+        }
+        assert_eq!(owned_known(&k, [false; 3]), (true, true));
+        assert_eq!(owned_known(&k, [false, true, false]), (true, false));
+    }
+
+    /// The shortcut agrees with [`owner`] on every step out of every tile of a tree with
+    /// missing neighbours (domain edges and a hole), for every owned face and direction.
+    #[test]
+    fn owner_across_agrees_with_owner() {
+        use crate::math::DVec3;
+        use crate::tree::TreeSpec;
+        let spec = TreeSpec::new(DVec3::ZERO, 1.0, 1).unwrap();
+        let roots: Vec<I64Vec3> = (0..27)
+            .map(|i| I64Vec3::new(i % 3, (i / 3) % 3, i / 9))
+            .filter(|&c| c != I64Vec3::new(1, 1, 2))
+            .collect();
+        let tree = TileTree::build(spec, &roots, |_| false).unwrap();
+        let level = &tree.topology().levels[0];
+        let mut checked = 0;
+        for t in 0..level.len() as u32 {
+            for i in 0..FACE_BLOCK {
+                let (axis, c) = face_local(i);
+                let owns = level.neighbors[t as usize][neighbor_slot(unit(axis))] == NONE;
+                if c[axis] == 5 && !owns {
+                    continue;
+                }
+                for d in 0..3 {
+                    let top = if d == axis && owns { 5 } else { 4 };
+                    for s in [-1i64, 1] {
+                        if (0..=top).contains(&(c[d] + s)) {
+                            continue;
+                        }
+                        let mut q = c;
+                        q[d] += s;
+                        assert_eq!(
+                            owner_across(level, t, axis, c, i, d, s),
+                            owner(level, t, axis, q),
+                            "tile {t} face {i} step {d} {s}"
+                        );
+                        checked += 1;
+                    }
+                }
+            }
+        }
+        assert!(checked > 10_000, "{checked}");
+    }
 }

@@ -461,6 +461,105 @@ mod tests {
         }
     }
 
+    /// Values over ~96 binary orders of magnitude: a sum of them in f64 depends on the order.
+    fn spread(i: usize) -> f32 {
+        ((i as f32 * 0.37).sin() + 1.5) * 2f32.powi((i % 9) as i32 * 12 - 48)
+    }
+
+    #[test]
+    fn plane_copies_and_means_follow_the_plane_table() {
+        let b: FaceBlock = std::array::from_fn(spread);
+        for axis in 0..3 {
+            for k in 0..6 {
+                let mut s = 0.0f64;
+                for &i in &PLANE_INDEX[axis][k] {
+                    s += b[i as usize] as f64;
+                }
+                let mean = plane_mean(&b, axis, k as i64);
+                assert_eq!(mean.to_bits(), ((s / 25.0) as f32).to_bits());
+                let mut p = [0.0f32; 25];
+                copy_plane_out(&b, axis, k, &mut p);
+                let mut c = [f32::NAN; FACE_BLOCK];
+                copy_plane_in(&mut c, axis, k, &p);
+                for (i, (&c, &b)) in c.iter().zip(b.iter()).enumerate() {
+                    let (a, q) = face_local(i);
+                    if a == axis && q[axis] == k as i64 {
+                        assert_eq!(c, b, "axis {axis} plane {k} face {i}");
+                    } else {
+                        assert!(c.is_nan(), "axis {axis} plane {k} wrote face {i}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// More tiles than one round of the mirror refresh (and rounds of unequal length): every
+    /// mirror plane becomes its owner's, no owned face changes; `restrict_owned` leaves the
+    /// mirrors alone.
+    #[test]
+    fn sync_mirrors_copies_every_owner_over_several_rounds() {
+        let spec = TreeSpec::new(DVec3::ZERO, 1.0, 2).unwrap();
+        let roots: Vec<I64Vec3> = (0..1400)
+            .map(|i| I64Vec3::new(i % 12, (i / 12) % 12, i / 144))
+            .collect();
+        let tree = TileTree::build(spec, &roots, |v| v.level < 1 && v.centre.x < 2.0).unwrap();
+        let topo = tree.topology();
+        assert!(topo.tiles_at(0) > SYNC_ROUND + 1 && topo.tiles_at(0) % SYNC_ROUND != 0);
+        let mirror = |id: TileId, i: usize| {
+            let (axis, c) = face_local(i);
+            c[axis] == 5 && !owns_upper(topo, id, axis).unwrap()
+        };
+        let mut u = FaceChannel::new("u", topo, 0.0);
+        for l in 0..topo.num_levels() {
+            for id in topo.level_tiles(l) {
+                let b = u.block_mut(id).unwrap();
+                for (i, v) in b.iter_mut().enumerate() {
+                    let n = (id.index as usize * FACE_BLOCK + i) * 3 + l as usize;
+                    *v = if mirror(id, i) { f32::NAN } else { spread(n) };
+                }
+            }
+        }
+        let mut r = u.clone();
+        r.restrict_owned(topo);
+        for l in 0..topo.num_levels() {
+            for id in topo.level_tiles(l) {
+                for i in 0..FACE_BLOCK {
+                    if mirror(id, i) {
+                        assert!(r.block(id).unwrap()[i].is_nan());
+                    }
+                }
+            }
+        }
+        let before = u.clone();
+        u.sync_mirrors(topo);
+        let mut mirrors = 0;
+        for l in 0..topo.num_levels() {
+            for id in topo.level_tiles(l) {
+                for axis in 0..3 {
+                    let b = u.block(id).unwrap();
+                    if owns_upper(topo, id, axis).unwrap() {
+                        continue;
+                    }
+                    let mut d = I64Vec3::ZERO;
+                    d[axis] = 1;
+                    let n = topo.neighbors(id).unwrap()[neighbor_slot(d)];
+                    assert_eq!(
+                        plane(b, axis, 5),
+                        plane(u.block(TileId::new(l, n)).unwrap(), axis, 0)
+                    );
+                    mirrors += 1;
+                }
+                let (b, o) = (u.block(id).unwrap(), before.block(id).unwrap());
+                for i in 0..FACE_BLOCK {
+                    if !mirror(id, i) {
+                        assert_eq!(b[i].to_bits(), o[i].to_bits());
+                    }
+                }
+            }
+        }
+        assert!(mirrors > 3 * SYNC_ROUND, "{mirrors}");
+    }
+
     fn tree() -> TileTree {
         let spec = TreeSpec::new(DVec3::ZERO, 1.0, 3).unwrap();
         let roots: Vec<I64Vec3> = (0..8)
