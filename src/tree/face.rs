@@ -469,10 +469,10 @@ mod tests {
     #[test]
     fn plane_copies_and_means_follow_the_plane_table() {
         let b: FaceBlock = std::array::from_fn(spread);
-        for axis in 0..3 {
-            for k in 0..6 {
+        for (axis, planes) in PLANE_INDEX.iter().enumerate() {
+            for (k, index) in planes.iter().enumerate() {
                 let mut s = 0.0f64;
-                for &i in &PLANE_INDEX[axis][k] {
+                for &i in index {
                     s += b[i as usize] as f64;
                 }
                 let mean = plane_mean(&b, axis, k as i64);
