@@ -7,9 +7,10 @@
 //! Each level is extrapolated on its own face lattice (`layers` counts that level's voxels),
 //! finest level first: a face whose neighbour position has no tile at its level reads the
 //! coarser level's interpolant there (as `particles::FaceField` does), renormalised over the
-//! known coarse faces it combines; once a level is done, [`FaceChannel::restrict`] rebuilds the coarser
-//! level's level-of-detail faces from the filled fine faces, and those whose 25 fine faces are
-//! all known seed the coarser level's layers. See `docs/liquid-step.md`, "Velocity
+//! known coarse faces it combines; once a level is done, [`FaceChannel::restrict_owned`]
+//! rebuilds the coarser level's level-of-detail faces from the filled fine faces, and those
+//! whose 25 fine faces are all known seed the coarser level's layers. Everything reads owned
+//! faces only, so the mirror planes are refreshed once, at the end. See `docs/liquid-step.md`, "Velocity
 //! extrapolation".
 //!
 //! ```
