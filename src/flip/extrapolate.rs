@@ -7,9 +7,10 @@
 //! Each level is extrapolated on its own face lattice (`layers` counts that level's voxels),
 //! finest level first: a face whose neighbour position has no tile at its level reads the
 //! coarser level's interpolant there (as `particles::FaceField` does), renormalised over the
-//! known coarse faces it combines; once a level is done, [`FaceChannel::restrict`] rebuilds the coarser
-//! level's level-of-detail faces from the filled fine faces, and those whose 25 fine faces are
-//! all known seed the coarser level's layers. See `docs/liquid-step.md`, "Velocity
+//! known coarse faces it combines; once a level is done, [`FaceChannel::restrict_owned`]
+//! rebuilds the coarser level's level-of-detail faces from the filled fine faces, and those
+//! whose 25 fine faces are all known seed the coarser level's layers. Everything reads owned
+//! faces only, so the mirror planes are refreshed once, at the end. See `docs/liquid-step.md`, "Velocity
 //! extrapolation".
 //!
 //! ```
@@ -36,7 +37,9 @@ use crate::math::{
     floor_div3, prolongation_weights, voxel_index, I64Vec3, Interp, TILE, TILE_VOXELS,
 };
 use crate::pde::{cover, Cover};
-use crate::tree::face::{face_index, face_local, owns_upper, FaceBlock, FaceChannel, AXIS_FACES};
+use crate::tree::face::{
+    face_index, face_local, owns_upper, FaceBlock, FaceChannel, AXIS_FACES, FACE_BLOCK,
+};
 use crate::tree::{neighbor_slot, Channel, Level, TileId, TileTree, Topology, NONE};
 use rayon::prelude::*;
 
@@ -115,6 +118,35 @@ fn owner(level: &Level, t: u32, axis: usize, c: I64Vec3) -> Option<(u32, usize)>
     Some((n, face_index(axis, c5.x, c5.y, c5.z)))
 }
 
+/// [`owner`] of the face one step along `d` by `s` from face `c` (slot `i`) of tile `t`, a
+/// step out of the tile's owned faces: the common case, the same face plane in the face
+/// neighbour that way (the coordinate along `d` wraps between 0 and 4), is read off directly.
+#[inline]
+fn owner_across(
+    level: &Level,
+    t: u32,
+    axis: usize,
+    c: I64Vec3,
+    i: usize,
+    d: usize,
+    s: i64,
+) -> Option<(u32, usize)> {
+    if c[axis] <= 4 {
+        let n = level.neighbors[t as usize][neighbor_slot(unit(d) * s)];
+        if n != NONE {
+            let stride = [
+                1,
+                if axis == 0 { 6 } else { 5 },
+                if axis == 2 { 25 } else { 30 },
+            ];
+            return Some((n, (i as i64 - s * 4 * stride[d]) as usize));
+        }
+    }
+    let mut q = c;
+    q[d] += s;
+    owner(level, t, axis, q)
+}
+
 /// Like [`owner`] for any global lattice coordinate of the level (hash lookup when the tile is
 /// not a 26-neighbour of `hint`).
 fn owner_global(level: &Level, hint: u32, axis: usize, g: I64Vec3) -> Option<(u32, usize)> {
@@ -156,13 +188,24 @@ fn normalise(known: &mut FaceChannel, levels: u8, threshold: f32) {
 
 /// Rebuilds level-of-detail values and flags: restricted velocities, and a flag of 1 on a
 /// level-of-detail face exactly when all 25 fine faces under it are known (the mean of 0/1
-/// flags is 1 only then, exactly, in f64 → f32).
+/// flags is 1 only then, exactly, in f64 → f32). Only owned faces change: the mirrors keep
+/// what they held (the layers read owned faces only) until [`sync_all`]. The flags of the
+/// finest level are 0/1 already (restriction writes coarser levels only), so only the coarser
+/// ones are normalised.
 fn restrict_all(topo: &Topology, velocities: &mut [&mut FaceChannel], known: &mut FaceChannel) {
     for v in velocities.iter_mut() {
-        v.restrict(topo);
+        v.restrict_owned(topo);
     }
-    known.restrict(topo);
-    normalise(known, topo.num_levels(), 1.0);
+    known.restrict_owned(topo);
+    normalise(known, topo.num_levels().saturating_sub(1), 1.0);
+}
+
+/// The mirror refresh that [`restrict_all`] leaves out, once at the end.
+fn sync_all(topo: &Topology, velocities: &mut [&mut FaceChannel], known: &mut FaceChannel) {
+    for v in velocities.iter_mut() {
+        v.sync_mirrors(topo);
+    }
+    known.sync_mirrors(topo);
 }
 
 /// 1.0 on every face whose velocity is known: a face that touches a liquid leaf voxel
@@ -212,8 +255,9 @@ pub fn known_faces(tree: &TileTree, liquid_phi: &str) -> Result<FaceChannel, Fli
                 }
             });
     }
+    // The finest level holds 0/1 flags only (restriction writes coarser levels).
     known.restrict(topo);
-    normalise(&mut known, topo.num_levels(), 1.0);
+    normalise(&mut known, topo.num_levels().saturating_sub(1), 1.0);
     Ok(known)
 }
 
@@ -320,6 +364,7 @@ pub fn extrapolate_faces_many(
         stats.layers = stats.layers.max(layers);
     }
     restrict_all(topo, velocities, known);
+    sync_all(topo, velocities, known);
     Ok(stats)
 }
 
@@ -409,6 +454,43 @@ enum Source {
     Ghost(usize),
 }
 
+/// Whether any, and whether all, of a tile's owned faces are known (`owns`: which upper
+/// planes it owns); mirror planes are not looked at.
+fn owned_known(k: &FaceBlock, owns: [bool; 3]) -> (bool, bool) {
+    let (mut any, mut all) = (false, true);
+    for (&k, &p) in k.iter().zip(UPPER_PLANE.iter()) {
+        if p != 0 && !owns[p as usize - 1] {
+            continue;
+        }
+        let known = k >= 1.0;
+        any |= known;
+        all &= known;
+    }
+    (any, all)
+}
+
+/// Per block slot: axis + 1 for a face of the upper plane (slot 5 along its axis), else 0.
+static UPPER_PLANE: [u8; FACE_BLOCK] = upper_plane_table();
+
+const fn upper_plane_table() -> [u8; FACE_BLOCK] {
+    let mut t = [0u8; FACE_BLOCK];
+    let mut i = 0;
+    while i < FACE_BLOCK {
+        let axis = i / AXIS_FACES;
+        let r = i % AXIS_FACES;
+        let along = match axis {
+            0 => r % 6,
+            1 => (r / 5) % 6,
+            _ => r / 25,
+        };
+        if along == 5 {
+            t[i] = axis as u8 + 1;
+        }
+        i += 1;
+    }
+    t
+}
+
 /// Jacobi layers on one level of every field; returns the faces filled and the layers that
 /// filled any.
 fn extrapolate_level(
@@ -448,19 +530,48 @@ fn extrapolate_level(
                 })
         })
         .collect();
+    // Per tile, over its owned faces only (the mirrors may be stale here, see `restrict_all`;
+    // a known mirror's owner is a neighbour whose own flag counts): whether any face is known
+    // (the first layer's front) and whether all are (the tile can fill nothing: it gets no
+    // layer buffers and no coarse fallbacks, and is read from the incoming level).
+    let (any_known, all_known): (Vec<bool>, Vec<bool>) = orig_k
+        .par_iter()
+        .zip(owns.par_iter())
+        .map(|(b, &o)| owned_known(b, o))
+        .unzip();
+    // Past a jump a tile reads the coarse level's faces within two coarse voxels of its
+    // parent voxel, all in the parent tile's neighbourhood: where none of those is known, no
+    // coarse fallback is either (the cache below would hold only unknown slots).
+    let coarse_near: Vec<bool> = match coarse {
+        Some((cl, ck)) => {
+            let any: Vec<bool> = ck.par_iter().map(|b| b.iter().any(|&k| k >= 1.0)).collect();
+            (0..cl.len())
+                .into_par_iter()
+                .map(|p| {
+                    cl.neighbors[p]
+                        .iter()
+                        .any(|&m| m != NONE && any[m as usize])
+                })
+                .collect()
+        }
+        None => Vec::new(),
+    };
+    let needs_ghosts: Vec<bool> = (0..n)
+        .map(|t| at_jump[t] && !all_known[t] && coarse_near[level.parent[t] as usize])
+        .collect();
     // The coarse values past the jump do not change during this level's layers: computed once
-    // per tile at a jump (`ghost_of` its index there), with a flag per slot saying whether a
-    // known coarse face contributes; values of tile g, field f, slot s at
-    // (g · nf + f) · GHOSTS + s.
+    // per tile at a jump that may read a known one (`ghost_of` its index there), with a flag
+    // per slot saying whether a known coarse face contributes; values of tile g, field f,
+    // slot s at (g · nf + f) · GHOSTS + s.
     let mut ghost_of = vec![NO_GHOSTS as u32; n];
     let mut jumps = 0u32;
-    for (t, &j) in at_jump.iter().enumerate() {
+    for (t, &j) in needs_ghosts.iter().enumerate() {
         if j {
             ghost_of[t] = jumps;
             jumps += 1;
         }
     }
-    let jump_tiles: Vec<usize> = (0..n).filter(|&t| at_jump[t]).collect();
+    let jump_tiles: Vec<usize> = (0..n).filter(|&t| needs_ghosts[t]).collect();
     let mut ghost_v = vec![0.0f32; jump_tiles.len() * nf * GHOSTS];
     let mut ghost_k = vec![false; jump_tiles.len() * GHOSTS];
     if let Some((cl, ck)) = coarse {
@@ -469,10 +580,6 @@ fn extrapolate_level(
             .zip(ghost_k.par_chunks_mut(GHOSTS))
             .zip(jump_tiles.par_iter())
             .for_each(|((gv, gk), &t)| {
-                // Ghosts are read only for unknown faces, and known flags stay known.
-                if orig_k[t].iter().all(|&k| k >= 1.0) {
-                    return;
-                }
                 let origin = level.coords[t] * TILE;
                 let mut vals = [0.0f32; MAX_FIELDS];
                 for d in 0..3 {
@@ -520,16 +627,12 @@ fn extrapolate_level(
             });
     }
     let (mut filled, mut done) = (0usize, 0u32);
-    // Per tile: whether it holds a known face (the first layer's front). A layer fills faces
-    // only in tiles next to the front, so only those tiles get double buffers (a layer reads
-    // `cur` only and writes `next`; the fields of slot s are adjacent, field f at s · nf + f):
-    // `slot_of` maps a tile to its slot, and a tile joins when it first becomes active. Its
-    // buffers start as its incoming faces, which every tile outside still holds, so a layer
-    // reads `cur` for a tile with a slot and the incoming level for any other.
-    let any_known: Vec<bool> = orig_k
-        .par_iter()
-        .map(|b| b.iter().any(|&k| k >= 1.0))
-        .collect();
+    // A layer fills faces only in tiles next to the front, so only those tiles get double
+    // buffers (a layer reads `cur` only and writes `next`; the fields of slot s are adjacent,
+    // field f at s · nf + f): `slot_of` maps a tile to its slot, and a tile joins when it
+    // first becomes active. Its buffers start as its incoming faces, which every tile outside
+    // still holds, so a layer reads `cur` for a tile with a slot and the incoming level for
+    // any other.
     let mut slot_of = vec![NO_SLOT; n];
     let mut tiles: Vec<u32> = Vec::new();
     let mut cur_v: Vec<FaceBlock> = Vec::new();
@@ -548,17 +651,17 @@ fn extrapolate_level(
         // filled nothing then: it is skipped (interior tiles, the settled parts of the front).
         if layer == 1 {
             active.par_iter_mut().enumerate().for_each(|(t, a)| {
-                *a = at_jump[t]
-                    || level.neighbors[t]
-                        .iter()
-                        .any(|&m| m != NONE && any_known[m as usize])
+                *a = !all_known[t]
+                    && (needs_ghosts[t]
+                        || level.neighbors[t]
+                            .iter()
+                            .any(|&m| m != NONE && any_known[m as usize]))
             });
         } else {
             active.iter_mut().for_each(|a| *a = false);
             for (s, _) in stale.iter().enumerate().filter(|(_, &st)| st) {
-                active[tiles[s] as usize] = true;
                 for &m in &level.neighbors[tiles[s] as usize] {
-                    if m != NONE {
+                    if m != NONE && !all_known[m as usize] {
                         active[m as usize] = true;
                     }
                 }
@@ -633,9 +736,7 @@ fn extrapolate_level(
                                             let j = (i as i64 + s * stride[d]) as usize;
                                             (kt[j] >= 1.0).then_some(Source::Face(t, j))
                                         } else {
-                                            let mut q3 = c;
-                                            q3[d] = q;
-                                            match owner(level, t, axis, q3) {
+                                            match owner_across(level, t, axis, c, i, d, s) {
                                                 Some((o, j)) => (k_of(o)[j] >= 1.0)
                                                     .then_some(Source::Face(o, j)),
                                                 // Past a jump, the coarse fallback; at the
@@ -807,4 +908,68 @@ pub fn mark_spray_faces(
             .sum::<usize>();
     }
     Ok(marked)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn upper_plane_table_marks_slot_5_along_each_axis() {
+        for (i, &p) in UPPER_PLANE.iter().enumerate() {
+            let (axis, c) = face_local(i);
+            assert_eq!(p, if c[axis] == 5 { axis as u8 + 1 } else { 0 }, "slot {i}");
+        }
+        // Owned faces: slots 0..=4 along the axis always, slot 5 only where owned.
+        let mut k = [0.0f32; FACE_BLOCK];
+        assert_eq!(owned_known(&k, [true; 3]), (false, false));
+        for (i, v) in k.iter_mut().enumerate() {
+            let (axis, c) = face_local(i);
+            *v = if c[axis] == 5 { 0.0 } else { 1.0 };
+        }
+        assert_eq!(owned_known(&k, [false; 3]), (true, true));
+        assert_eq!(owned_known(&k, [false, true, false]), (true, false));
+    }
+
+    /// The shortcut agrees with [`owner`] on every step out of every tile of a tree with
+    /// missing neighbours (domain edges and a hole), for every owned face and direction.
+    #[test]
+    fn owner_across_agrees_with_owner() {
+        use crate::math::DVec3;
+        use crate::tree::TreeSpec;
+        let spec = TreeSpec::new(DVec3::ZERO, 1.0, 1).unwrap();
+        let roots: Vec<I64Vec3> = (0..27)
+            .map(|i| I64Vec3::new(i % 3, (i / 3) % 3, i / 9))
+            .filter(|&c| c != I64Vec3::new(1, 1, 2))
+            .collect();
+        let tree = TileTree::build(spec, &roots, |_| false).unwrap();
+        let level = &tree.topology().levels[0];
+        let mut checked = 0;
+        for t in 0..level.len() as u32 {
+            for i in 0..FACE_BLOCK {
+                let (axis, c) = face_local(i);
+                let owns = level.neighbors[t as usize][neighbor_slot(unit(axis))] == NONE;
+                if c[axis] == 5 && !owns {
+                    continue;
+                }
+                for d in 0..3 {
+                    let top = if d == axis && owns { 5 } else { 4 };
+                    for s in [-1i64, 1] {
+                        if (0..=top).contains(&(c[d] + s)) {
+                            continue;
+                        }
+                        let mut q = c;
+                        q[d] += s;
+                        assert_eq!(
+                            owner_across(level, t, axis, c, i, d, s),
+                            owner(level, t, axis, q),
+                            "tile {t} face {i} step {d} {s}"
+                        );
+                        checked += 1;
+                    }
+                }
+            }
+        }
+        assert!(checked > 10_000, "{checked}");
+    }
 }
