@@ -18,7 +18,7 @@ use crate::particles::{
     p2g, reseed, AdvectOptions, FaceField, Liquid, Particles, ReseedOptions, Sdf,
 };
 use crate::pde::{PressureOptions, PressureReport};
-use crate::tree::face::{face_local, FaceChannel};
+use crate::tree::face::FaceChannel;
 use crate::tree::{ChannelSpec, Restriction, TileId, TileTree, Topology, TreeSpec};
 use rayon::prelude::*;
 
@@ -825,16 +825,7 @@ pub(super) fn resample(
         u.level_mut(l)
             .par_iter_mut()
             .zip(new_topo.tile_coords(l).par_iter())
-            .for_each_init(
-                || field.sampler(),
-                |s, (b, &tc)| {
-                    let o = tc * TILE;
-                    for (f, x) in b.iter_mut().enumerate() {
-                        let (axis, c) = face_local(f);
-                        *x = s.face_value(l, axis, o + c) as f32;
-                    }
-                },
-            );
+            .for_each_init(|| field.sampler(), |s, (b, &tc)| s.tile_faces(l, tc, b));
     }
     u.restrict(new_topo);
     Ok(u)

@@ -17,7 +17,7 @@ use crate::math::{
     div_by, exact_inverse, floor_div, floor_div3, floor_div3_pow5, prolongation_weights, DVec3,
     I64Vec3, Interp, TILE,
 };
-use crate::tree::face::{face_index, FaceChannel};
+use crate::tree::face::{face_index, face_local, FaceBlock, FaceChannel, AXIS_FACES};
 use crate::tree::{TileId, Topology, MAX_LEVELS, NONE};
 
 /// A face channel prepared for sampling: checked against its topology, with the per-voxel
@@ -154,6 +154,63 @@ fn face_cell(axis: usize, x: DVec3) -> (I64Vec3, DVec3) {
     (base, t)
 }
 
+/// The weights of the coarser faces (slots −1..=1 around the parent voxel per dimension)
+/// in the level-l face at tile-local `local` of component `axis`: linear along the axis (the
+/// fine face lies between two coarse faces, or on one), the linear prolongation across.
+#[inline(always)]
+fn coarse_weights(axis: usize, local: I64Vec3) -> [[f64; 3]; 3] {
+    let mut w = [[0.0f64; 3]; 3];
+    for (d, wd) in w.iter_mut().enumerate() {
+        let s = local[d] as usize;
+        if d == axis {
+            let t = s as f64 / 5.0;
+            *wd = [0.0, 1.0 - t, t];
+        } else {
+            let m = prolongation_weights(Interp::Linear, s);
+            *wd = [m[0] as f64, m[1] as f64, m[2] as f64];
+        }
+    }
+    w
+}
+
+/// `Σ w_z·w_y·w_x·coarse(slot)` over the non-zero weights, slot `k·9 + j·3 + i`, z outermost:
+/// the one place the sum is written, so every path that interpolates gives the same bits.
+#[inline(always)]
+fn interpolate_coarse(w: &[[f64; 3]; 3], mut coarse: impl FnMut(usize) -> f64) -> f64 {
+    let mut acc = 0.0;
+    for (k, &wz) in w[2].iter().enumerate() {
+        if wz == 0.0 {
+            continue;
+        }
+        for (j, &wy) in w[1].iter().enumerate() {
+            if wy == 0.0 {
+                continue;
+            }
+            for (i, &wx) in w[0].iter().enumerate() {
+                if wx == 0.0 {
+                    continue;
+                }
+                acc += wx * wy * wz * coarse(k * 9 + j * 3 + i);
+            }
+        }
+    }
+    acc
+}
+
+/// One missing level-`level` tile `tc` as [`TileCache::fill`] reads its faces of component
+/// `axis`: the tile below it along the axis (whose upper faces are its faces at local 0),
+/// whether it (and the tile below) lie outside the level-0 tiles, where the faces are zero,
+/// and the memo of the coarser faces its faces interpolate.
+struct MissingFaces {
+    level: u8,
+    axis: usize,
+    tc: I64Vec3,
+    below: Option<u32>,
+    zero_here: bool,
+    zero_below: bool,
+    coarse: CoarseFaces,
+}
+
 impl FaceSampler<'_> {
     #[inline]
     fn tile(&mut self, level: u8, tc: I64Vec3) -> Option<u32> {
@@ -224,40 +281,105 @@ impl FaceSampler<'_> {
             return 0.0;
         }
         // Trilinear interpolation of the coarser face lattice at this face's centre.
-        let mut w = [[0.0f64; 3]; 3];
-        for (d, wd) in w.iter_mut().enumerate() {
-            let s = local[d] as usize;
-            if d == axis {
-                let t = s as f64 / 5.0;
-                *wd = [0.0, 1.0 - t, t];
-            } else {
-                let m = prolongation_weights(Interp::Linear, s);
-                *wd = [m[0] as f64, m[1] as f64, m[2] as f64];
+        let w = coarse_weights(axis, local);
+        interpolate_coarse(&w, |slot| match memo.as_deref_mut() {
+            Some(m) => m.get(self, level - 1, axis, tc, slot),
+            None => self.face_value(level - 1, axis, tc + crate::tree::slot_offset(slot)),
+        })
+    }
+
+    /// What [`Self::face_value_memo`] needs to know of missing level-`level` tile `tc` to give
+    /// its faces of component `axis`, found once for all of them (see [`MissingFaces`]).
+    fn missing_faces(&mut self, level: u8, axis: usize, tc: I64Vec3) -> MissingFaces {
+        debug_assert!(self.tile(level, tc).is_none());
+        let mut below = tc;
+        below[axis] -= 1;
+        let below_tile = self.tile(level, below);
+        // A tile lies in one level-0 tile (its coordinate divided by 5^level), and so does
+        // the one below it.
+        let (zero_here, zero_below) = if level == 0 {
+            (true, true)
+        } else {
+            let k = level as u32;
+            (
+                self.tile(0, floor_div3_pow5(tc, k)).is_none(),
+                self.tile(0, floor_div3_pow5(below, k)).is_none(),
+            )
+        };
+        let mut coarse = CoarseFaces::EMPTY;
+        if level > 0 {
+            (coarse.level, coarse.axis, coarse.centre) = (level - 1, axis, tc);
+        }
+        MissingFaces {
+            level,
+            axis,
+            tc,
+            below: below_tile,
+            zero_here,
+            zero_below,
+            coarse,
+        }
+    }
+
+    /// [`Self::face_value_memo`] of the face at `local` (each component in 0..5) in the
+    /// missing tile `m` describes: the same branches in the same order, without the per-face
+    /// tile lookups and divisions, so the same bits.
+    #[inline]
+    fn missing_face(&mut self, m: &mut MissingFaces, local: I64Vec3) -> f64 {
+        let axis = m.axis;
+        if local[axis] == 0 {
+            if let Some(t) = m.below {
+                let mut c = local;
+                c[axis] = 5;
+                let blocks = self.field.faces.level(m.level);
+                return blocks[t as usize][face_index(axis, c.x, c.y, c.z)] as f64;
             }
         }
-        let mut acc = 0.0;
-        for (k, &wz) in w[2].iter().enumerate() {
-            if wz == 0.0 {
-                continue;
-            }
-            for (j, &wy) in w[1].iter().enumerate() {
-                if wy == 0.0 {
-                    continue;
-                }
-                for (i, &wx) in w[0].iter().enumerate() {
-                    if wx == 0.0 {
-                        continue;
+        // Level 0 has no coarser field; elsewhere the background outside the level-0 tiles
+        // (on both sides of the face: the lower side is the tile below only at local 0).
+        if m.zero_here && (local[axis] != 0 || m.zero_below) {
+            return 0.0;
+        }
+        let w = coarse_weights(axis, local);
+        let (level, tc) = (m.level - 1, m.tc);
+        let coarse = &mut m.coarse;
+        interpolate_coarse(&w, |slot| coarse.get(self, level, axis, tc, slot))
+    }
+
+    /// [`Self::face_value`] at every face of a level-`level` tile at coordinate `tc` (whether
+    /// or not this field's topology has it), in [`FaceBlock`] order, rounded to f32: a
+    /// resampled tile's block. Per axis the faces lie in two tiles (the upper faces along the
+    /// axis are the next tile's lowest), each looked up once, and the faces of a missing one
+    /// read the coarser faces through one memo ([`MissingFaces`]): the same branches and sums
+    /// as `face_value`, so the same bits.
+    pub fn tile_faces(&mut self, level: u8, tc: I64Vec3, out: &mut FaceBlock) {
+        if level >= self.field.topo.num_levels() {
+            out.fill(0.0);
+            return;
+        }
+        for axis in 0..3 {
+            let mut up = tc;
+            up[axis] += 1;
+            let tiles = [self.tile(level, tc), self.tile(level, up)];
+            let mut missing: [Option<MissingFaces>; 2] = [None, None];
+            let (lo, hi) = (axis * AXIS_FACES, (axis + 1) * AXIS_FACES);
+            for (f, o) in out[lo..hi].iter_mut().enumerate() {
+                let (_, mut c) = face_local(lo + f);
+                let k = (c[axis] == TILE) as usize;
+                c[axis] -= k as i64 * TILE;
+                *o = match tiles[k] {
+                    Some(t) => {
+                        self.field.faces.level(level)[t as usize][face_index(axis, c.x, c.y, c.z)]
                     }
-                    let q = tc + I64Vec3::new(i as i64 - 1, j as i64 - 1, k as i64 - 1);
-                    let v = match memo.as_deref_mut() {
-                        Some(m) => m.get(self, level - 1, axis, tc, k * 9 + j * 3 + i),
-                        None => self.face_value(level - 1, axis, q),
-                    };
-                    acc += wx * wy * wz * v;
-                }
+                    None => {
+                        let t = [tc, up][k];
+                        let m =
+                            missing[k].get_or_insert_with(|| self.missing_faces(level, axis, t));
+                        self.missing_face(m, c) as f32
+                    }
+                };
             }
         }
-        acc
     }
 
     /// Trilinear interpolation of component `axis` of the level-`s` field at `x` (position in
@@ -539,8 +661,9 @@ impl TileCache {
         for (f, s) in list.iter_mut().flatten().enumerate() {
             let blocks = s.field.faces.level(id.level);
             for axis in 0..3 {
-                // One memo per missing neighbour tile, of this field and axis.
-                let mut memos = [CoarseFaces::EMPTY; 27];
+                // Per missing neighbour tile, of this field and axis, what its faces need
+                // (found on the first face read).
+                let mut missing: [Option<MissingFaces>; 27] = std::array::from_fn(|_| None);
                 let out = &mut self.vals[(f * 3 + axis) * n3..(f * 3 + axis + 1) * n3];
                 for z in 0..n {
                     let cz = z - r;
@@ -559,18 +682,15 @@ impl TileCache {
                                     *o = blk[face_index(axis, cx - dx * TILE, ly, lz)] as f64;
                                 }
                             } else {
-                                let memo = &mut memos
-                                    [crate::tree::neighbor_slot(I64Vec3::new(dx, dy, dz))];
+                                let d = I64Vec3::new(dx, dy, dz);
+                                let m = missing[crate::tree::neighbor_slot(d)].get_or_insert_with(
+                                    || s.missing_faces(id.level, axis, level.coords[t] + d),
+                                );
+                                let (ly, lz) = (cy - dy * TILE, cz - dz * TILE);
                                 for (o, cx) in cells.iter_mut().zip(x0..) {
                                     // Interpolated coarse values are not f32: keep all their
                                     // bits.
-                                    let c = I64Vec3::new(cx, cy, cz);
-                                    *o = s.face_value_memo(
-                                        id.level,
-                                        axis,
-                                        tile_origin + c,
-                                        Some(memo),
-                                    );
+                                    *o = s.missing_face(m, I64Vec3::new(cx - dx * TILE, ly, lz));
                                 }
                             }
                         }
