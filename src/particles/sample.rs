@@ -159,18 +159,20 @@ fn face_cell(axis: usize, x: DVec3) -> (I64Vec3, DVec3) {
 /// fine face lies between two coarse faces, or on one), the linear prolongation across.
 #[inline(always)]
 fn coarse_weights(axis: usize, local: I64Vec3) -> [[f64; 3]; 3] {
-    let mut w = [[0.0f64; 3]; 3];
-    for (d, wd) in w.iter_mut().enumerate() {
-        let s = local[d] as usize;
-        if d == axis {
-            let t = s as f64 / 5.0;
-            *wd = [0.0, 1.0 - t, t];
-        } else {
-            let m = prolongation_weights(Interp::Linear, s);
-            *wd = [m[0] as f64, m[1] as f64, m[2] as f64];
-        }
+    std::array::from_fn(|d| dim_weights(d == axis, local[d] as usize))
+}
+
+/// One dimension of [`coarse_weights`] at tile-local `s` (0..5), `along` the face's axis or
+/// across it.
+#[inline(always)]
+fn dim_weights(along: bool, s: usize) -> [f64; 3] {
+    if along {
+        let t = s as f64 / 5.0;
+        [0.0, 1.0 - t, t]
+    } else {
+        let m = prolongation_weights(Interp::Linear, s);
+        [m[0] as f64, m[1] as f64, m[2] as f64]
     }
-    w
 }
 
 /// `Σ w_z·w_y·w_x·coarse(slot)` over the non-zero weights, slot `k·9 + j·3 + i`, z outermost:
@@ -200,7 +202,8 @@ fn interpolate_coarse(w: &[[f64; 3]; 3], mut coarse: impl FnMut(usize) -> f64) -
 /// One missing level-`level` tile `tc` as [`TileCache::fill`] reads its faces of component
 /// `axis`: the tile below it along the axis (whose upper faces are its faces at local 0),
 /// whether it (and the tile below) lie outside the level-0 tiles, where the faces are zero,
-/// and the memo of the coarser faces its faces interpolate.
+/// the weights of the coarser faces per dimension and local coordinate ([`dim_weights`]), and
+/// the memo of the coarser faces its faces interpolate (as [`CoarseFaces`], without its key).
 struct MissingFaces {
     level: u8,
     axis: usize,
@@ -208,7 +211,9 @@ struct MissingFaces {
     below: Option<u32>,
     zero_here: bool,
     zero_below: bool,
-    coarse: CoarseFaces,
+    weights: [[[f64; 3]; 5]; 3],
+    vals: [f64; 27],
+    filled: u32,
 }
 
 impl FaceSampler<'_> {
@@ -306,10 +311,6 @@ impl FaceSampler<'_> {
                 self.tile(0, floor_div3_pow5(below, k)).is_none(),
             )
         };
-        let mut coarse = CoarseFaces::EMPTY;
-        if level > 0 {
-            (coarse.level, coarse.axis, coarse.centre) = (level - 1, axis, tc);
-        }
         MissingFaces {
             level,
             axis,
@@ -317,7 +318,9 @@ impl FaceSampler<'_> {
             below: below_tile,
             zero_here,
             zero_below,
-            coarse,
+            weights: std::array::from_fn(|d| std::array::from_fn(|s| dim_weights(d == axis, s))),
+            vals: [0.0; 27],
+            filled: 0,
         }
     }
 
@@ -340,10 +343,20 @@ impl FaceSampler<'_> {
         if m.zero_here && (local[axis] != 0 || m.zero_below) {
             return 0.0;
         }
-        let w = coarse_weights(axis, local);
+        let w = [
+            m.weights[0][local.x as usize],
+            m.weights[1][local.y as usize],
+            m.weights[2][local.z as usize],
+        ];
         let (level, tc) = (m.level - 1, m.tc);
-        let coarse = &mut m.coarse;
-        interpolate_coarse(&w, |slot| coarse.get(self, level, axis, tc, slot))
+        let (vals, filled) = (&mut m.vals, &mut m.filled);
+        interpolate_coarse(&w, |slot| {
+            if *filled >> slot & 1 == 0 {
+                vals[slot] = self.face_value(level, axis, tc + crate::tree::slot_offset(slot));
+                *filled |= 1 << slot;
+            }
+            vals[slot]
+        })
     }
 
     /// [`Self::face_value`] at every face of a level-`level` tile at coordinate `tc` (whether

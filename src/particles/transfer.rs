@@ -8,8 +8,7 @@ use super::sample::{check_faces, FaceField, TileCache, CACHE_FIELDS};
 use super::storage::{split_lengths, Blocking, Particles, AFFINE};
 use super::ParticleError;
 use crate::math::{
-    div_by, exact_inverse, floor_div3, voxel_index, voxel_local, DVec3, I64Vec3, Vec3, TILE,
-    TILE_VOXELS,
+    div_by, exact_inverse, floor_div3, voxel_index, DVec3, I64Vec3, Vec3, TILE, TILE_VOXELS,
 };
 use crate::tree::face::{face_index, FaceBlock, FaceChannel, FACE_BLOCK};
 use crate::tree::{neighbor_slot, slot_offset, TileId, Topology, NONE};
@@ -50,6 +49,24 @@ const G2P_CACHE_MIN_PARTICLES: usize = 32;
 #[inline]
 fn ring_index(q: I64Vec3) -> usize {
     (((q.z + 1) * 7 + (q.y + 1)) * 7 + (q.x + 1)) as usize
+}
+
+/// Calls `f(q, v)` for the voxels `v` of the same-level tile at offset `d` (each component in
+/// −1..=1) that lie in the ring around a tile (local `q` in −1..=5), in voxel order.
+#[inline]
+fn for_ring_part(d: I64Vec3, mut f: impl FnMut(I64Vec3, usize)) {
+    let part = |k: i64| match k {
+        -1 => 4..=4,
+        0 => 0..=4,
+        _ => 0..=0,
+    };
+    for z in part(d.z) {
+        for y in part(d.y) {
+            for x in part(d.x) {
+                f(d * TILE + I64Vec3::new(x, y, z), voxel_index(x, y, z));
+            }
+        }
+    }
 }
 
 /// Calls `f` with the particle range and level of every leaf voxel in the subtree of `id`.
@@ -101,6 +118,9 @@ pub fn p2g(particles: &Particles, topo: &Topology, affine: bool) -> Result<Grid,
     weight.restrict(topo);
     Ok(Grid { velocity, weight })
 }
+
+/// Half voxels per dimension over the 7³ voxels around a gathering tile (local −1..=5).
+const HALF: usize = 14;
 
 /// Face slots of one axis in a tile's scatter window: local face coordinates −1..=6 per
 /// dimension (a particle of the tile reaches −1..=5, and one rounded onto the tile's upper
@@ -265,16 +285,23 @@ fn gather_tile(
         // No particle reaches a face of this tile: every weight is zero, nothing is written.
         return;
     }
-    let refined = |q: I64Vec3| -> bool {
-        let tq = floor_div3(q, TILE);
-        let s = neighbor_slot(tq);
-        let lq = q - tq * TILE;
-        nb[s] != NONE && masks[s] >> voxel_index(lq.x, lq.y, lq.z) & 1 == 1
-    };
+    // Per voxel of the ring (7³ around the tile), whether it is a refined voxel of a
+    // same-level tile: read off each neighbour's part of the ring, not located voxel by voxel.
+    let mut refined = [false; 343];
+    if finer {
+        for (s, &m) in masks.iter().enumerate() {
+            if m != 0 {
+                for_ring_part(slot_offset(s), |q, v| {
+                    refined[ring_index(q)] = m >> v & 1 == 1
+                });
+            }
+        }
+    }
     // Authoritative faces and, where there are direct sources, the voxels their hats reach
-    // (7³ around the tile).
+    // (7³ around the tile) and, per axis, the half voxels (`support`).
     let mut auth = [false; FACE_BLOCK];
     let mut reach = [false; 343];
+    let mut support = [[0u16; HALF * HALF]; 3];
     for axis in 0..3 {
         let mut up = I64Vec3::ZERO;
         up[axis] = 1;
@@ -283,25 +310,42 @@ fn gather_tile(
             for y in 0..5 + up.y {
                 for x in 0..5 + up.x {
                     let c = I64Vec3::new(x, y, z);
-                    if c[axis] > last || (finer && (refined(c) || refined(c - up))) {
+                    if c[axis] > last || refined[ring_index(c)] || refined[ring_index(c - up)] {
                         continue;
                     }
                     auth[face_index(axis, x, y, z)] = true;
                     if !(finer || coarser) {
                         continue;
                     }
-                    let (b1, b2) = ((axis + 1) % 3, (axis + 2) % 3);
-                    for da in -1..=0 {
-                        for d1 in -1..=1 {
-                            for d2 in -1..=1 {
-                                let mut q = c;
-                                q[axis] += da;
-                                q[b1] += d1;
-                                q[b2] += d2;
-                                reach[ring_index(q)] = true;
-                            }
+                    // The hat of the face at `c` is non-zero on the open box `c − 1 < x_a <
+                    // c + 1` along the axis and `c − ½ < x_b < c + 3⁄2` across: four half
+                    // voxels per dimension, from half index 2c along and 2c + 1 across (the
+                    // ring's first half voxel, at −1, is index 0).
+                    let first = |d: usize| (2 * c[d] + (d != axis) as i64) as usize;
+                    let row = 0xfu16 << first(0);
+                    for hz in first(2)..first(2) + 4 {
+                        for hy in first(1)..first(1) + 4 {
+                            support[axis][hz * HALF + hy] |= row;
                         }
                     }
+                }
+            }
+        }
+    }
+    // The voxels the hats reach: those holding a half voxel of any axis's support (the
+    // voxel at ring index q holds half voxels 2q and 2q + 1 per dimension).
+    if finer || coarser {
+        for (qz, z) in (0..7).zip((0..HALF).step_by(2)) {
+            for (qy, y) in (0..7).zip((0..HALF).step_by(2)) {
+                let mut row = 0u16;
+                for sup in &support {
+                    row |= sup[z * HALF + y]
+                        | sup[z * HALF + y + 1]
+                        | sup[(z + 1) * HALF + y]
+                        | sup[(z + 1) * HALF + y + 1];
+                }
+                for qx in 0..7 {
+                    reach[(qz * 7 + qy) * 7 + qx] = row >> (2 * qx) & 3 != 0;
                 }
             }
         }
@@ -355,7 +399,21 @@ fn gather_tile(
             if x.min_element() < -1.0 || x.max_element() > 6.0 {
                 continue;
             }
+            // A particle outside every authoritative face's hat of an axis adds only to faces
+            // that restriction overwrites (most of a refined voxel's): that axis is skipped,
+            // which leaves every authoritative face's sum as it was, term for term. Doubling
+            // is exact, and a point on the ring's upper bound (half index 14) has no weight.
+            let hx = floor_i64(2.0 * x.x) + 2;
+            let hy = floor_i64(2.0 * x.y) + 2;
+            let hz = floor_i64(2.0 * x.z) + 2;
+            if hx.max(hy).max(hz) >= HALF as i64 {
+                continue;
+            }
+            let row = (hz as usize) * HALF + hy as usize;
             for axis in 0..3 {
+                if support[axis][row] >> hx & 1 == 0 {
+                    continue;
+                }
                 let mut range = [(0, 4); 3];
                 range[axis] = (0, 5);
                 let (va, c) = (vel[i][axis] as f64, aff.map(|a| a[axis][i].as_dvec3()));
@@ -374,22 +432,16 @@ fn gather_tile(
             if masks[s] == 0 {
                 continue;
             }
-            for v in 0..TILE_VOXELS {
-                let q = d * TILE + voxel_local(v);
-                if q.min_element() < -1 || q.max_element() > 5 || !reach[ring_index(q)] {
-                    continue;
-                }
-                if masks[s] >> v & 1 == 1 {
+            for_ring_part(d, |q, v| {
+                if reach[ring_index(q)] && masks[s] >> v & 1 == 1 {
                     if let Ok(Some(c)) = topo.child(nid, v as u8) {
                         subtree(topo, b, c, &mut add);
                     }
                 }
-            }
-        } else if !coarse[s].is_empty() {
-            let any = (0..TILE_VOXELS).any(|v| {
-                let q = d * TILE + voxel_local(v);
-                q.min_element() >= -1 && q.max_element() <= 5 && reach[ring_index(q)]
             });
+        } else if !coarse[s].is_empty() {
+            let mut any = false;
+            for_ring_part(d, |q, _| any |= reach[ring_index(q)]);
             if any {
                 add(coarse[s].clone(), id.level - 1);
             }
