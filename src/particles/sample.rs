@@ -959,6 +959,7 @@ impl TileCache {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::tree::face::FACE_BLOCK;
     use crate::tree::{TileTree, TreeSpec};
 
     /// 2×2×2 level-0 tiles (h0 = 1); level 1 within 3 of the centre, level 2 within 0.6 of
@@ -1128,6 +1129,51 @@ mod tests {
             }
         }
         assert!(interpolated > 10_000, "{interpolated}");
+    }
+
+    /// A resampled block ([`FaceSampler::tile_faces`]) has `face_value`'s bits at every face,
+    /// for the tiles of a finer tree (many missing in the field's tree: interpolated, zero
+    /// outside the level-0 tiles, or read from the tile below) and of its own.
+    #[test]
+    fn tile_faces_equal_face_value_bit_for_bit() {
+        let t = tree();
+        let topo = t.topology();
+        let u = channel(topo, 1.3);
+        let field = FaceField::new(topo, &u).unwrap();
+        let mut s = field.sampler();
+        let spec = *topo.spec();
+        let tiles: Vec<I64Vec3> = (0..8)
+            .map(|i| I64Vec3::new(i & 1, i >> 1 & 1, i >> 2))
+            .collect();
+        let finer = TileTree::build(spec, &tiles, |v| {
+            (v.level == 0 && (v.centre - DVec3::splat(4.0)).length() < 4.5)
+                || (v.level == 1 && (v.centre - DVec3::new(5.0, 4.0, 4.0)).length() < 1.2)
+        })
+        .unwrap();
+        let (mut missing, mut interpolated) = (0usize, 0usize);
+        for other in [finer.topology(), topo] {
+            for l in 0..other.num_levels() {
+                for &tc in other.tile_coords(l) {
+                    missing += topo.find_tile(l, tc).is_none() as usize;
+                    let mut b = [0.0f32; FACE_BLOCK];
+                    s.tile_faces(l, tc, &mut b);
+                    for (f, &got) in b.iter().enumerate() {
+                        let (axis, c) = face_local(f);
+                        let want = s.face_value(l, axis, tc * TILE + c) as f32;
+                        assert_eq!(
+                            got.to_bits(),
+                            want.to_bits(),
+                            "level {l} tile {tc} face {f}"
+                        );
+                        interpolated += (topo.find_tile(l, tc).is_none() && want != 0.0) as usize;
+                    }
+                }
+            }
+        }
+        assert!(
+            missing > 50 && interpolated > 10_000,
+            "{missing} {interpolated}"
+        );
     }
 
     #[test]
