@@ -17,7 +17,7 @@ use crate::math::{
     div_by, exact_inverse, floor_div, floor_div3, floor_div3_pow5, prolongation_weights, DVec3,
     I64Vec3, Interp, TILE,
 };
-use crate::tree::face::{face_index, FaceChannel};
+use crate::tree::face::{face_index, face_local, FaceBlock, FaceChannel, AXIS_FACES};
 use crate::tree::{TileId, Topology, MAX_LEVELS, NONE};
 
 /// A face channel prepared for sampling: checked against its topology, with the per-voxel
@@ -154,6 +154,68 @@ fn face_cell(axis: usize, x: DVec3) -> (I64Vec3, DVec3) {
     (base, t)
 }
 
+/// The weights of the coarser faces (slots −1..=1 around the parent voxel per dimension)
+/// in the level-l face at tile-local `local` of component `axis`: linear along the axis (the
+/// fine face lies between two coarse faces, or on one), the linear prolongation across.
+#[inline(always)]
+fn coarse_weights(axis: usize, local: I64Vec3) -> [[f64; 3]; 3] {
+    std::array::from_fn(|d| dim_weights(d == axis, local[d] as usize))
+}
+
+/// One dimension of [`coarse_weights`] at tile-local `s` (0..5), `along` the face's axis or
+/// across it.
+#[inline(always)]
+fn dim_weights(along: bool, s: usize) -> [f64; 3] {
+    if along {
+        let t = s as f64 / 5.0;
+        [0.0, 1.0 - t, t]
+    } else {
+        let m = prolongation_weights(Interp::Linear, s);
+        [m[0] as f64, m[1] as f64, m[2] as f64]
+    }
+}
+
+/// `Σ w_z·w_y·w_x·coarse(slot)` over the non-zero weights, slot `k·9 + j·3 + i`, z outermost:
+/// the one place the sum is written, so every path that interpolates gives the same bits.
+#[inline(always)]
+fn interpolate_coarse(w: &[[f64; 3]; 3], mut coarse: impl FnMut(usize) -> f64) -> f64 {
+    let mut acc = 0.0;
+    for (k, &wz) in w[2].iter().enumerate() {
+        if wz == 0.0 {
+            continue;
+        }
+        for (j, &wy) in w[1].iter().enumerate() {
+            if wy == 0.0 {
+                continue;
+            }
+            for (i, &wx) in w[0].iter().enumerate() {
+                if wx == 0.0 {
+                    continue;
+                }
+                acc += wx * wy * wz * coarse(k * 9 + j * 3 + i);
+            }
+        }
+    }
+    acc
+}
+
+/// One missing level-`level` tile `tc` as [`TileCache::fill`] reads its faces of component
+/// `axis`: the tile below it along the axis (whose upper faces are its faces at local 0),
+/// whether it (and the tile below) lie outside the level-0 tiles, where the faces are zero,
+/// the weights of the coarser faces per dimension and local coordinate ([`dim_weights`]), and
+/// the memo of the coarser faces its faces interpolate (as [`CoarseFaces`], without its key).
+struct MissingFaces {
+    level: u8,
+    axis: usize,
+    tc: I64Vec3,
+    below: Option<u32>,
+    zero_here: bool,
+    zero_below: bool,
+    weights: [[[f64; 3]; 5]; 3],
+    vals: [f64; 27],
+    filled: u32,
+}
+
 impl FaceSampler<'_> {
     #[inline]
     fn tile(&mut self, level: u8, tc: I64Vec3) -> Option<u32> {
@@ -224,40 +286,113 @@ impl FaceSampler<'_> {
             return 0.0;
         }
         // Trilinear interpolation of the coarser face lattice at this face's centre.
-        let mut w = [[0.0f64; 3]; 3];
-        for (d, wd) in w.iter_mut().enumerate() {
-            let s = local[d] as usize;
-            if d == axis {
-                let t = s as f64 / 5.0;
-                *wd = [0.0, 1.0 - t, t];
-            } else {
-                let m = prolongation_weights(Interp::Linear, s);
-                *wd = [m[0] as f64, m[1] as f64, m[2] as f64];
+        let w = coarse_weights(axis, local);
+        interpolate_coarse(&w, |slot| match memo.as_deref_mut() {
+            Some(m) => m.get(self, level - 1, axis, tc, slot),
+            None => self.face_value(level - 1, axis, tc + crate::tree::slot_offset(slot)),
+        })
+    }
+
+    /// What [`Self::face_value_memo`] needs to know of missing level-`level` tile `tc` to give
+    /// its faces of component `axis`, found once for all of them (see [`MissingFaces`]).
+    fn missing_faces(&mut self, level: u8, axis: usize, tc: I64Vec3) -> MissingFaces {
+        debug_assert!(self.tile(level, tc).is_none());
+        let mut below = tc;
+        below[axis] -= 1;
+        let below_tile = self.tile(level, below);
+        // A tile lies in one level-0 tile (its coordinate divided by 5^level), and so does
+        // the one below it.
+        let (zero_here, zero_below) = if level == 0 {
+            (true, true)
+        } else {
+            let k = level as u32;
+            (
+                self.tile(0, floor_div3_pow5(tc, k)).is_none(),
+                self.tile(0, floor_div3_pow5(below, k)).is_none(),
+            )
+        };
+        MissingFaces {
+            level,
+            axis,
+            tc,
+            below: below_tile,
+            zero_here,
+            zero_below,
+            weights: std::array::from_fn(|d| std::array::from_fn(|s| dim_weights(d == axis, s))),
+            vals: [0.0; 27],
+            filled: 0,
+        }
+    }
+
+    /// [`Self::face_value_memo`] of the face at `local` (each component in 0..5) in the
+    /// missing tile `m` describes: the same branches in the same order, without the per-face
+    /// tile lookups and divisions, so the same bits.
+    #[inline]
+    fn missing_face(&mut self, m: &mut MissingFaces, local: I64Vec3) -> f64 {
+        let axis = m.axis;
+        if local[axis] == 0 {
+            if let Some(t) = m.below {
+                let mut c = local;
+                c[axis] = 5;
+                let blocks = self.field.faces.level(m.level);
+                return blocks[t as usize][face_index(axis, c.x, c.y, c.z)] as f64;
             }
         }
-        let mut acc = 0.0;
-        for (k, &wz) in w[2].iter().enumerate() {
-            if wz == 0.0 {
-                continue;
+        // Level 0 has no coarser field; elsewhere the background outside the level-0 tiles
+        // (on both sides of the face: the lower side is the tile below only at local 0).
+        if m.zero_here && (local[axis] != 0 || m.zero_below) {
+            return 0.0;
+        }
+        let w = [
+            m.weights[0][local.x as usize],
+            m.weights[1][local.y as usize],
+            m.weights[2][local.z as usize],
+        ];
+        let (level, tc) = (m.level - 1, m.tc);
+        let (vals, filled) = (&mut m.vals, &mut m.filled);
+        interpolate_coarse(&w, |slot| {
+            if *filled >> slot & 1 == 0 {
+                vals[slot] = self.face_value(level, axis, tc + crate::tree::slot_offset(slot));
+                *filled |= 1 << slot;
             }
-            for (j, &wy) in w[1].iter().enumerate() {
-                if wy == 0.0 {
-                    continue;
-                }
-                for (i, &wx) in w[0].iter().enumerate() {
-                    if wx == 0.0 {
-                        continue;
+            vals[slot]
+        })
+    }
+
+    /// [`Self::face_value`] at every face of a level-`level` tile at coordinate `tc` (whether
+    /// or not this field's topology has it), in [`FaceBlock`] order, rounded to f32: a
+    /// resampled tile's block. Per axis the faces lie in two tiles (the upper faces along the
+    /// axis are the next tile's lowest), each looked up once, and the faces of a missing one
+    /// read the coarser faces through one memo ([`MissingFaces`]): the same branches and sums
+    /// as `face_value`, so the same bits.
+    pub fn tile_faces(&mut self, level: u8, tc: I64Vec3, out: &mut FaceBlock) {
+        if level >= self.field.topo.num_levels() {
+            out.fill(0.0);
+            return;
+        }
+        for axis in 0..3 {
+            let mut up = tc;
+            up[axis] += 1;
+            let tiles = [self.tile(level, tc), self.tile(level, up)];
+            let mut missing: [Option<MissingFaces>; 2] = [None, None];
+            let (lo, hi) = (axis * AXIS_FACES, (axis + 1) * AXIS_FACES);
+            for (f, o) in out[lo..hi].iter_mut().enumerate() {
+                let (_, mut c) = face_local(lo + f);
+                let k = (c[axis] == TILE) as usize;
+                c[axis] -= k as i64 * TILE;
+                *o = match tiles[k] {
+                    Some(t) => {
+                        self.field.faces.level(level)[t as usize][face_index(axis, c.x, c.y, c.z)]
                     }
-                    let q = tc + I64Vec3::new(i as i64 - 1, j as i64 - 1, k as i64 - 1);
-                    let v = match memo.as_deref_mut() {
-                        Some(m) => m.get(self, level - 1, axis, tc, k * 9 + j * 3 + i),
-                        None => self.face_value(level - 1, axis, q),
-                    };
-                    acc += wx * wy * wz * v;
-                }
+                    None => {
+                        let t = [tc, up][k];
+                        let m =
+                            missing[k].get_or_insert_with(|| self.missing_faces(level, axis, t));
+                        self.missing_face(m, c) as f32
+                    }
+                };
             }
         }
-        acc
     }
 
     /// Trilinear interpolation of component `axis` of the level-`s` field at `x` (position in
@@ -544,8 +679,9 @@ impl TileCache {
         for (f, s) in list.iter_mut().flatten().enumerate() {
             let blocks = s.field.faces.level(id.level);
             for axis in 0..3 {
-                // One memo per missing neighbour tile, of this field and axis.
-                let mut memos = [CoarseFaces::EMPTY; 27];
+                // Per missing neighbour tile, of this field and axis, what its faces need
+                // (found on the first face read).
+                let mut missing: [Option<MissingFaces>; 27] = std::array::from_fn(|_| None);
                 let out = &mut self.vals[(f * 3 + axis) * n3..(f * 3 + axis + 1) * n3];
                 for z in 0..n {
                     let cz = z - r;
@@ -564,18 +700,15 @@ impl TileCache {
                                     *o = blk[face_index(axis, cx - dx * TILE, ly, lz)] as f64;
                                 }
                             } else {
-                                let memo = &mut memos
-                                    [crate::tree::neighbor_slot(I64Vec3::new(dx, dy, dz))];
+                                let d = I64Vec3::new(dx, dy, dz);
+                                let m = missing[crate::tree::neighbor_slot(d)].get_or_insert_with(
+                                    || s.missing_faces(id.level, axis, level.coords[t] + d),
+                                );
+                                let (ly, lz) = (cy - dy * TILE, cz - dz * TILE);
                                 for (o, cx) in cells.iter_mut().zip(x0..) {
                                     // Interpolated coarse values are not f32: keep all their
                                     // bits.
-                                    let c = I64Vec3::new(cx, cy, cz);
-                                    *o = s.face_value_memo(
-                                        id.level,
-                                        axis,
-                                        tile_origin + c,
-                                        Some(memo),
-                                    );
+                                    *o = s.missing_face(m, I64Vec3::new(cx - dx * TILE, ly, lz));
                                 }
                             }
                         }
@@ -861,6 +994,7 @@ impl TileCache {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::tree::face::FACE_BLOCK;
     use crate::tree::{TileTree, TreeSpec};
 
     /// 2×2×2 level-0 tiles (h0 = 1); level 1 within 3 of the centre, level 2 within 0.6 of
@@ -1030,6 +1164,51 @@ mod tests {
             }
         }
         assert!(interpolated > 10_000, "{interpolated}");
+    }
+
+    /// A resampled block ([`FaceSampler::tile_faces`]) has `face_value`'s bits at every face,
+    /// for the tiles of a finer tree (many missing in the field's tree: interpolated, zero
+    /// outside the level-0 tiles, or read from the tile below) and of its own.
+    #[test]
+    fn tile_faces_equal_face_value_bit_for_bit() {
+        let t = tree();
+        let topo = t.topology();
+        let u = channel(topo, 1.3);
+        let field = FaceField::new(topo, &u).unwrap();
+        let mut s = field.sampler();
+        let spec = *topo.spec();
+        let tiles: Vec<I64Vec3> = (0..8)
+            .map(|i| I64Vec3::new(i & 1, i >> 1 & 1, i >> 2))
+            .collect();
+        let finer = TileTree::build(spec, &tiles, |v| {
+            (v.level == 0 && (v.centre - DVec3::splat(4.0)).length() < 4.5)
+                || (v.level == 1 && (v.centre - DVec3::new(5.0, 4.0, 4.0)).length() < 1.2)
+        })
+        .unwrap();
+        let (mut missing, mut interpolated) = (0usize, 0usize);
+        for other in [finer.topology(), topo] {
+            for l in 0..other.num_levels() {
+                for &tc in other.tile_coords(l) {
+                    missing += topo.find_tile(l, tc).is_none() as usize;
+                    let mut b = [0.0f32; FACE_BLOCK];
+                    s.tile_faces(l, tc, &mut b);
+                    for (f, &got) in b.iter().enumerate() {
+                        let (axis, c) = face_local(f);
+                        let want = s.face_value(l, axis, tc * TILE + c) as f32;
+                        assert_eq!(
+                            got.to_bits(),
+                            want.to_bits(),
+                            "level {l} tile {tc} face {f}"
+                        );
+                        interpolated += (topo.find_tile(l, tc).is_none() && want != 0.0) as usize;
+                    }
+                }
+            }
+        }
+        assert!(
+            missing > 50 && interpolated > 10_000,
+            "{missing} {interpolated}"
+        );
     }
 
     #[test]
