@@ -20,7 +20,9 @@
 //! 5. The result replaces φ on every level, and the level-of-detail values are restricted again.
 
 use super::LevelSetError;
-use crate::math::{prolongation_weights, voxel_index, voxel_local, I64Vec3, Interp, TILE_VOXELS};
+use crate::math::{
+    prolongation_weights, voxel_index, voxel_local, I64Vec3, Interp, HALO_VOXELS, TILE_VOXELS,
+};
 use crate::tree::{build_halo, Block, Channel, ChannelSpec, Halo, Restriction, TileId, TileTree};
 use crate::tree::{Topology, TreeError, Value};
 use rayon::prelude::*;
@@ -107,11 +109,13 @@ pub fn redistance(
     let bg = tree.channel::<f32>(name)?.spec.background;
     tree.restrict::<f32>(name)?;
     let a_name = format!("{name}.__redistance_a");
-    let b_name = format!("{name}.__redistance_b");
-    for n in [&a_name, &b_name] {
-        tree.add_channel(ChannelSpec::new(n, bg, Restriction::Mean, Interp::Linear))?;
-    }
-    let result = run(tree, name, &a_name, &b_name, bg, opts);
+    tree.add_channel(ChannelSpec::new(
+        &a_name,
+        bg,
+        Restriction::Mean,
+        Interp::Linear,
+    ))?;
+    let result = run(tree, name, &a_name, bg, opts);
     if result.is_ok() {
         let levels = tree.topology().num_levels();
         let (_, a, phi) = tree.split_pair::<f32, f32>(&a_name, name)?;
@@ -121,7 +125,6 @@ pub fn redistance(
         tree.restrict::<f32>(name)?;
     }
     tree.remove_channel(&a_name)?;
-    tree.remove_channel(&b_name)?;
     result
 }
 
@@ -129,13 +132,13 @@ fn run(
     tree: &mut TileTree,
     phi_name: &str,
     a_name: &str,
-    b_name: &str,
     bg: f32,
     opts: &RedistanceOptions,
 ) -> Result<Vec<LevelReport>, LevelSetError> {
     let levels = tree.topology().num_levels();
     let mut reports = Vec::new();
     let mut interface: Vec<Vec<u128>> = Vec::new();
+    let seeds = SeedStencil::new();
     // Coarse to fine: each level starts from the finished coarser one.
     for l in 0..levels {
         let tiles = tree.topology().tiles_at(l);
@@ -152,7 +155,7 @@ fn run(
                     || (Box::new(Halo::new(bg)), Box::new(Halo::new(bg)), None),
                     |(hp, ha, built), i| {
                         let id = TileId::new(l, i as u32);
-                        init_tile(topo, phi, a, id, h, bg, hp, ha, built)
+                        init_tile(topo, phi, a, id, h, bg, &seeds, hp, ha, built)
                     },
                 )
                 .collect::<Result<_, TreeError>>()?
@@ -165,7 +168,7 @@ fn run(
                 *blk = v;
             }
         }
-        let (passes, last_change) = sweep_level(tree, a_name, b_name, l, &frozen_masks, bg, opts)?;
+        let (passes, last_change) = sweep_level(tree, a_name, l, &frozen_masks, bg, opts)?;
         interface.push(frozen_masks);
         reports.push(LevelReport {
             level: l,
@@ -251,7 +254,7 @@ fn run(
                 *blk = v;
             }
         }
-        let (passes, last_change) = sweep_level(tree, a_name, b_name, ul, &masks, bg, opts)?;
+        let (passes, last_change) = sweep_level(tree, a_name, ul, &masks, bg, opts)?;
         reports[l].correction_passes = passes;
         reports[l].last_change = reports[l].last_change.max(last_change);
     }
@@ -662,13 +665,12 @@ fn fit_tile(
     Ok((out, seen))
 }
 
-/// Sweeps level `l` of channel `a` (with `b` as the second buffer) until no voxel changes by
-/// more than the tolerance, leaving the voxels of `frozen` alone; returns the passes and the
+/// Sweeps level `l` of channel `a` until no voxel changes by more than the tolerance (each pass
+/// reads the level as the previous pass left it and writes it after all tiles are swept), leaving the voxels of `frozen` alone; returns the passes and the
 /// largest change of the last pass in voxels.
 fn sweep_level(
     tree: &mut TileTree,
     a_name: &str,
-    b_name: &str,
     l: u8,
     frozen_masks: &[u128],
     bg: f32,
@@ -693,33 +695,33 @@ fn sweep_level(
                 *act &= d as usize <= reach;
             }
         }
-        let changes: Vec<f32> = {
-            let (topo, a, b) = tree.split_pair::<f32, f32>(a_name, b_name)?;
-            let active = &active;
-            let prev = a.level(l);
-            b.level_mut(l)
-                .par_iter_mut()
-                .enumerate()
+        // The active tiles in index order, swept eight at a time (one per lane, see
+        // `sweep_lanes`); the chunks do not depend on the thread count.
+        let list: Vec<u32> = (0..tiles as u32).filter(|&i| active[i as usize]).collect();
+        let mut swept = vec![[0.0f32; TILE_VOXELS]; list.len()];
+        let mut swept_change = vec![0.0f32; list.len()];
+        {
+            let topo = tree.topology();
+            let a = tree.channel::<f32>(a_name)?;
+            swept
+                .par_chunks_mut(LANES)
+                .zip(swept_change.par_chunks_mut(LANES))
+                .zip(list.par_chunks(LANES))
                 .map_init(
-                    || Box::new(Halo::new(bg)),
-                    |halo, (i, out)| {
-                        if !active[i] {
-                            *out = prev[i];
-                            return Ok(0.0);
-                        }
-                        let id = TileId::new(l, i as u32);
-                        build_halo(topo, a, id, Interp::Linear, halo)
-                            .map(|_| sweep_tile(halo, frozen_masks[i], h, out))
+                    || Box::new(LaneScratch::new(bg)),
+                    |scratch, ((out, change), ids)| {
+                        sweep_chunk(topo, a, l, ids, frozen_masks, h, scratch, out, change)
                     },
                 )
-                .collect::<Result<_, TreeError>>()?
-        };
+                .collect::<Result<(), TreeError>>()?;
+        }
+        let mut changes = vec![0.0f32; tiles];
         {
-            let (_, b, a) = tree.split_pair::<f32, f32>(b_name, a_name)?;
-            a.level_mut(l)
-                .par_iter_mut()
-                .zip(b.level(l).par_iter())
-                .for_each(|(x, y)| *x = *y);
+            let a = tree.channel_mut::<f32>(a_name)?.level_mut(l);
+            for ((&i, blk), &c) in list.iter().zip(swept).zip(&swept_change) {
+                a[i as usize] = blk;
+                changes[i as usize] = c;
+            }
         }
         passes += 1;
         let change = changes.iter().fold(0.0f32, |m, &c| m.max(c));
@@ -783,6 +785,7 @@ fn init_tile(
     id: TileId,
     h: f32,
     bg: f32,
+    seeds: &SeedStencil,
     hp: &mut Halo<f32>,
     ha: &mut Halo<f32>,
     built: &mut Option<TileId>,
@@ -794,6 +797,17 @@ fn init_tile(
             *built = None;
             build_halo(topo, a, pt, Interp::Linear, ha)?;
             *built = Some(pt);
+        }
+    }
+    // The parent voxel's 3³ neighbourhood at the coarser level (|φ| capped at the far value),
+    // which every voxel's seed blends.
+    let mut coarse = [0.0f32; 27];
+    if let Some((_, pv)) = parent {
+        let c = voxel_local(pv as usize);
+        for (n, x) in coarse.iter_mut().enumerate() {
+            let (i, j, k) = (n % 3, n / 3 % 3, n / 9);
+            let (cx, cy, cz) = (c.x as usize + i, c.y as usize + j, c.z as usize + k);
+            *x = ha.values[hidx(cx, cy, cz)].abs().min(FAR);
         }
     }
     let mut out = [0.0f32; TILE_VOXELS];
@@ -809,26 +823,10 @@ fn init_tile(
         }
         let seed = match parent {
             None => FAR,
-            Some((_, pv)) => {
-                let c = voxel_local(pv as usize);
+            Some(_) => {
                 let mut s = 0.0f32;
-                let w: [[f32; 3]; 3] = [
-                    prolongation_weights(Interp::Linear, q.x as usize),
-                    prolongation_weights(Interp::Linear, q.y as usize),
-                    prolongation_weights(Interp::Linear, q.z as usize),
-                ];
-                for (k, wz) in w[2].iter().enumerate() {
-                    for (j, wy) in w[1].iter().enumerate() {
-                        for (i, wx) in w[0].iter().enumerate() {
-                            let wt = wx * wy * wz;
-                            if wt != 0.0 {
-                                let cx = (c.x + i as i64) as usize; // c − 1 + i, shifted by +1
-                                let cy = (c.y + j as i64) as usize;
-                                let cz = (c.z + k as i64) as usize;
-                                s += wt * ha.values[hidx(cx, cy, cz)].abs().min(FAR);
-                            }
-                        }
-                    }
+                for &(n, wt) in &seeds.terms[v][..seeds.len[v] as usize] {
+                    s += wt * coarse[n as usize];
                 }
                 s
             }
@@ -836,6 +834,44 @@ fn init_tile(
         *o = if p0 < 0.0 { -seed } else { seed };
     }
     Ok((out, mask))
+}
+
+/// Per voxel of a tile, the linear prolongation from its parent voxel's 3³ neighbourhood
+/// (index `i + 3j + 9k` for offsets `(i, j, k) − 1`): the nonzero weights `wx·wy·wz` with
+/// their members, in z, y, x order (the order the seeds have always been summed in).
+struct SeedStencil {
+    len: [u8; TILE_VOXELS],
+    terms: [[(u8, f32); 8]; TILE_VOXELS],
+}
+
+impl SeedStencil {
+    fn new() -> Self {
+        let mut out = Self {
+            len: [0; TILE_VOXELS],
+            terms: [[(0, 0.0); 8]; TILE_VOXELS],
+        };
+        for v in 0..TILE_VOXELS {
+            let q = voxel_local(v);
+            let w: [[f32; 3]; 3] = [
+                prolongation_weights(Interp::Linear, q.x as usize),
+                prolongation_weights(Interp::Linear, q.y as usize),
+                prolongation_weights(Interp::Linear, q.z as usize),
+            ];
+            for (k, wz) in w[2].iter().enumerate() {
+                for (j, wy) in w[1].iter().enumerate() {
+                    for (i, wx) in w[0].iter().enumerate() {
+                        let wt = wx * wy * wz;
+                        if wt != 0.0 {
+                            let n = out.len[v] as usize;
+                            out.terms[v][n] = ((i + 3 * j + 9 * k) as u8, wt);
+                            out.len[v] += 1;
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
 }
 
 /// Distance of halo voxel (x, y, z) to the zero set if a face neighbour has the other sign:
@@ -850,22 +886,26 @@ fn interface_distance(p: &[f32], x: usize, y: usize, z: usize, h: f32, bg: f32) 
         return Some(0.0);
     }
     let inside = p0 < 0.0;
-    let mut crosses = false;
+    let valid = |x: f32| x != bg && x.is_finite();
+    // Most voxels are away from the interface: the crossing test first, the gradient only
+    // where it holds.
+    let crosses = [1, N7, N7 * N7].iter().any(|&stride| {
+        let (m, q) = (p[c - stride], p[c + stride]);
+        (valid(m) && (m < 0.0) != inside) || (valid(q) && (q < 0.0) != inside)
+    });
+    if !crosses {
+        return None;
+    }
     let mut g2 = 0.0f32;
     for stride in [1, N7, N7 * N7] {
         let (m, q) = (p[c - stride], p[c + stride]);
-        let (mv, qv) = (m != bg && m.is_finite(), q != bg && q.is_finite());
-        crosses |= (mv && (m < 0.0) != inside) || (qv && (q < 0.0) != inside);
-        let g = match (mv, qv) {
+        let g = match (valid(m), valid(q)) {
             (true, true) => 0.5 * (q - m),
             (true, false) => p0 - m,
             (false, true) => q - p0,
             (false, false) => 0.0,
         };
         g2 += g * g;
-    }
-    if !crosses {
-        return None;
     }
     // |∇φ| in units of 1/voxel; a vanishing gradient means φ says nothing: half a voxel.
     let d = if g2 > 0.0 {
@@ -965,7 +1005,8 @@ const fn sweep_orders() -> [[(u16, u8); TILE_VOXELS]; 8] {
 }
 
 /// Eight Gauss-Seidel orderings over one tile of |u| with the halo ring as boundary; writes the
-/// signed result and returns the largest change.
+/// signed result and returns the largest change. The reference for [`sweep_lanes`], and what
+/// runs without AVX2.
 fn sweep_tile(halo: &Halo<f32>, frozen: u128, h: f32, out: &mut Block<f32>) -> f32 {
     let mut u = [0.0f32; N7 * N7 * N7];
     for (d, s) in u.iter_mut().zip(halo.values.iter()) {
@@ -985,12 +1026,20 @@ fn sweep_tile(halo: &Halo<f32>, frozen: u128, h: f32, out: &mut Block<f32>) -> f
             u[c] = if keep { u[c] } else { g };
         }
     }
+    signed_result(halo, |c| u[c], out)
+}
+
+/// Writes `±u` with the sign of the halo's old value into `out` and returns the largest change
+/// (infinite if a change is not finite).
+#[inline(always)]
+fn signed_result(halo: &Halo<f32>, u: impl Fn(usize) -> f32, out: &mut Block<f32>) -> f32 {
     let mut change = 0.0f32;
     for (v, o) in out.iter_mut().enumerate() {
         let q = voxel_local(v);
         let c = hidx(q.x as usize + 1, q.y as usize + 1, q.z as usize + 1);
         let old = halo.values[c];
-        let new = if old < 0.0 { -u[c] } else { u[c] };
+        let uc = u(c);
+        let new = if old < 0.0 { -uc } else { uc };
         let dif = (new - old).abs();
         if dif.is_finite() {
             change = change.max(dif);
@@ -1000,4 +1049,164 @@ fn sweep_tile(halo: &Halo<f32>, frozen: u128, h: f32, out: &mut Block<f32>) -> f
         *o = new;
     }
     change
+}
+
+/// Tiles swept at once by [`sweep_lanes`], one per lane of an AVX register.
+const LANES: usize = 8;
+
+/// One worker's buffers for [`sweep_chunk`]: the lanes' halos, |u| lane-interleaved (voxel
+/// `c` of lane `k` at `u[c][k]`) and the frozen voxels as lane masks.
+struct LaneScratch {
+    halos: [Halo<f32>; LANES],
+    u: [[f32; LANES]; HALO_VOXELS],
+    frozen: [[u32; LANES]; TILE_VOXELS],
+}
+
+impl LaneScratch {
+    fn new(bg: f32) -> Self {
+        Self {
+            halos: std::array::from_fn(|_| Halo::new(bg)),
+            u: [[0.0; LANES]; HALO_VOXELS],
+            frozen: [[0; LANES]; TILE_VOXELS],
+        }
+    }
+}
+
+/// Sweeps the tiles `ids` of level `l` (at most [`LANES`]) from their halos of `a`, writing
+/// each one's result and largest change to `out` and `change`. With AVX2 the tiles go through
+/// [`sweep_lanes`] together (a short chunk repeats its first tile in the spare lanes); every
+/// lane does the operations of [`sweep_tile`] in its order, so the results are the same bit
+/// for bit.
+#[allow(clippy::too_many_arguments)]
+fn sweep_chunk(
+    topo: &Topology,
+    a: &Channel<f32>,
+    l: u8,
+    ids: &[u32],
+    frozen_masks: &[u128],
+    h: f32,
+    scratch: &mut LaneScratch,
+    out: &mut [Block<f32>],
+    change: &mut [f32],
+) -> Result<(), TreeError> {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        for (&i, halo) in ids.iter().zip(scratch.halos.iter_mut()) {
+            build_halo(topo, a, TileId::new(l, i), Interp::Linear, halo)?;
+        }
+        let n = ids.len();
+        for (c, row) in scratch.u.iter_mut().enumerate() {
+            for (k, x) in row.iter_mut().enumerate() {
+                let k = if k < n { k } else { 0 };
+                *x = scratch.halos[k].values[c].abs().min(FAR);
+            }
+        }
+        for (v, row) in scratch.frozen.iter_mut().enumerate() {
+            for (k, x) in row.iter_mut().enumerate() {
+                let m = frozen_masks[ids[if k < n { k } else { 0 }] as usize];
+                *x = if (m >> v) as u8 & 1 == 1 { u32::MAX } else { 0 };
+            }
+        }
+        // SAFETY: the CPU has AVX2 (checked just above).
+        unsafe { sweep_lanes_avx2(&mut scratch.u, &scratch.frozen, h) };
+        for k in 0..n {
+            let u = &scratch.u;
+            change[k] = signed_result(&scratch.halos[k], |c| u[c][k], &mut out[k]);
+        }
+        return Ok(());
+    }
+    for (k, &i) in ids.iter().enumerate() {
+        build_halo(
+            topo,
+            a,
+            TileId::new(l, i),
+            Interp::Linear,
+            &mut scratch.halos[0],
+        )?;
+        change[k] = sweep_tile(&scratch.halos[0], frozen_masks[i as usize], h, &mut out[k]);
+    }
+    Ok(())
+}
+
+/// [`sweep_tile`]'s eight orderings for eight tiles at once, tile `k` in lane `k` of `u`
+/// (|u| with its halo ring, see [`LaneScratch`]; `frozen[v][k]` all ones where voxel `v` of
+/// tile `k` is frozen). Each lane sees the scalar code's operations in the same order, with
+/// the same IEEE results: `min_num(a, b)` is `vminps(b, a)` and `max_num(a, b)` `vmaxps(a, b)`
+/// (both select the second operand when the comparison fails, as the scalar selects do),
+/// `x.max(0.0)` is `vmaxps(x, 0)` (0 for NaN, as `f32::max`; `−0` against `+0` only differs in
+/// the sign of a zero that is then added to a sum ≥ +0), separate multiplies and adds (no FMA),
+/// correctly rounded square roots and divisions.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn sweep_lanes_avx2(
+    u: &mut [[f32; LANES]; HALO_VOXELS],
+    frozen: &[[u32; LANES]; TILE_VOXELS],
+    h: f32,
+) {
+    use std::arch::x86_64::*;
+    let p = u.as_mut_ptr() as *mut f32;
+    macro_rules! ld {
+        ($c:expr) => {
+            _mm256_loadu_ps(p.add(($c) * LANES))
+        };
+    }
+    macro_rules! min_num {
+        ($a:expr, $b:expr) => {
+            _mm256_min_ps($b, $a)
+        };
+    }
+    macro_rules! max_num {
+        ($a:expr, $b:expr) => {
+            _mm256_max_ps($a, $b)
+        };
+    }
+    let hv = _mm256_set1_ps(h);
+    let two_hh = _mm256_set1_ps(2.0 * h * h);
+    let hh = _mm256_set1_ps(h * h);
+    let half = _mm256_set1_ps(0.5);
+    let three = _mm256_set1_ps(3.0);
+    let zero = _mm256_setzero_ps();
+    let far = _mm256_set1_ps(FAR);
+    for order in &SWEEP_ORDERS {
+        for &(c, v) in order {
+            let c = c as usize;
+            let x = min_num!(ld!(c - 1), ld!(c + 1));
+            let y = min_num!(ld!(c - N7), ld!(c + N7));
+            let z = min_num!(ld!(c - N7 * N7), ld!(c + N7 * N7));
+            // `godunov`, lane-wise.
+            let (a0, a1) = (min_num!(x, y), max_num!(x, y));
+            let (a1, a2) = (min_num!(a1, z), max_num!(a1, z));
+            let (a0, a1) = (min_num!(a0, a1), max_num!(a0, a1));
+            let u1 = _mm256_add_ps(a0, hv);
+            let d = _mm256_sub_ps(a0, a1);
+            let r2 = _mm256_sqrt_ps(_mm256_max_ps(
+                _mm256_sub_ps(two_hh, _mm256_mul_ps(d, d)),
+                zero,
+            ));
+            let u2 = _mm256_mul_ps(half, _mm256_add_ps(_mm256_add_ps(a0, a1), r2));
+            let s = _mm256_add_ps(_mm256_add_ps(a0, a1), a2);
+            let q = _mm256_sub_ps(
+                _mm256_add_ps(
+                    _mm256_add_ps(_mm256_mul_ps(a0, a0), _mm256_mul_ps(a1, a1)),
+                    _mm256_mul_ps(a2, a2),
+                ),
+                hh,
+            );
+            let r3 = _mm256_sqrt_ps(_mm256_max_ps(
+                _mm256_sub_ps(_mm256_mul_ps(s, s), _mm256_mul_ps(three, q)),
+                zero,
+            ));
+            let u3 = _mm256_div_ps(_mm256_add_ps(s, r3), three);
+            let g = _mm256_blendv_ps(u3, u2, _mm256_cmp_ps::<_CMP_LE_OQ>(u2, a2));
+            let g = _mm256_blendv_ps(g, u1, _mm256_cmp_ps::<_CMP_LE_OQ>(u1, a1));
+            // Frozen voxels and voxels no front has reached keep their value.
+            let reached = min_num!(min_num!(x, y), z);
+            let keep = _mm256_or_ps(
+                _mm256_cmp_ps::<_CMP_GE_OQ>(reached, far),
+                _mm256_loadu_ps(frozen[v as usize].as_ptr() as *const f32),
+            );
+            let old = ld!(c);
+            _mm256_storeu_ps(p.add(c * LANES), _mm256_blendv_ps(g, old, keep));
+        }
+    }
 }
