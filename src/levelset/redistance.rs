@@ -394,22 +394,29 @@ fn fit_band_edge(
         rings: Vec::new(),
     };
     let stencil = RingStencil::new();
+    // What does not change between iterations: the rings' members and targets, and the
+    // candidates' observations.
+    let plans: Vec<RingPlan> = ringed
+        .par_iter()
+        .map(|&i| ring_plan(topo, fine, TileId::new(l + 1, i), faces[i as usize]))
+        .collect::<Result<_, TreeError>>()?;
+    let terms: Vec<FitTerms> = (0..coarse.len())
+        .into_par_iter()
+        .map(|i| {
+            let id = TileId::new(l, i as u32);
+            fit_terms(topo, &rings.slot, &faces, &ringed, id, candidates[i])
+        })
+        .collect::<Result<_, TreeError>>()?;
     for it in 0..FIT_ITERATIONS {
-        rings.rings = ringed
+        rings.rings = plans
             .par_iter()
-            .map(|&i| {
-                let id = TileId::new(l + 1, i);
-                ring_residuals(topo, fine, coarse, id, faces[i as usize], &stencil)
-            })
-            .collect::<Result<_, TreeError>>()?;
+            .map(|plan| ring_residuals(plan, coarse, &stencil))
+            .collect();
         let updated: Vec<(Block<f32>, u128)> = coarse
             .par_iter()
-            .enumerate()
-            .map(|(i, blk)| {
-                let id = TileId::new(l, i as u32);
-                fit_tile(topo, &rings, id, candidates[i], blk)
-            })
-            .collect::<Result<_, TreeError>>()?;
+            .zip(&terms)
+            .map(|(blk, plan)| fit_apply(plan, &rings.rings, blk))
+            .collect();
         for (i, (blk, seen)) in updated.into_iter().enumerate() {
             coarse[i] = blk;
             if it == 0 {
@@ -436,8 +443,6 @@ fn fit_band_edge(
 /// ring voxel lies at the domain's edge or reads no usable value. Faces with a same-level
 /// neighbour have none (`faces` bit clear).
 struct Ring {
-    /// Bit `face`: the face has observations.
-    faces: u8,
     r: [f32; 150],
 }
 
@@ -522,33 +527,39 @@ impl RingStencil {
     }
 }
 
-/// The residuals of tile `id`'s ring on its open `faces` (see [`open_faces`], not 0).
-fn ring_residuals(
+/// The fixed part of a finer tile's ring residuals: the members of its parent voxel's 3³
+/// neighbourhood at the coarser level (`t · 125 + v`, `NONE` outside the domain) and the
+/// targets `2φ₀ − φ₁` of its ring voxels (NaN where the ring voxel is not observed).
+struct RingPlan {
+    faces: u8,
+    src: [u32; 27],
+    target: [f64; 150],
+}
+
+/// The [`RingPlan`] of tile `id` with the open `faces` (see [`open_faces`], not 0).
+fn ring_plan(
     topo: &Topology,
     fine: &[Block<f32>],
-    coarse: &[Block<f32>],
     id: TileId,
     faces: u8,
-    stencil: &RingStencil,
-) -> Result<Ring, TreeError> {
-    let mut out = Ring {
+) -> Result<RingPlan, TreeError> {
+    let mut out = RingPlan {
         faces,
-        r: [f32::NAN; 150],
+        src: [crate::tree::NONE; 27],
+        target: [f64::NAN; 150],
     };
     let Some((pt, pv)) = topo.parent(id)? else {
         return Ok(out);
     };
-    // The parent voxel's 3³ neighbourhood at level l (NaN outside the domain).
     let pnb = topo.neighbors(pt)?;
     let pq = voxel_local(pv as usize);
-    let mut n = [f32::NAN; 27];
-    for (k, nv) in n.iter_mut().enumerate() {
+    for (k, src) in out.src.iter_mut().enumerate() {
         if let Some((t, v)) = neighbour_voxel(pnb, pq, crate::tree::slot_offset(k)) {
-            *nv = coarse[t as usize][v];
+            *src = t * TILE_VOXELS as u32 + v as u32;
         }
     }
     let f = &fine[id.index as usize];
-    for face in (0..6).filter(|f| out.faces >> f & 1 == 1) {
+    for face in (0..6).filter(|f| faces >> f & 1 == 1) {
         let (a, sgn) = (face / 2, if face % 2 == 0 { -1i64 } else { 1 });
         let (b1, b2) = ((a + 1) % 3, (a + 2) % 3);
         for u in 0..5 {
@@ -566,35 +577,66 @@ fn ring_residuals(
                 if f0.abs() >= FAR as f64 || f1.abs() >= FAR as f64 {
                     continue;
                 }
-                let target = 2.0 * f0 - f1;
-                let j = face * 25 + u * 5 + w;
-                let mut value = 0.0f64;
-                for &(slot, wt) in &stencil.terms[j][..stencil.len[j] as usize] {
-                    value += wt * n[slot as usize] as f64;
-                }
-                let r = target - value;
-                if r.is_finite() && value.abs() < FAR as f64 {
-                    out.r[face * 25 + u * 5 + w] = r as f32;
-                }
+                out.target[face * 25 + u * 5 + w] = 2.0 * f0 - f1;
             }
         }
     }
     Ok(out)
 }
 
-/// One damped Jacobi update of the candidate voxels of a coarse tile from the ring residuals
-/// of the finer tiles around; returns the block and the voxels with at least one observation.
-fn fit_tile(
+/// The residuals of a finer tile's ring (see [`RingPlan`]) against the current `coarse`
+/// values: a NaN target gives a NaN residual, as an unobserved ring voxel.
+fn ring_residuals(plan: &RingPlan, coarse: &[Block<f32>], stencil: &RingStencil) -> Ring {
+    let mut out = Ring { r: [f32::NAN; 150] };
+    // The parent voxel's 3³ neighbourhood at level l (NaN outside the domain).
+    let mut n = [f32::NAN; 27];
+    for (nv, &src) in n.iter_mut().zip(&plan.src) {
+        if src != crate::tree::NONE {
+            let (t, v) = (src as usize / TILE_VOXELS, src as usize % TILE_VOXELS);
+            *nv = coarse[t][v];
+        }
+    }
+    for face in (0..6).filter(|f| plan.faces >> f & 1 == 1) {
+        for j in face * 25..face * 25 + 25 {
+            let target = plan.target[j];
+            if target.is_nan() {
+                continue;
+            }
+            let mut value = 0.0f64;
+            for &(slot, wt) in &stencil.terms[j][..stencil.len[j] as usize] {
+                value += wt * n[slot as usize] as f64;
+            }
+            let r = target - value;
+            if r.is_finite() && value.abs() < FAR as f64 {
+                out.r[j] = r as f32;
+            }
+        }
+    }
+    out
+}
+
+/// The observations of a coarse tile's candidate voxels, fixed for the whole fit: per
+/// candidate with any, the voxel and the end of its terms in `terms`, each term a ring entry,
+/// the residual's index in it and its weight, in the order [`fit_apply`] sums them.
+#[derive(Default)]
+struct FitTerms {
+    voxels: Vec<(u8, u32)>,
+    terms: Vec<(u32, u8, f64)>,
+}
+
+/// The [`FitTerms`] of tile `id` from the finer tiles with ring residuals around it (`slot`
+/// and `faces` as in [`Rings`]).
+fn fit_terms(
     topo: &Topology,
-    residuals: &Rings,
+    slot: &[u32],
+    faces: &[u8],
+    ringed: &[u32],
     id: TileId,
     candidates: u128,
-    blk: &Block<f32>,
-) -> Result<(Block<f32>, u128), TreeError> {
-    let mut out = *blk;
-    let mut seen = 0u128;
+) -> Result<FitTerms, TreeError> {
+    let mut out = FitTerms::default();
     if candidates == 0 {
-        return Ok((out, seen));
+        return Ok(out);
     }
     let nb = topo.neighbors(id)?;
     let mut m = candidates;
@@ -602,7 +644,7 @@ fn fit_tile(
         let v = m.trailing_zeros() as usize;
         m &= m - 1;
         let q = voxel_local(v);
-        let (mut num, mut den) = (0.0f64, 0.0f64);
+        let start = out.terms.len();
         for k in 0..27 {
             if k == 13 {
                 continue;
@@ -614,11 +656,11 @@ fn fit_tile(
             let Some(child) = topo.child(TileId::new(id.level, t), pv as u8)? else {
                 continue;
             };
-            let j = residuals.slot[child.index as usize];
+            let j = slot[child.index as usize];
             if j == crate::tree::NONE {
                 continue;
             }
-            let ring = &residuals.rings[j as usize];
+            let ring_faces = faces[ringed[j as usize] as usize];
             // The leaf relative to the refined voxel P.
             let o = -d;
             for a in 0..3 {
@@ -634,7 +676,7 @@ fn fit_tile(
                         continue;
                     }
                     let face = 2 * a + (sgn > 0) as usize;
-                    if ring.faces >> face & 1 == 0 {
+                    if ring_faces >> face & 1 == 0 {
                         continue;
                     }
                     let (i1, i2) = ((o[b1] + 1) as usize, (o[b2] + 1) as usize);
@@ -645,24 +687,48 @@ fn fit_tile(
                         }
                         for w in 0..5 {
                             let w2 = prolongation_weights(Interp::Linear, w)[i2];
-                            let r = ring.r[face * 25 + u * 5 + w];
-                            if w2 == 0.0 || r.is_nan() {
+                            if w2 == 0.0 {
                                 continue;
                             }
                             let wt = (wa * w1 * w2) as f64;
-                            num += wt * r as f64;
-                            den += wt * wt;
+                            out.terms.push((j, (face * 25 + u * 5 + w) as u8, wt));
                         }
                     }
                 }
             }
         }
+        if out.terms.len() > start {
+            out.voxels.push((v as u8, out.terms.len() as u32));
+        }
+    }
+    Ok(out)
+}
+
+/// One damped Jacobi update of a coarse tile's candidate voxels from the ring residuals of
+/// the finer tiles around (residuals that are NaN are not observations); returns the block and
+/// the voxels with at least one observation.
+fn fit_apply(plan: &FitTerms, rings: &[Ring], blk: &Block<f32>) -> (Block<f32>, u128) {
+    let mut out = *blk;
+    let mut seen = 0u128;
+    let mut start = 0;
+    for &(v, end) in &plan.voxels {
+        let (mut num, mut den) = (0.0f64, 0.0f64);
+        for &(j, r, wt) in &plan.terms[start..end as usize] {
+            let r = rings[j as usize].r[r as usize];
+            if r.is_nan() {
+                continue;
+            }
+            num += wt * r as f64;
+            den += wt * wt;
+        }
+        start = end as usize;
+        let v = v as usize;
         if den > 0.0 {
             out[v] = (out[v] as f64 + FIT_OMEGA * num / den) as f32;
             seen |= 1 << v;
         }
     }
-    Ok((out, seen))
+    (out, seen)
 }
 
 /// Sweeps level `l` of channel `a` until no voxel changes by more than the tolerance (each pass
@@ -688,6 +754,7 @@ fn sweep_level(
         .map(|i| tree.topology().neighbors(TileId::new(l, i)).copied())
         .collect::<Result<_, _>>()?;
     let distance = opts.band.map(|_| tile_distance(&neighbours, frozen_masks));
+    let mut ghosts = GhostCache::default();
     while passes < opts.max_passes {
         if let (Some(b), Some(dist)) = (opts.band, &distance) {
             let reach = b + (opts.max_passes - passes - 1);
@@ -698,11 +765,15 @@ fn sweep_level(
         // The active tiles in index order, swept eight at a time (one per lane, see
         // `sweep_lanes`); the chunks do not depend on the thread count.
         let list: Vec<u32> = (0..tiles as u32).filter(|&i| active[i as usize]).collect();
+        if passes == 0 {
+            // Later passes sweep a subset of the first pass's tiles.
+            ghosts = GhostCache::new(tree, a_name, l, &list, &neighbours, bg)?;
+        }
         let mut swept = vec![[0.0f32; TILE_VOXELS]; list.len()];
         let mut swept_change = vec![0.0f32; list.len()];
         {
-            let topo = tree.topology();
-            let a = tree.channel::<f32>(a_name)?;
+            let a = tree.channel::<f32>(a_name)?.level(l);
+            let (neighbours, ghosts) = (&neighbours, &ghosts);
             swept
                 .par_chunks_mut(LANES)
                 .zip(swept_change.par_chunks_mut(LANES))
@@ -710,10 +781,15 @@ fn sweep_level(
                 .map_init(
                     || Box::new(LaneScratch::new(bg)),
                     |scratch, ((out, change), ids)| {
-                        sweep_chunk(topo, a, l, ids, frozen_masks, h, scratch, out, change)
+                        let halos = Halos {
+                            data: a,
+                            neighbours,
+                            ghosts,
+                        };
+                        sweep_chunk(&halos, ids, frozen_masks, h, scratch, out, change)
                     },
                 )
-                .collect::<Result<(), TreeError>>()?;
+                .for_each(|()| ());
         }
         let mut changes = vec![0.0f32; tiles];
         {
@@ -738,6 +814,99 @@ fn sweep_level(
         }
     }
     Ok((passes, last_change))
+}
+
+/// The halos of the swept tiles that have a missing same-level neighbour, as built at the
+/// level's first pass: their ghost voxels are prolonged from the coarser levels, which do not
+/// change while a level is swept, so later passes copy them instead of prolonging again (the
+/// resolution jumps of an adaptive tree put most band tiles next to one).
+#[derive(Default)]
+struct GhostCache {
+    /// Per tile of the level, its entry in `halos` (`NONE`: no missing neighbour or never
+    /// swept).
+    slot: Vec<u32>,
+    halos: Vec<Halo<f32>>,
+}
+
+impl GhostCache {
+    fn new(
+        tree: &TileTree,
+        a_name: &str,
+        l: u8,
+        list: &[u32],
+        neighbours: &[[u32; 27]],
+        bg: f32,
+    ) -> Result<Self, TreeError> {
+        let (topo, a) = (tree.topology(), tree.channel::<f32>(a_name)?);
+        let ghosted: Vec<u32> = list
+            .iter()
+            .copied()
+            .filter(|&i| neighbours[i as usize].contains(&crate::tree::NONE))
+            .collect();
+        let mut slot = vec![crate::tree::NONE; neighbours.len()];
+        for (j, &i) in ghosted.iter().enumerate() {
+            slot[i as usize] = j as u32;
+        }
+        let halos = ghosted
+            .par_iter()
+            .map(|&i| {
+                let mut halo = Halo::new(bg);
+                build_halo(topo, a, TileId::new(l, i), Interp::Linear, &mut halo)?;
+                Ok(halo)
+            })
+            .collect::<Result<_, TreeError>>()?;
+        Ok(Self { slot, halos })
+    }
+}
+
+/// What a pass builds its halos from: the level's blocks, their neighbours and the ghosts.
+struct Halos<'a> {
+    data: &'a [Block<f32>],
+    neighbours: &'a [[u32; 27]],
+    ghosts: &'a GhostCache,
+}
+
+impl Halos<'_> {
+    /// The halo of tile `i`, the same as `build_halo`'s: the ghost voxels from the cache, the
+    /// others copied from the same-level neighbours.
+    fn build(&self, i: u32, out: &mut Halo<f32>) {
+        let nb = &self.neighbours[i as usize];
+        let j = self.ghosts.slot[i as usize];
+        if j != crate::tree::NONE {
+            out.values = self.ghosts.halos[j as usize].values;
+        }
+        for hz in 0..N7 {
+            let (sz, lz) = halo_split(hz);
+            for hy in 0..N7 {
+                let (sy, ly) = halo_split(hy);
+                let row = (hz * N7 + hy) * N7;
+                let slot = sz * 9 + sy * 3;
+                let lrow = (lz * 5 + ly) * 5;
+                let (a, b, c) = (nb[slot], nb[slot + 1], nb[slot + 2]);
+                if b != crate::tree::NONE {
+                    out.values[row + 1..row + 6]
+                        .copy_from_slice(&self.data[b as usize][lrow..lrow + 5]);
+                }
+                if a != crate::tree::NONE {
+                    out.values[row] = self.data[a as usize][lrow + 4];
+                }
+                if c != crate::tree::NONE {
+                    out.values[row + 6] = self.data[c as usize][lrow];
+                }
+            }
+        }
+    }
+}
+
+/// Where halo row coordinate `h` (0..7, local −1..=5) comes from: the neighbour offset 0..3
+/// and the local coordinate inside that neighbour (as in `build_halo`).
+#[inline(always)]
+fn halo_split(h: usize) -> (usize, usize) {
+    match h {
+        0 => (0, 4),
+        6 => (2, 0),
+        _ => (1, h - 1),
+    }
 }
 
 /// Every tile's distance in tiles (steps through the 26 same-level neighbours) to the nearest
@@ -1072,27 +1241,25 @@ impl LaneScratch {
     }
 }
 
-/// Sweeps the tiles `ids` of level `l` (at most [`LANES`]) from their halos of `a`, writing
+/// Sweeps the tiles `ids` (at most [`LANES`]) from their `halos`, writing
 /// each one's result and largest change to `out` and `change`. With AVX2 the tiles go through
 /// [`sweep_lanes`] together (a short chunk repeats its first tile in the spare lanes); every
 /// lane does the operations of [`sweep_tile`] in its order, so the results are the same bit
 /// for bit.
 #[allow(clippy::too_many_arguments)]
 fn sweep_chunk(
-    topo: &Topology,
-    a: &Channel<f32>,
-    l: u8,
+    halos: &Halos,
     ids: &[u32],
     frozen_masks: &[u128],
     h: f32,
     scratch: &mut LaneScratch,
     out: &mut [Block<f32>],
     change: &mut [f32],
-) -> Result<(), TreeError> {
+) {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
         for (&i, halo) in ids.iter().zip(scratch.halos.iter_mut()) {
-            build_halo(topo, a, TileId::new(l, i), Interp::Linear, halo)?;
+            halos.build(i, halo);
         }
         let n = ids.len();
         for (c, row) in scratch.u.iter_mut().enumerate() {
@@ -1113,19 +1280,12 @@ fn sweep_chunk(
             let u = &scratch.u;
             change[k] = signed_result(&scratch.halos[k], |c| u[c][k], &mut out[k]);
         }
-        return Ok(());
+        return;
     }
     for (k, &i) in ids.iter().enumerate() {
-        build_halo(
-            topo,
-            a,
-            TileId::new(l, i),
-            Interp::Linear,
-            &mut scratch.halos[0],
-        )?;
+        halos.build(i, &mut scratch.halos[0]);
         change[k] = sweep_tile(&scratch.halos[0], frozen_masks[i as usize], h, &mut out[k]);
     }
-    Ok(())
 }
 
 /// [`sweep_tile`]'s eight orderings for eight tiles at once, tile `k` in lane `k` of `u`
