@@ -9,9 +9,13 @@
 //! 3. Each level is then swept: every tile builds its haloed tile of the current distance
 //!    (same-level neighbours, or the prolonged coarser result where absent) and runs the
 //!    eight Gauss-Seidel orderings of the Godunov eikonal update over its 125 voxels. Tiles
-//!    read a snapshot and write a second buffer (Jacobi between tiles), so the result does not
-//!    depend on the thread count; passes repeat until the largest change is below the tolerance,
-//!    and after the first pass only tiles with a changed tile among their 27 neighbours sweep.
+//!    read the level as the last pass left it and their results are written after the pass
+//!    (Jacobi between tiles), so the result does not depend on the thread count; passes repeat
+//!    until the largest change is below the tolerance, and after the first pass only tiles
+//!    with a changed tile among their 27 neighbours sweep. The active tiles go eight at a time
+//!    through one AVX2 sweep (`sweep_lanes`, one tile per lane, the scalar `sweep_tile`'s bits),
+//!    and the ghost voxels of their halos (prolonged from the coarser levels, which are fixed
+//!    meanwhile) are built once per level sweep (`GhostCache`).
 //! 4. Fine to coarse (`correct_coarse`): each coarser level's refined voxels are frozen at the
 //!    restriction of the finer result, the leaves next to them are set from it, and the other
 //!    leaves are swept again. Next to the finest band those leaves are a least-squares fit that
@@ -1261,30 +1265,50 @@ fn sweep_chunk(
         for (&i, halo) in ids.iter().zip(scratch.halos.iter_mut()) {
             halos.build(i, halo);
         }
-        let n = ids.len();
-        for (c, row) in scratch.u.iter_mut().enumerate() {
-            for (k, x) in row.iter_mut().enumerate() {
-                let k = if k < n { k } else { 0 };
-                *x = scratch.halos[k].values[c].abs().min(FAR);
-            }
-        }
-        for (v, row) in scratch.frozen.iter_mut().enumerate() {
-            for (k, x) in row.iter_mut().enumerate() {
-                let m = frozen_masks[ids[if k < n { k } else { 0 }] as usize];
-                *x = if (m >> v) as u8 & 1 == 1 { u32::MAX } else { 0 };
-            }
+        let mut frozen = [0u128; LANES];
+        for (f, &i) in frozen.iter_mut().zip(ids) {
+            *f = frozen_masks[i as usize];
         }
         // SAFETY: the CPU has AVX2 (checked just above).
-        unsafe { sweep_lanes_avx2(&mut scratch.u, &scratch.frozen, h) };
-        for k in 0..n {
-            let u = &scratch.u;
-            change[k] = signed_result(&scratch.halos[k], |c| u[c][k], &mut out[k]);
-        }
+        unsafe { sweep_lanes(scratch, &frozen[..ids.len()], h, out, change) };
         return;
     }
     for (k, &i) in ids.iter().enumerate() {
         halos.build(i, &mut scratch.halos[0]);
         change[k] = sweep_tile(&scratch.halos[0], frozen_masks[i as usize], h, &mut out[k]);
+    }
+}
+
+/// [`sweep_tile`] for the first `frozen.len()` halos of `scratch` (at most [`LANES`]) at once,
+/// the tile with frozen voxels `frozen[k]` in lane `k`; spare lanes repeat lane 0.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+unsafe fn sweep_lanes(
+    scratch: &mut LaneScratch,
+    frozen: &[u128],
+    h: f32,
+    out: &mut [Block<f32>],
+    change: &mut [f32],
+) {
+    let n = frozen.len();
+    for (c, row) in scratch.u.iter_mut().enumerate() {
+        for (k, x) in row.iter_mut().enumerate() {
+            let k = if k < n { k } else { 0 };
+            *x = scratch.halos[k].values[c].abs().min(FAR);
+        }
+    }
+    for (v, row) in scratch.frozen.iter_mut().enumerate() {
+        for (k, x) in row.iter_mut().enumerate() {
+            let m = frozen[if k < n { k } else { 0 }];
+            *x = if (m >> v) as u8 & 1 == 1 { u32::MAX } else { 0 };
+        }
+    }
+    sweep_lanes_avx2(&mut scratch.u, &scratch.frozen, h);
+    for k in 0..n {
+        let u = &scratch.u;
+        change[k] = signed_result(&scratch.halos[k], |c| u[c][k], &mut out[k]);
     }
 }
 
@@ -1367,6 +1391,81 @@ unsafe fn sweep_lanes_avx2(
             );
             let old = ld!(c);
             _mm256_storeu_ps(p.add(c * LANES), _mm256_blendv_ps(g, old, keep));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A deterministic mix of what sweeps see: distances of both signs, zeros, the far value
+    /// and values beyond it, with random frozen voxels.
+    fn random_halo(seed: &mut u64, bg: f32) -> (Halo<f32>, u128) {
+        let mut next = || {
+            *seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (*seed >> 33) as u32
+        };
+        let mut halo = Halo::new(bg);
+        for x in halo.values.iter_mut() {
+            let r = next();
+            *x = match r % 16 {
+                0 => FAR,
+                1 => -FAR,
+                2 => 0.0,
+                3 => 2e30,
+                _ => (r as f32 / u32::MAX as f32 - 0.4) * 0.3,
+            };
+        }
+        let frozen = (next() as u128) << 96 | (next() as u128) << 64 | (next() as u128) << 32;
+        (
+            halo,
+            (frozen | next() as u128)
+                & ((1u128 << TILE_VOXELS) - 1)
+                & 0x5555_5555_5555_5555_5555_5555_5555_5555,
+        )
+    }
+
+    /// The eight-lane sweep gives the scalar sweep's bits in every lane, full and short chunks
+    /// (a lane mixed up with another, a changed operation or operand order would show).
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn lanes_match_the_scalar_sweep() {
+        if !std::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let mut seed = 7u64;
+        let h = 0.05f32;
+        for n in [LANES, 3, 1] {
+            for _ in 0..20 {
+                let mut scratch = Box::new(LaneScratch::new(f32::MAX));
+                let mut frozen = [0u128; LANES];
+                for k in 0..n {
+                    let (halo, f) = random_halo(&mut seed, f32::MAX);
+                    scratch.halos[k] = halo;
+                    frozen[k] = f;
+                }
+                let mut out = vec![[0.0f32; TILE_VOXELS]; n];
+                let mut change = vec![0.0f32; n];
+                // SAFETY: AVX2 checked above.
+                unsafe { sweep_lanes(&mut scratch, &frozen[..n], h, &mut out, &mut change) };
+                for k in 0..n {
+                    let mut want = [0.0f32; TILE_VOXELS];
+                    let c = sweep_tile(&scratch.halos[k], frozen[k], h, &mut want);
+                    assert_eq!(c.to_bits(), change[k].to_bits(), "lane {k} of {n}: change");
+                    for v in 0..TILE_VOXELS {
+                        assert_eq!(
+                            want[v].to_bits(),
+                            out[k][v].to_bits(),
+                            "lane {k} of {n}, voxel {v}: {} vs {}",
+                            want[v],
+                            out[k][v]
+                        );
+                    }
+                }
+            }
         }
     }
 }
