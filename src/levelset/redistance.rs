@@ -1442,10 +1442,8 @@ mod tests {
             for _ in 0..20 {
                 let mut scratch = Box::new(LaneScratch::new(f32::MAX));
                 let mut frozen = [0u128; LANES];
-                for k in 0..n {
-                    let (halo, f) = random_halo(&mut seed, f32::MAX);
-                    scratch.halos[k] = halo;
-                    frozen[k] = f;
+                for (halo, f) in scratch.halos.iter_mut().zip(frozen.iter_mut()).take(n) {
+                    (*halo, *f) = random_halo(&mut seed, f32::MAX);
                 }
                 let mut out = vec![[0.0f32; TILE_VOXELS]; n];
                 let mut change = vec![0.0f32; n];
