@@ -9,9 +9,13 @@
 //! 3. Each level is then swept: every tile builds its haloed tile of the current distance
 //!    (same-level neighbours, or the prolonged coarser result where absent) and runs the
 //!    eight Gauss-Seidel orderings of the Godunov eikonal update over its 125 voxels. Tiles
-//!    read a snapshot and write a second buffer (Jacobi between tiles), so the result does not
-//!    depend on the thread count; passes repeat until the largest change is below the tolerance,
-//!    and after the first pass only tiles with a changed tile among their 27 neighbours sweep.
+//!    read the level as the last pass left it and their results are written after the pass
+//!    (Jacobi between tiles), so the result does not depend on the thread count; passes repeat
+//!    until the largest change is below the tolerance, and after the first pass only tiles
+//!    with a changed tile among their 27 neighbours sweep. The active tiles go eight at a time
+//!    through one AVX2 sweep (`sweep_lanes`, one tile per lane, the scalar `sweep_tile`'s bits),
+//!    and the ghost voxels of their halos (prolonged from the coarser levels, which are fixed
+//!    meanwhile) are built once per level sweep (`GhostCache`).
 //! 4. Fine to coarse (`correct_coarse`): each coarser level's refined voxels are frozen at the
 //!    restriction of the finer result, the leaves next to them are set from it, and the other
 //!    leaves are swept again. Next to the finest band those leaves are a least-squares fit that
@@ -20,7 +24,9 @@
 //! 5. The result replaces φ on every level, and the level-of-detail values are restricted again.
 
 use super::LevelSetError;
-use crate::math::{prolongation_weights, voxel_index, voxel_local, I64Vec3, Interp, TILE_VOXELS};
+use crate::math::{
+    prolongation_weights, voxel_index, voxel_local, I64Vec3, Interp, HALO_VOXELS, TILE_VOXELS,
+};
 use crate::tree::{build_halo, Block, Channel, ChannelSpec, Halo, Restriction, TileId, TileTree};
 use crate::tree::{Topology, TreeError, Value};
 use rayon::prelude::*;
@@ -107,11 +113,13 @@ pub fn redistance(
     let bg = tree.channel::<f32>(name)?.spec.background;
     tree.restrict::<f32>(name)?;
     let a_name = format!("{name}.__redistance_a");
-    let b_name = format!("{name}.__redistance_b");
-    for n in [&a_name, &b_name] {
-        tree.add_channel(ChannelSpec::new(n, bg, Restriction::Mean, Interp::Linear))?;
-    }
-    let result = run(tree, name, &a_name, &b_name, bg, opts);
+    tree.add_channel(ChannelSpec::new(
+        &a_name,
+        bg,
+        Restriction::Mean,
+        Interp::Linear,
+    ))?;
+    let result = run(tree, name, &a_name, bg, opts);
     if result.is_ok() {
         let levels = tree.topology().num_levels();
         let (_, a, phi) = tree.split_pair::<f32, f32>(&a_name, name)?;
@@ -121,7 +129,6 @@ pub fn redistance(
         tree.restrict::<f32>(name)?;
     }
     tree.remove_channel(&a_name)?;
-    tree.remove_channel(&b_name)?;
     result
 }
 
@@ -129,13 +136,13 @@ fn run(
     tree: &mut TileTree,
     phi_name: &str,
     a_name: &str,
-    b_name: &str,
     bg: f32,
     opts: &RedistanceOptions,
 ) -> Result<Vec<LevelReport>, LevelSetError> {
     let levels = tree.topology().num_levels();
     let mut reports = Vec::new();
     let mut interface: Vec<Vec<u128>> = Vec::new();
+    let seeds = SeedStencil::new();
     // Coarse to fine: each level starts from the finished coarser one.
     for l in 0..levels {
         let tiles = tree.topology().tiles_at(l);
@@ -152,7 +159,7 @@ fn run(
                     || (Box::new(Halo::new(bg)), Box::new(Halo::new(bg)), None),
                     |(hp, ha, built), i| {
                         let id = TileId::new(l, i as u32);
-                        init_tile(topo, phi, a, id, h, bg, hp, ha, built)
+                        init_tile(topo, phi, a, id, h, bg, &seeds, hp, ha, built)
                     },
                 )
                 .collect::<Result<_, TreeError>>()?
@@ -165,7 +172,7 @@ fn run(
                 *blk = v;
             }
         }
-        let (passes, last_change) = sweep_level(tree, a_name, b_name, l, &frozen_masks, bg, opts)?;
+        let (passes, last_change) = sweep_level(tree, a_name, l, &frozen_masks, bg, opts)?;
         interface.push(frozen_masks);
         reports.push(LevelReport {
             level: l,
@@ -251,7 +258,7 @@ fn run(
                 *blk = v;
             }
         }
-        let (passes, last_change) = sweep_level(tree, a_name, b_name, ul, &masks, bg, opts)?;
+        let (passes, last_change) = sweep_level(tree, a_name, ul, &masks, bg, opts)?;
         reports[l].correction_passes = passes;
         reports[l].last_change = reports[l].last_change.max(last_change);
     }
@@ -391,22 +398,29 @@ fn fit_band_edge(
         rings: Vec::new(),
     };
     let stencil = RingStencil::new();
+    // What does not change between iterations: the rings' members and targets, and the
+    // candidates' observations.
+    let plans: Vec<RingPlan> = ringed
+        .par_iter()
+        .map(|&i| ring_plan(topo, fine, TileId::new(l + 1, i), faces[i as usize]))
+        .collect::<Result<_, TreeError>>()?;
+    let terms: Vec<FitTerms> = (0..coarse.len())
+        .into_par_iter()
+        .map(|i| {
+            let id = TileId::new(l, i as u32);
+            fit_terms(topo, &rings.slot, &faces, &ringed, id, candidates[i])
+        })
+        .collect::<Result<_, TreeError>>()?;
     for it in 0..FIT_ITERATIONS {
-        rings.rings = ringed
+        rings.rings = plans
             .par_iter()
-            .map(|&i| {
-                let id = TileId::new(l + 1, i);
-                ring_residuals(topo, fine, coarse, id, faces[i as usize], &stencil)
-            })
-            .collect::<Result<_, TreeError>>()?;
+            .map(|plan| ring_residuals(plan, coarse, &stencil))
+            .collect();
         let updated: Vec<(Block<f32>, u128)> = coarse
             .par_iter()
-            .enumerate()
-            .map(|(i, blk)| {
-                let id = TileId::new(l, i as u32);
-                fit_tile(topo, &rings, id, candidates[i], blk)
-            })
-            .collect::<Result<_, TreeError>>()?;
+            .zip(&terms)
+            .map(|(blk, plan)| fit_apply(plan, &rings.rings, blk))
+            .collect();
         for (i, (blk, seen)) in updated.into_iter().enumerate() {
             coarse[i] = blk;
             if it == 0 {
@@ -433,8 +447,6 @@ fn fit_band_edge(
 /// ring voxel lies at the domain's edge or reads no usable value. Faces with a same-level
 /// neighbour have none (`faces` bit clear).
 struct Ring {
-    /// Bit `face`: the face has observations.
-    faces: u8,
     r: [f32; 150],
 }
 
@@ -519,33 +531,39 @@ impl RingStencil {
     }
 }
 
-/// The residuals of tile `id`'s ring on its open `faces` (see [`open_faces`], not 0).
-fn ring_residuals(
+/// The fixed part of a finer tile's ring residuals: the members of its parent voxel's 3³
+/// neighbourhood at the coarser level (`t · 125 + v`, `NONE` outside the domain) and the
+/// targets `2φ₀ − φ₁` of its ring voxels (NaN where the ring voxel is not observed).
+struct RingPlan {
+    faces: u8,
+    src: [u32; 27],
+    target: [f64; 150],
+}
+
+/// The [`RingPlan`] of tile `id` with the open `faces` (see [`open_faces`], not 0).
+fn ring_plan(
     topo: &Topology,
     fine: &[Block<f32>],
-    coarse: &[Block<f32>],
     id: TileId,
     faces: u8,
-    stencil: &RingStencil,
-) -> Result<Ring, TreeError> {
-    let mut out = Ring {
+) -> Result<RingPlan, TreeError> {
+    let mut out = RingPlan {
         faces,
-        r: [f32::NAN; 150],
+        src: [crate::tree::NONE; 27],
+        target: [f64::NAN; 150],
     };
     let Some((pt, pv)) = topo.parent(id)? else {
         return Ok(out);
     };
-    // The parent voxel's 3³ neighbourhood at level l (NaN outside the domain).
     let pnb = topo.neighbors(pt)?;
     let pq = voxel_local(pv as usize);
-    let mut n = [f32::NAN; 27];
-    for (k, nv) in n.iter_mut().enumerate() {
+    for (k, src) in out.src.iter_mut().enumerate() {
         if let Some((t, v)) = neighbour_voxel(pnb, pq, crate::tree::slot_offset(k)) {
-            *nv = coarse[t as usize][v];
+            *src = t * TILE_VOXELS as u32 + v as u32;
         }
     }
     let f = &fine[id.index as usize];
-    for face in (0..6).filter(|f| out.faces >> f & 1 == 1) {
+    for face in (0..6).filter(|f| faces >> f & 1 == 1) {
         let (a, sgn) = (face / 2, if face % 2 == 0 { -1i64 } else { 1 });
         let (b1, b2) = ((a + 1) % 3, (a + 2) % 3);
         for u in 0..5 {
@@ -563,35 +581,66 @@ fn ring_residuals(
                 if f0.abs() >= FAR as f64 || f1.abs() >= FAR as f64 {
                     continue;
                 }
-                let target = 2.0 * f0 - f1;
-                let j = face * 25 + u * 5 + w;
-                let mut value = 0.0f64;
-                for &(slot, wt) in &stencil.terms[j][..stencil.len[j] as usize] {
-                    value += wt * n[slot as usize] as f64;
-                }
-                let r = target - value;
-                if r.is_finite() && value.abs() < FAR as f64 {
-                    out.r[face * 25 + u * 5 + w] = r as f32;
-                }
+                out.target[face * 25 + u * 5 + w] = 2.0 * f0 - f1;
             }
         }
     }
     Ok(out)
 }
 
-/// One damped Jacobi update of the candidate voxels of a coarse tile from the ring residuals
-/// of the finer tiles around; returns the block and the voxels with at least one observation.
-fn fit_tile(
+/// The residuals of a finer tile's ring (see [`RingPlan`]) against the current `coarse`
+/// values: a NaN target gives a NaN residual, as an unobserved ring voxel.
+fn ring_residuals(plan: &RingPlan, coarse: &[Block<f32>], stencil: &RingStencil) -> Ring {
+    let mut out = Ring { r: [f32::NAN; 150] };
+    // The parent voxel's 3³ neighbourhood at level l (NaN outside the domain).
+    let mut n = [f32::NAN; 27];
+    for (nv, &src) in n.iter_mut().zip(&plan.src) {
+        if src != crate::tree::NONE {
+            let (t, v) = (src as usize / TILE_VOXELS, src as usize % TILE_VOXELS);
+            *nv = coarse[t][v];
+        }
+    }
+    for face in (0..6).filter(|f| plan.faces >> f & 1 == 1) {
+        for j in face * 25..face * 25 + 25 {
+            let target = plan.target[j];
+            if target.is_nan() {
+                continue;
+            }
+            let mut value = 0.0f64;
+            for &(slot, wt) in &stencil.terms[j][..stencil.len[j] as usize] {
+                value += wt * n[slot as usize] as f64;
+            }
+            let r = target - value;
+            if r.is_finite() && value.abs() < FAR as f64 {
+                out.r[j] = r as f32;
+            }
+        }
+    }
+    out
+}
+
+/// The observations of a coarse tile's candidate voxels, fixed for the whole fit: per
+/// candidate with any, the voxel and the end of its terms in `terms`, each term a ring entry,
+/// the residual's index in it and its weight, in the order [`fit_apply`] sums them.
+#[derive(Default)]
+struct FitTerms {
+    voxels: Vec<(u8, u32)>,
+    terms: Vec<(u32, u8, f64)>,
+}
+
+/// The [`FitTerms`] of tile `id` from the finer tiles with ring residuals around it (`slot`
+/// and `faces` as in [`Rings`]).
+fn fit_terms(
     topo: &Topology,
-    residuals: &Rings,
+    slot: &[u32],
+    faces: &[u8],
+    ringed: &[u32],
     id: TileId,
     candidates: u128,
-    blk: &Block<f32>,
-) -> Result<(Block<f32>, u128), TreeError> {
-    let mut out = *blk;
-    let mut seen = 0u128;
+) -> Result<FitTerms, TreeError> {
+    let mut out = FitTerms::default();
     if candidates == 0 {
-        return Ok((out, seen));
+        return Ok(out);
     }
     let nb = topo.neighbors(id)?;
     let mut m = candidates;
@@ -599,7 +648,7 @@ fn fit_tile(
         let v = m.trailing_zeros() as usize;
         m &= m - 1;
         let q = voxel_local(v);
-        let (mut num, mut den) = (0.0f64, 0.0f64);
+        let start = out.terms.len();
         for k in 0..27 {
             if k == 13 {
                 continue;
@@ -611,11 +660,11 @@ fn fit_tile(
             let Some(child) = topo.child(TileId::new(id.level, t), pv as u8)? else {
                 continue;
             };
-            let j = residuals.slot[child.index as usize];
+            let j = slot[child.index as usize];
             if j == crate::tree::NONE {
                 continue;
             }
-            let ring = &residuals.rings[j as usize];
+            let ring_faces = faces[ringed[j as usize] as usize];
             // The leaf relative to the refined voxel P.
             let o = -d;
             for a in 0..3 {
@@ -631,7 +680,7 @@ fn fit_tile(
                         continue;
                     }
                     let face = 2 * a + (sgn > 0) as usize;
-                    if ring.faces >> face & 1 == 0 {
+                    if ring_faces >> face & 1 == 0 {
                         continue;
                     }
                     let (i1, i2) = ((o[b1] + 1) as usize, (o[b2] + 1) as usize);
@@ -642,33 +691,56 @@ fn fit_tile(
                         }
                         for w in 0..5 {
                             let w2 = prolongation_weights(Interp::Linear, w)[i2];
-                            let r = ring.r[face * 25 + u * 5 + w];
-                            if w2 == 0.0 || r.is_nan() {
+                            if w2 == 0.0 {
                                 continue;
                             }
                             let wt = (wa * w1 * w2) as f64;
-                            num += wt * r as f64;
-                            den += wt * wt;
+                            out.terms.push((j, (face * 25 + u * 5 + w) as u8, wt));
                         }
                     }
                 }
             }
         }
+        if out.terms.len() > start {
+            out.voxels.push((v as u8, out.terms.len() as u32));
+        }
+    }
+    Ok(out)
+}
+
+/// One damped Jacobi update of a coarse tile's candidate voxels from the ring residuals of
+/// the finer tiles around (residuals that are NaN are not observations); returns the block and
+/// the voxels with at least one observation.
+fn fit_apply(plan: &FitTerms, rings: &[Ring], blk: &Block<f32>) -> (Block<f32>, u128) {
+    let mut out = *blk;
+    let mut seen = 0u128;
+    let mut start = 0;
+    for &(v, end) in &plan.voxels {
+        let (mut num, mut den) = (0.0f64, 0.0f64);
+        for &(j, r, wt) in &plan.terms[start..end as usize] {
+            let r = rings[j as usize].r[r as usize];
+            if r.is_nan() {
+                continue;
+            }
+            num += wt * r as f64;
+            den += wt * wt;
+        }
+        start = end as usize;
+        let v = v as usize;
         if den > 0.0 {
             out[v] = (out[v] as f64 + FIT_OMEGA * num / den) as f32;
             seen |= 1 << v;
         }
     }
-    Ok((out, seen))
+    (out, seen)
 }
 
-/// Sweeps level `l` of channel `a` (with `b` as the second buffer) until no voxel changes by
-/// more than the tolerance, leaving the voxels of `frozen` alone; returns the passes and the
+/// Sweeps level `l` of channel `a` until no voxel changes by more than the tolerance (each pass
+/// reads the level as the previous pass left it and writes it after all tiles are swept), leaving the voxels of `frozen` alone; returns the passes and the
 /// largest change of the last pass in voxels.
 fn sweep_level(
     tree: &mut TileTree,
     a_name: &str,
-    b_name: &str,
     l: u8,
     frozen_masks: &[u128],
     bg: f32,
@@ -686,6 +758,7 @@ fn sweep_level(
         .map(|i| tree.topology().neighbors(TileId::new(l, i)).copied())
         .collect::<Result<_, _>>()?;
     let distance = opts.band.map(|_| tile_distance(&neighbours, frozen_masks));
+    let mut ghosts = GhostCache::default();
     while passes < opts.max_passes {
         if let (Some(b), Some(dist)) = (opts.band, &distance) {
             let reach = b + (opts.max_passes - passes - 1);
@@ -693,33 +766,42 @@ fn sweep_level(
                 *act &= d as usize <= reach;
             }
         }
-        let changes: Vec<f32> = {
-            let (topo, a, b) = tree.split_pair::<f32, f32>(a_name, b_name)?;
-            let active = &active;
-            let prev = a.level(l);
-            b.level_mut(l)
-                .par_iter_mut()
-                .enumerate()
+        // The active tiles in index order, swept eight at a time (one per lane, see
+        // `sweep_lanes`); the chunks do not depend on the thread count.
+        let list: Vec<u32> = (0..tiles as u32).filter(|&i| active[i as usize]).collect();
+        if passes == 0 {
+            // Later passes sweep a subset of the first pass's tiles.
+            ghosts = GhostCache::new(tree, a_name, l, &list, &neighbours, bg)?;
+        }
+        let mut swept = vec![[0.0f32; TILE_VOXELS]; list.len()];
+        let mut swept_change = vec![0.0f32; list.len()];
+        {
+            let a = tree.channel::<f32>(a_name)?.level(l);
+            let (neighbours, ghosts) = (&neighbours, &ghosts);
+            swept
+                .par_chunks_mut(LANES)
+                .zip(swept_change.par_chunks_mut(LANES))
+                .zip(list.par_chunks(LANES))
                 .map_init(
-                    || Box::new(Halo::new(bg)),
-                    |halo, (i, out)| {
-                        if !active[i] {
-                            *out = prev[i];
-                            return Ok(0.0);
-                        }
-                        let id = TileId::new(l, i as u32);
-                        build_halo(topo, a, id, Interp::Linear, halo)
-                            .map(|_| sweep_tile(halo, frozen_masks[i], h, out))
+                    || Box::new(LaneScratch::new(bg)),
+                    |scratch, ((out, change), ids)| {
+                        let halos = Halos {
+                            data: a,
+                            neighbours,
+                            ghosts,
+                        };
+                        sweep_chunk(&halos, ids, frozen_masks, h, scratch, out, change)
                     },
                 )
-                .collect::<Result<_, TreeError>>()?
-        };
+                .for_each(|()| ());
+        }
+        let mut changes = vec![0.0f32; tiles];
         {
-            let (_, b, a) = tree.split_pair::<f32, f32>(b_name, a_name)?;
-            a.level_mut(l)
-                .par_iter_mut()
-                .zip(b.level(l).par_iter())
-                .for_each(|(x, y)| *x = *y);
+            let a = tree.channel_mut::<f32>(a_name)?.level_mut(l);
+            for ((&i, blk), &c) in list.iter().zip(swept).zip(&swept_change) {
+                a[i as usize] = blk;
+                changes[i as usize] = c;
+            }
         }
         passes += 1;
         let change = changes.iter().fold(0.0f32, |m, &c| m.max(c));
@@ -736,6 +818,99 @@ fn sweep_level(
         }
     }
     Ok((passes, last_change))
+}
+
+/// The halos of the swept tiles that have a missing same-level neighbour, as built at the
+/// level's first pass: their ghost voxels are prolonged from the coarser levels, which do not
+/// change while a level is swept, so later passes copy them instead of prolonging again (the
+/// resolution jumps of an adaptive tree put most band tiles next to one).
+#[derive(Default)]
+struct GhostCache {
+    /// Per tile of the level, its entry in `halos` (`NONE`: no missing neighbour or never
+    /// swept).
+    slot: Vec<u32>,
+    halos: Vec<Halo<f32>>,
+}
+
+impl GhostCache {
+    fn new(
+        tree: &TileTree,
+        a_name: &str,
+        l: u8,
+        list: &[u32],
+        neighbours: &[[u32; 27]],
+        bg: f32,
+    ) -> Result<Self, TreeError> {
+        let (topo, a) = (tree.topology(), tree.channel::<f32>(a_name)?);
+        let ghosted: Vec<u32> = list
+            .iter()
+            .copied()
+            .filter(|&i| neighbours[i as usize].contains(&crate::tree::NONE))
+            .collect();
+        let mut slot = vec![crate::tree::NONE; neighbours.len()];
+        for (j, &i) in ghosted.iter().enumerate() {
+            slot[i as usize] = j as u32;
+        }
+        let halos = ghosted
+            .par_iter()
+            .map(|&i| {
+                let mut halo = Halo::new(bg);
+                build_halo(topo, a, TileId::new(l, i), Interp::Linear, &mut halo)?;
+                Ok(halo)
+            })
+            .collect::<Result<_, TreeError>>()?;
+        Ok(Self { slot, halos })
+    }
+}
+
+/// What a pass builds its halos from: the level's blocks, their neighbours and the ghosts.
+struct Halos<'a> {
+    data: &'a [Block<f32>],
+    neighbours: &'a [[u32; 27]],
+    ghosts: &'a GhostCache,
+}
+
+impl Halos<'_> {
+    /// The halo of tile `i`, the same as `build_halo`'s: the ghost voxels from the cache, the
+    /// others copied from the same-level neighbours.
+    fn build(&self, i: u32, out: &mut Halo<f32>) {
+        let nb = &self.neighbours[i as usize];
+        let j = self.ghosts.slot[i as usize];
+        if j != crate::tree::NONE {
+            out.values = self.ghosts.halos[j as usize].values;
+        }
+        for hz in 0..N7 {
+            let (sz, lz) = halo_split(hz);
+            for hy in 0..N7 {
+                let (sy, ly) = halo_split(hy);
+                let row = (hz * N7 + hy) * N7;
+                let slot = sz * 9 + sy * 3;
+                let lrow = (lz * 5 + ly) * 5;
+                let (a, b, c) = (nb[slot], nb[slot + 1], nb[slot + 2]);
+                if b != crate::tree::NONE {
+                    out.values[row + 1..row + 6]
+                        .copy_from_slice(&self.data[b as usize][lrow..lrow + 5]);
+                }
+                if a != crate::tree::NONE {
+                    out.values[row] = self.data[a as usize][lrow + 4];
+                }
+                if c != crate::tree::NONE {
+                    out.values[row + 6] = self.data[c as usize][lrow];
+                }
+            }
+        }
+    }
+}
+
+/// Where halo row coordinate `h` (0..7, local −1..=5) comes from: the neighbour offset 0..3
+/// and the local coordinate inside that neighbour (as in `build_halo`).
+#[inline(always)]
+fn halo_split(h: usize) -> (usize, usize) {
+    match h {
+        0 => (0, 4),
+        6 => (2, 0),
+        _ => (1, h - 1),
+    }
 }
 
 /// Every tile's distance in tiles (steps through the 26 same-level neighbours) to the nearest
@@ -783,6 +958,7 @@ fn init_tile(
     id: TileId,
     h: f32,
     bg: f32,
+    seeds: &SeedStencil,
     hp: &mut Halo<f32>,
     ha: &mut Halo<f32>,
     built: &mut Option<TileId>,
@@ -794,6 +970,17 @@ fn init_tile(
             *built = None;
             build_halo(topo, a, pt, Interp::Linear, ha)?;
             *built = Some(pt);
+        }
+    }
+    // The parent voxel's 3³ neighbourhood at the coarser level (|φ| capped at the far value),
+    // which every voxel's seed blends.
+    let mut coarse = [0.0f32; 27];
+    if let Some((_, pv)) = parent {
+        let c = voxel_local(pv as usize);
+        for (n, x) in coarse.iter_mut().enumerate() {
+            let (i, j, k) = (n % 3, n / 3 % 3, n / 9);
+            let (cx, cy, cz) = (c.x as usize + i, c.y as usize + j, c.z as usize + k);
+            *x = ha.values[hidx(cx, cy, cz)].abs().min(FAR);
         }
     }
     let mut out = [0.0f32; TILE_VOXELS];
@@ -809,26 +996,10 @@ fn init_tile(
         }
         let seed = match parent {
             None => FAR,
-            Some((_, pv)) => {
-                let c = voxel_local(pv as usize);
+            Some(_) => {
                 let mut s = 0.0f32;
-                let w: [[f32; 3]; 3] = [
-                    prolongation_weights(Interp::Linear, q.x as usize),
-                    prolongation_weights(Interp::Linear, q.y as usize),
-                    prolongation_weights(Interp::Linear, q.z as usize),
-                ];
-                for (k, wz) in w[2].iter().enumerate() {
-                    for (j, wy) in w[1].iter().enumerate() {
-                        for (i, wx) in w[0].iter().enumerate() {
-                            let wt = wx * wy * wz;
-                            if wt != 0.0 {
-                                let cx = (c.x + i as i64) as usize; // c − 1 + i, shifted by +1
-                                let cy = (c.y + j as i64) as usize;
-                                let cz = (c.z + k as i64) as usize;
-                                s += wt * ha.values[hidx(cx, cy, cz)].abs().min(FAR);
-                            }
-                        }
-                    }
+                for &(n, wt) in &seeds.terms[v][..seeds.len[v] as usize] {
+                    s += wt * coarse[n as usize];
                 }
                 s
             }
@@ -836,6 +1007,44 @@ fn init_tile(
         *o = if p0 < 0.0 { -seed } else { seed };
     }
     Ok((out, mask))
+}
+
+/// Per voxel of a tile, the linear prolongation from its parent voxel's 3³ neighbourhood
+/// (index `i + 3j + 9k` for offsets `(i, j, k) − 1`): the nonzero weights `wx·wy·wz` with
+/// their members, in z, y, x order (the order the seeds have always been summed in).
+struct SeedStencil {
+    len: [u8; TILE_VOXELS],
+    terms: [[(u8, f32); 8]; TILE_VOXELS],
+}
+
+impl SeedStencil {
+    fn new() -> Self {
+        let mut out = Self {
+            len: [0; TILE_VOXELS],
+            terms: [[(0, 0.0); 8]; TILE_VOXELS],
+        };
+        for v in 0..TILE_VOXELS {
+            let q = voxel_local(v);
+            let w: [[f32; 3]; 3] = [
+                prolongation_weights(Interp::Linear, q.x as usize),
+                prolongation_weights(Interp::Linear, q.y as usize),
+                prolongation_weights(Interp::Linear, q.z as usize),
+            ];
+            for (k, wz) in w[2].iter().enumerate() {
+                for (j, wy) in w[1].iter().enumerate() {
+                    for (i, wx) in w[0].iter().enumerate() {
+                        let wt = wx * wy * wz;
+                        if wt != 0.0 {
+                            let n = out.len[v] as usize;
+                            out.terms[v][n] = ((i + 3 * j + 9 * k) as u8, wt);
+                            out.len[v] += 1;
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
 }
 
 /// Distance of halo voxel (x, y, z) to the zero set if a face neighbour has the other sign:
@@ -850,22 +1059,26 @@ fn interface_distance(p: &[f32], x: usize, y: usize, z: usize, h: f32, bg: f32) 
         return Some(0.0);
     }
     let inside = p0 < 0.0;
-    let mut crosses = false;
+    let valid = |x: f32| x != bg && x.is_finite();
+    // Most voxels are away from the interface: the crossing test first, the gradient only
+    // where it holds.
+    let crosses = [1, N7, N7 * N7].iter().any(|&stride| {
+        let (m, q) = (p[c - stride], p[c + stride]);
+        (valid(m) && (m < 0.0) != inside) || (valid(q) && (q < 0.0) != inside)
+    });
+    if !crosses {
+        return None;
+    }
     let mut g2 = 0.0f32;
     for stride in [1, N7, N7 * N7] {
         let (m, q) = (p[c - stride], p[c + stride]);
-        let (mv, qv) = (m != bg && m.is_finite(), q != bg && q.is_finite());
-        crosses |= (mv && (m < 0.0) != inside) || (qv && (q < 0.0) != inside);
-        let g = match (mv, qv) {
+        let g = match (valid(m), valid(q)) {
             (true, true) => 0.5 * (q - m),
             (true, false) => p0 - m,
             (false, true) => q - p0,
             (false, false) => 0.0,
         };
         g2 += g * g;
-    }
-    if !crosses {
-        return None;
     }
     // |∇φ| in units of 1/voxel; a vanishing gradient means φ says nothing: half a voxel.
     let d = if g2 > 0.0 {
@@ -965,7 +1178,8 @@ const fn sweep_orders() -> [[(u16, u8); TILE_VOXELS]; 8] {
 }
 
 /// Eight Gauss-Seidel orderings over one tile of |u| with the halo ring as boundary; writes the
-/// signed result and returns the largest change.
+/// signed result and returns the largest change. The reference for [`sweep_lanes`], and what
+/// runs without AVX2.
 fn sweep_tile(halo: &Halo<f32>, frozen: u128, h: f32, out: &mut Block<f32>) -> f32 {
     let mut u = [0.0f32; N7 * N7 * N7];
     for (d, s) in u.iter_mut().zip(halo.values.iter()) {
@@ -985,12 +1199,20 @@ fn sweep_tile(halo: &Halo<f32>, frozen: u128, h: f32, out: &mut Block<f32>) -> f
             u[c] = if keep { u[c] } else { g };
         }
     }
+    signed_result(halo, |c| u[c], out)
+}
+
+/// Writes `±u` with the sign of the halo's old value into `out` and returns the largest change
+/// (infinite if a change is not finite).
+#[inline(always)]
+fn signed_result(halo: &Halo<f32>, u: impl Fn(usize) -> f32, out: &mut Block<f32>) -> f32 {
     let mut change = 0.0f32;
     for (v, o) in out.iter_mut().enumerate() {
         let q = voxel_local(v);
         let c = hidx(q.x as usize + 1, q.y as usize + 1, q.z as usize + 1);
         let old = halo.values[c];
-        let new = if old < 0.0 { -u[c] } else { u[c] };
+        let uc = u(c);
+        let new = if old < 0.0 { -uc } else { uc };
         let dif = (new - old).abs();
         if dif.is_finite() {
             change = change.max(dif);
@@ -1000,4 +1222,248 @@ fn sweep_tile(halo: &Halo<f32>, frozen: u128, h: f32, out: &mut Block<f32>) -> f
         *o = new;
     }
     change
+}
+
+/// Tiles swept at once by [`sweep_lanes`], one per lane of an AVX register.
+const LANES: usize = 8;
+
+/// One worker's buffers for [`sweep_chunk`]: the lanes' halos, |u| lane-interleaved (voxel
+/// `c` of lane `k` at `u[c][k]`) and the frozen voxels as lane masks.
+struct LaneScratch {
+    halos: [Halo<f32>; LANES],
+    u: [[f32; LANES]; HALO_VOXELS],
+    frozen: [[u32; LANES]; TILE_VOXELS],
+}
+
+impl LaneScratch {
+    fn new(bg: f32) -> Self {
+        Self {
+            halos: std::array::from_fn(|_| Halo::new(bg)),
+            u: [[0.0; LANES]; HALO_VOXELS],
+            frozen: [[0; LANES]; TILE_VOXELS],
+        }
+    }
+}
+
+/// Sweeps the tiles `ids` (at most [`LANES`]) from their `halos`, writing
+/// each one's result and largest change to `out` and `change`. With AVX2 the tiles go through
+/// [`sweep_lanes`] together (a short chunk repeats its first tile in the spare lanes); every
+/// lane does the operations of [`sweep_tile`] in its order, so the results are the same bit
+/// for bit.
+#[allow(clippy::too_many_arguments)]
+fn sweep_chunk(
+    halos: &Halos,
+    ids: &[u32],
+    frozen_masks: &[u128],
+    h: f32,
+    scratch: &mut LaneScratch,
+    out: &mut [Block<f32>],
+    change: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        for (&i, halo) in ids.iter().zip(scratch.halos.iter_mut()) {
+            halos.build(i, halo);
+        }
+        let mut frozen = [0u128; LANES];
+        for (f, &i) in frozen.iter_mut().zip(ids) {
+            *f = frozen_masks[i as usize];
+        }
+        // SAFETY: the CPU has AVX2 (checked just above).
+        unsafe { sweep_lanes(scratch, &frozen[..ids.len()], h, out, change) };
+        return;
+    }
+    for (k, &i) in ids.iter().enumerate() {
+        halos.build(i, &mut scratch.halos[0]);
+        change[k] = sweep_tile(&scratch.halos[0], frozen_masks[i as usize], h, &mut out[k]);
+    }
+}
+
+/// [`sweep_tile`] for the first `frozen.len()` halos of `scratch` (at most [`LANES`]) at once,
+/// the tile with frozen voxels `frozen[k]` in lane `k`; spare lanes repeat lane 0.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+unsafe fn sweep_lanes(
+    scratch: &mut LaneScratch,
+    frozen: &[u128],
+    h: f32,
+    out: &mut [Block<f32>],
+    change: &mut [f32],
+) {
+    let n = frozen.len();
+    for (c, row) in scratch.u.iter_mut().enumerate() {
+        for (k, x) in row.iter_mut().enumerate() {
+            let k = if k < n { k } else { 0 };
+            *x = scratch.halos[k].values[c].abs().min(FAR);
+        }
+    }
+    for (v, row) in scratch.frozen.iter_mut().enumerate() {
+        for (k, x) in row.iter_mut().enumerate() {
+            let m = frozen[if k < n { k } else { 0 }];
+            *x = if (m >> v) as u8 & 1 == 1 { u32::MAX } else { 0 };
+        }
+    }
+    sweep_lanes_avx2(&mut scratch.u, &scratch.frozen, h);
+    for k in 0..n {
+        let u = &scratch.u;
+        change[k] = signed_result(&scratch.halos[k], |c| u[c][k], &mut out[k]);
+    }
+}
+
+/// [`sweep_tile`]'s eight orderings for eight tiles at once, tile `k` in lane `k` of `u`
+/// (|u| with its halo ring, see [`LaneScratch`]; `frozen[v][k]` all ones where voxel `v` of
+/// tile `k` is frozen). Each lane sees the scalar code's operations in the same order, with
+/// the same IEEE results: `min_num(a, b)` is `vminps(b, a)` and `max_num(a, b)` `vmaxps(a, b)`
+/// (both select the second operand when the comparison fails, as the scalar selects do),
+/// `x.max(0.0)` is `vmaxps(x, 0)` (0 for NaN, as `f32::max`; `−0` against `+0` only differs in
+/// the sign of a zero that is then added to a sum ≥ +0), separate multiplies and adds (no FMA),
+/// correctly rounded square roots and divisions.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn sweep_lanes_avx2(
+    u: &mut [[f32; LANES]; HALO_VOXELS],
+    frozen: &[[u32; LANES]; TILE_VOXELS],
+    h: f32,
+) {
+    use std::arch::x86_64::*;
+    let p = u.as_mut_ptr() as *mut f32;
+    macro_rules! ld {
+        ($c:expr) => {
+            _mm256_loadu_ps(p.add(($c) * LANES))
+        };
+    }
+    macro_rules! min_num {
+        ($a:expr, $b:expr) => {
+            _mm256_min_ps($b, $a)
+        };
+    }
+    macro_rules! max_num {
+        ($a:expr, $b:expr) => {
+            _mm256_max_ps($a, $b)
+        };
+    }
+    let hv = _mm256_set1_ps(h);
+    let two_hh = _mm256_set1_ps(2.0 * h * h);
+    let hh = _mm256_set1_ps(h * h);
+    let half = _mm256_set1_ps(0.5);
+    let three = _mm256_set1_ps(3.0);
+    let zero = _mm256_setzero_ps();
+    let far = _mm256_set1_ps(FAR);
+    for order in &SWEEP_ORDERS {
+        for &(c, v) in order {
+            let c = c as usize;
+            let x = min_num!(ld!(c - 1), ld!(c + 1));
+            let y = min_num!(ld!(c - N7), ld!(c + N7));
+            let z = min_num!(ld!(c - N7 * N7), ld!(c + N7 * N7));
+            // `godunov`, lane-wise.
+            let (a0, a1) = (min_num!(x, y), max_num!(x, y));
+            let (a1, a2) = (min_num!(a1, z), max_num!(a1, z));
+            let (a0, a1) = (min_num!(a0, a1), max_num!(a0, a1));
+            let u1 = _mm256_add_ps(a0, hv);
+            let d = _mm256_sub_ps(a0, a1);
+            let r2 = _mm256_sqrt_ps(_mm256_max_ps(
+                _mm256_sub_ps(two_hh, _mm256_mul_ps(d, d)),
+                zero,
+            ));
+            let u2 = _mm256_mul_ps(half, _mm256_add_ps(_mm256_add_ps(a0, a1), r2));
+            let s = _mm256_add_ps(_mm256_add_ps(a0, a1), a2);
+            let q = _mm256_sub_ps(
+                _mm256_add_ps(
+                    _mm256_add_ps(_mm256_mul_ps(a0, a0), _mm256_mul_ps(a1, a1)),
+                    _mm256_mul_ps(a2, a2),
+                ),
+                hh,
+            );
+            let r3 = _mm256_sqrt_ps(_mm256_max_ps(
+                _mm256_sub_ps(_mm256_mul_ps(s, s), _mm256_mul_ps(three, q)),
+                zero,
+            ));
+            let u3 = _mm256_div_ps(_mm256_add_ps(s, r3), three);
+            let g = _mm256_blendv_ps(u3, u2, _mm256_cmp_ps::<_CMP_LE_OQ>(u2, a2));
+            let g = _mm256_blendv_ps(g, u1, _mm256_cmp_ps::<_CMP_LE_OQ>(u1, a1));
+            // Frozen voxels and voxels no front has reached keep their value.
+            let reached = min_num!(min_num!(x, y), z);
+            let keep = _mm256_or_ps(
+                _mm256_cmp_ps::<_CMP_GE_OQ>(reached, far),
+                _mm256_loadu_ps(frozen[v as usize].as_ptr() as *const f32),
+            );
+            let old = ld!(c);
+            _mm256_storeu_ps(p.add(c * LANES), _mm256_blendv_ps(g, old, keep));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A deterministic mix of what sweeps see: distances of both signs, zeros, the far value
+    /// and values beyond it, with random frozen voxels.
+    fn random_halo(seed: &mut u64, bg: f32) -> (Halo<f32>, u128) {
+        let mut next = || {
+            *seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (*seed >> 33) as u32
+        };
+        let mut halo = Halo::new(bg);
+        for x in halo.values.iter_mut() {
+            let r = next();
+            *x = match r % 16 {
+                0 => FAR,
+                1 => -FAR,
+                2 => 0.0,
+                3 => 2e30,
+                _ => (r as f32 / u32::MAX as f32 - 0.4) * 0.3,
+            };
+        }
+        let frozen = (next() as u128) << 96 | (next() as u128) << 64 | (next() as u128) << 32;
+        (
+            halo,
+            (frozen | next() as u128)
+                & ((1u128 << TILE_VOXELS) - 1)
+                & 0x5555_5555_5555_5555_5555_5555_5555_5555,
+        )
+    }
+
+    /// The eight-lane sweep gives the scalar sweep's bits in every lane, full and short chunks
+    /// (a lane mixed up with another, a changed operation or operand order would show).
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn lanes_match_the_scalar_sweep() {
+        if !std::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let mut seed = 7u64;
+        let h = 0.05f32;
+        for n in [LANES, 3, 1] {
+            for _ in 0..20 {
+                let mut scratch = Box::new(LaneScratch::new(f32::MAX));
+                let mut frozen = [0u128; LANES];
+                for (halo, f) in scratch.halos.iter_mut().zip(frozen.iter_mut()).take(n) {
+                    (*halo, *f) = random_halo(&mut seed, f32::MAX);
+                }
+                let mut out = vec![[0.0f32; TILE_VOXELS]; n];
+                let mut change = vec![0.0f32; n];
+                // SAFETY: AVX2 checked above.
+                unsafe { sweep_lanes(&mut scratch, &frozen[..n], h, &mut out, &mut change) };
+                for k in 0..n {
+                    let mut want = [0.0f32; TILE_VOXELS];
+                    let c = sweep_tile(&scratch.halos[k], frozen[k], h, &mut want);
+                    assert_eq!(c.to_bits(), change[k].to_bits(), "lane {k} of {n}: change");
+                    for v in 0..TILE_VOXELS {
+                        assert_eq!(
+                            want[v].to_bits(),
+                            out[k][v].to_bits(),
+                            "lane {k} of {n}, voxel {v}: {} vs {}",
+                            want[v],
+                            out[k][v]
+                        );
+                    }
+                }
+            }
+        }
+    }
 }
