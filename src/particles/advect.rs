@@ -4,9 +4,9 @@ use super::sample::{FaceField, TileCache};
 use super::storage::{split_lengths, Particles};
 use super::transfer::max_face_speed;
 use super::ParticleError;
-use crate::math::DVec3;
+use crate::math::{floor_div3, DVec3, I64Vec3, TILE};
 use crate::tree::face::FaceChannel;
-use crate::tree::{TileId, Topology};
+use crate::tree::{TileId, Topology, NONE};
 use rayon::prelude::*;
 
 /// Time integration of `dx/dt = u(x)` within one substep.
@@ -157,6 +157,7 @@ pub fn advect(
         .map(|id| (id, b.tile(id).len()))
         .collect();
     let slices = split_lengths(particles.positions_mut(), tiles.iter().map(|t| t.1));
+    let maxima = FaceMaxima::new(topo, velocity);
     let (projected, particle_substeps) = slices
         .into_par_iter()
         .zip(tiles.par_iter())
@@ -175,11 +176,17 @@ pub fn advect(
                 // and at that speed `cfl` voxels per substep take fewer substeps where the flow
                 // is slow. (A collider projection may move a particle past the reach; it keeps
                 // the tile's substeps.)
+                // At a jump the box's values are not all a sample may read; the bound is then
+                // taken over the blocks that hold those values ([`jump_bound`]).
                 let (substeps, ds) = match cached
-                    .then(|| cache.speed_bound())
-                    .flatten()
-                    .filter(|&b| dt * b <= (radius - 1) as f64 * cache.voxel_size())
-                {
+                    .then(|| {
+                        cache
+                            .speed_bound()
+                            .unwrap_or_else(|| jump_bound(topo, &maxima, id, radius))
+                    })
+                    .filter(|&b| {
+                        b.is_finite() && dt * b <= (radius - 1) as f64 * cache.voxel_size()
+                    }) {
                     Some(bound) => {
                         let wanted = (dt * bound / (opts.cfl * h)).ceil().max(1.0);
                         if wanted < substeps as f64 {
@@ -295,6 +302,91 @@ pub fn advect(
     })
 }
 
+/// Per level and tile, the largest |face value| per axis over the tile's block (`own`), and
+/// over the block and every block under it at the finer levels (`subtree`).
+struct FaceMaxima {
+    own: Vec<Vec<[f32; 3]>>,
+    subtree: Vec<Vec<[f32; 3]>>,
+}
+
+fn max3(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [a[0].max(b[0]), a[1].max(b[1]), a[2].max(b[2])]
+}
+
+impl FaceMaxima {
+    fn new(topo: &Topology, faces: &FaceChannel) -> Self {
+        let own: Vec<Vec<[f32; 3]>> = (0..topo.num_levels())
+            .map(|l| {
+                faces
+                    .level(l)
+                    .par_iter()
+                    .map(|b| {
+                        std::array::from_fn(|a| {
+                            b[a * 150..(a + 1) * 150]
+                                .iter()
+                                .fold(0.0f32, |m, &v| m.max(v.abs()))
+                        })
+                    })
+                    .collect()
+            })
+            .collect();
+        let mut subtree = own.clone();
+        // Deepest first: a tile's coordinate is its parent voxel's.
+        for l in (1..topo.num_levels()).rev() {
+            let (coarse, fine) = subtree.split_at_mut(l as usize);
+            for (i, &c) in topo.tile_coords(l).iter().enumerate() {
+                if let Some(p) = topo.find_tile(l - 1, floor_div3(c, TILE)) {
+                    let m = &mut coarse[l as usize - 1][p.index as usize];
+                    *m = max3(*m, fine[0][i]);
+                }
+            }
+        }
+        Self { own, subtree }
+    }
+}
+
+/// A bound on the speed of every sample within `radius - 1` voxels of tile `id` (at its
+/// level), for a tile whose box holds a resolution jump. Such a sample blends, with convex
+/// weights, faces of the tile's 27 same-level neighbours or of finer tiles under them (their
+/// subtree maxima), or coarser faces near the point, directly or through the values the
+/// sampler interpolates for missing tiles from at most 3×3×3 coarser faces: every coarser
+/// tile within three of its voxels of the region is taken. The form is `max_face_speed`'s.
+fn jump_bound(topo: &Topology, maxima: &FaceMaxima, id: TileId, radius: i64) -> f64 {
+    let (l, t) = (id.level, id.index as usize);
+    let level = &topo.levels[l as usize];
+    let mut m = maxima.subtree[l as usize][t];
+    for &n in &level.neighbors[t] {
+        if n != NONE {
+            m = max3(m, maxima.subtree[l as usize][n as usize]);
+        }
+    }
+    let spec = topo.spec();
+    let hl = spec.voxel_size(l);
+    let lo = spec.origin + (level.coords[t] * TILE).as_dvec3() * hl;
+    let hi = lo + DVec3::splat(TILE as f64 * hl);
+    for c in 0..l {
+        let hc = spec.voxel_size(c);
+        let e = (radius - 1) as f64 * hl + 3.0 * hc;
+        let side = TILE as f64 * hc;
+        let a = ((lo - DVec3::splat(e) - spec.origin) / side)
+            .floor()
+            .as_i64vec3();
+        let b = ((hi + DVec3::splat(e) - spec.origin) / side)
+            .floor()
+            .as_i64vec3();
+        for z in a.z..=b.z {
+            for y in a.y..=b.y {
+                for x in a.x..=b.x {
+                    if let Some(p) = topo.find_tile(c, I64Vec3::new(x, y, z)) {
+                        m = max3(m, maxima.own[c as usize][p.index as usize]);
+                    }
+                }
+            }
+        }
+    }
+    DVec3::new(m[0] as f64, m[1] as f64, m[2] as f64).length()
+}
+
 fn union(colliders: &[Sdf<'_>], x: DVec3) -> f64 {
     colliders.iter().map(|c| c(x)).fold(f64::INFINITY, f64::min)
 }
@@ -339,4 +431,66 @@ fn collider_test(x: DVec3, colliders: &[Sdf<'_>], margin: f64, h: f64) -> Result
         }
     }
     Err(y)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tree::{TileTree, TreeSpec};
+
+    /// The bound at jumps holds for every sample within the reach it is used for: a sharp
+    /// jet in the finest level (which the coarser blocks only see as a mean) and a smooth flow
+    /// elsewhere, sampled on a lattice through each tile's reach, at every radius.
+    #[test]
+    fn jump_bound_exceeds_every_sample_in_reach() {
+        let c = DVec3::splat(2.5);
+        let spec = TreeSpec::new(DVec3::ZERO, 1.0, 3).unwrap();
+        let tree = TileTree::build(spec, &[I64Vec3::ZERO], |v| {
+            (v.level == 0 && (v.centre - c).length() < 1.2)
+                || (v.level == 1 && (v.centre - DVec3::new(2.5, 2.5, 2.1)).length() < 0.3)
+        })
+        .unwrap();
+        let topo = tree.topology();
+        let jet = DVec3::new(2.52, 2.47, 2.1);
+        let mut u = FaceChannel::new("u", topo, 0.0);
+        u.fill(topo, |a, x| {
+            let spike = 20.0 * (-(x - jet).length_squared() / 0.002).exp();
+            let smooth = [x.y - 2.5, 0.5 * (x.z - 2.0), 0.3][a];
+            (smooth + if a == 0 { spike } else { 0.0 }) as f32
+        });
+        u.restrict(topo);
+        let maxima = FaceMaxima::new(topo, &u);
+        let field = FaceField::new(topo, &u).unwrap();
+        let mut s = field.sampler();
+        let mut checked = 0;
+        let mut tight = 0.0f64;
+        for l in 1..topo.num_levels() {
+            for id in topo.level_tiles(l) {
+                let level = &topo.levels[l as usize];
+                let h = spec.voxel_size(l);
+                let lo = spec.origin + (level.coords[id.index as usize] * TILE).as_dvec3() * h;
+                for radius in 1..=CACHE_RADIUS {
+                    let b = jump_bound(topo, &maxima, id, radius);
+                    let e = (radius - 1) as f64 * h;
+                    let n = 12;
+                    for k in 0..n * n * n {
+                        let f =
+                            DVec3::new((k % n) as f64, (k / n % n) as f64, (k / (n * n)) as f64)
+                                / (n - 1) as f64;
+                        let x = lo - DVec3::splat(e) + f * (5.0 * h + 2.0 * e);
+                        let v = s.sample(x).length();
+                        assert!(
+                            v <= b * (1.0 + 1e-6),
+                            "level {l} tile {id:?} r {radius}: |u({x})| = {v} > {b}"
+                        );
+                        tight = tight.max(v / b);
+                        checked += 1;
+                    }
+                }
+            }
+        }
+        assert!(checked > 10_000, "{checked}");
+        // The jet's tiles must be bounded by the jet, not by a mean of it.
+        assert!(tight > 0.5, "{tight}");
+    }
 }
