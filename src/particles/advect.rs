@@ -23,8 +23,8 @@ pub enum Scheme {
 pub struct AdvectOptions {
     /// Substeps are chosen so that no particle moves more than `cfl` finest voxels per
     /// substep (default 1, the seed's setting): at the maximum grid speed, or, for the
-    /// particles of a tile whose reach over the step holds no resolution jump, at the
-    /// maximum speed within that reach.
+    /// particles of a cached tile, at a bound of the speed within the tile's reach over the
+    /// step where that is lower.
     pub cfl: f64,
     /// Upper bound on the substeps of one call (the time step is then covered with larger
     /// substeps, and [`AdvectStats::capped`] says so).
