@@ -210,6 +210,49 @@ fn leaves_on(s: &LiquidState, c: &Collider) -> Vec<usize> {
     leaves_within(s, c, |h| 0.87 * h)
 }
 
+/// A ball at rest under 0.16 m of still water (finest 1/50 m): the averaged spheres see the
+/// liquid continue into the ball (its mirror images), so the level set does not pull away
+/// from it, the pressure holds no `p = 0` beside it and the water beside it stays still.
+/// Without the images the water within a voxel of the ball rushed at it (0.13 m/s in the
+/// first frame, 0.36 by the fifth).
+#[test]
+fn a_submerged_ball_at_rest_is_wetted_and_the_water_stays_still() {
+    let bounds = Aabb::new(DVec3::ZERO, DVec3::splat(0.4));
+    let h = 1.0 / 50.0;
+    let mut s = liquid(
+        bounds,
+        h,
+        2,
+        Some(block(DVec3::ZERO, DVec3::new(0.4, 0.3, 0.4))),
+        2.0,
+    );
+    let still = ball(DVec3::new(0.2, 0.14, 0.2), 0.07, DVec3::ZERO);
+    let colliders = [still.clone()];
+    // The first frame removes the particles the fill left inside the ball.
+    let first = Effects {
+        colliders: &colliders,
+        kill: &colliders,
+        ..Effects::default()
+    };
+    s.advance(1.0 / 60.0, &first).unwrap();
+    // The water within a voxel of the ball: 0.007-0.026 m/s over these frames.
+    for f in 0..5 {
+        run_frames(&mut s, &colliders, 1);
+        let beside = s
+            .particles
+            .positions()
+            .iter()
+            .zip(s.particles.velocities())
+            .filter(|(p, _)| still.distance(p.as_dvec3(), s.time) < h)
+            .map(|(_, v)| v.length())
+            .fold(0.0f32, f32::max);
+        assert!(
+            beside < 0.05,
+            "frame {f}: the water beside the ball moves at {beside} m/s"
+        );
+    }
+}
+
 #[test]
 fn each_collider_refines_with_its_own_band_and_level() {
     // Four balls at rest in an empty box (3 levels: voxels of 1, 0.2 and 0.04 m), 3 m apart:

@@ -218,6 +218,80 @@ fn reseed_solid_skip_gives_the_tested_particles() {
     assert!(reseed(&mut p, topo, &u, &Liquid::Everywhere, &[&wall], &bad).is_err());
 }
 
+/// `thin_dry` thins the finest level's dry voxels above the band to the target and leaves
+/// dry voxels within the band, and dry voxels of coarser levels, as they were.
+#[test]
+fn thin_dry_thins_only_the_finest_levels_dry_voxels_above_the_band() {
+    let t = tree();
+    let topo = t.topology();
+    let spec = *topo.spec();
+    let finest = topo.num_levels() - 1;
+    let sdf = |x: DVec3| x.y - 2.45; // the level-2 tiles straddle y = 2.45
+                                     // Dry leaf voxels: two at the finest level, one at level 1.
+    let mut dry: Vec<(TileId, u8, DVec3)> = Vec::new();
+    for (level, want) in [(finest, 2), (1, 1)] {
+        let mut found = 0;
+        'tiles: for id in topo.level_tiles(level) {
+            let mask = topo.child_mask(id).unwrap();
+            let o = topo.tile_origin_voxel(id).unwrap();
+            for v in 0..125u8 {
+                let c = spec.voxel_centre(level, o + floe::math::voxel_local(v as usize));
+                if mask >> v & 1 == 0 && sdf(c) > 0.1 {
+                    dry.push((id, v, c));
+                    found += 1;
+                    if found == want {
+                        break 'tiles;
+                    }
+                }
+            }
+        }
+        assert_eq!(found, want, "the tree has dry leaf voxels at level {level}");
+    }
+    // 40 (a clump), 10 (within the band) and 40 (a coarser clump) particles near their centres.
+    let mut pos = Vec::new();
+    for (k, &(id, _, c)) in dry.iter().enumerate() {
+        let h = topo.voxel_size(id.level);
+        let n = if k == 1 { 10 } else { 40 };
+        pos.extend(points(
+            n,
+            c - DVec3::splat(0.2 * h),
+            c + DVec3::splat(0.2 * h),
+            7 + k as u64,
+        ));
+    }
+    let mut before = Particles::from_positions(pos.clone(), vec![Vec3::ZERO; pos.len()]).unwrap();
+    before.reblock(topo).unwrap();
+    let u = FaceChannel::new("u", topo, 0.0);
+    let run = |thin_dry, threads| {
+        let mut q = before.clone();
+        let opts = ReseedOptions {
+            thin_dry,
+            ..ReseedOptions::default()
+        };
+        let s = in_pool(threads, || {
+            reseed(&mut q, topo, &u, &Liquid::Sdf(&sdf), &[], &opts).unwrap()
+        });
+        (q, s)
+    };
+    let count = |q: &Particles, k: usize| q.voxel_range(topo, dry[k].0, dry[k].1).unwrap().len();
+    let (off, _) = run(false, 1);
+    assert_eq!(
+        [0, 1, 2].map(|k| count(&off, k)),
+        [40, 10, 40],
+        "dry voxels are left alone"
+    );
+    let (on, stats) = run(true, 1);
+    assert_eq!([0, 1, 2].map(|k| count(&on, k)), [8, 10, 40]);
+    assert_eq!(stats.deleted, 32);
+    assert_eq!(stats.thinned_voxels, 1);
+    assert_eq!(on.len(), pos.len() + stats.added - 32);
+    assert_eq!(
+        run(true, 2).0,
+        on,
+        "thin_dry differs between 1 and 2 threads"
+    );
+}
+
 #[test]
 fn reseed_and_delete_keep_counts_in_band_at_every_level_only_in_liquid() {
     let t = tree();

@@ -11,7 +11,7 @@ use super::refine::{
 use super::FlipError;
 use crate::levelset::{
     mirror_through_walls, particles_to_levelset, redistance, CoarseSpheres, Collider,
-    ParticleOptions, RedistanceOptions,
+    ParticleOptions, Placed, RedistanceOptions,
 };
 use crate::math::{voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE, TILE_VOXELS};
 use crate::particles::{
@@ -487,12 +487,15 @@ pub(super) fn narrow_band(params: &LiquidParams) -> RedistanceOptions {
 /// particle's leaf), continued through the walls by reflection and redistanced in a narrow
 /// band (the step only needs the band and the sign) into [`FREE_SURFACE`], and that clipped to
 /// the box into [`LIQUID`] (liquid never lies in the walls, so volumes and the pressure's
-/// liquid voxels stay inside).
+/// liquid voxels stay inside). The colliders given with a Lipschitz bound of their distance
+/// are wetted the same way: see [`collider_images`]; the step clips [`LIQUID`] to them once
+/// it has filled [`SOLID`].
 pub(super) fn surface(
     tree: &mut TileTree,
     particles: &Particles,
     params: &LiquidParams,
     bounds: &Aabb,
+    colliders: &[(Placed<'_>, f64)],
 ) -> Result<(), FlipError> {
     let mut radii = particle_radii(particles, tree, params.radius)?;
     let finest = tree.topology().voxel_size(tree.spec().levels - 1) as f32;
@@ -540,6 +543,12 @@ pub(super) fn surface(
         positions.extend_from_slice(p);
         radii.extend_from_slice(r);
     }
+    if !colliders.is_empty() {
+        let h = tree.topology().voxel_size(tree.spec().levels - 1);
+        let (p, r) = collider_images(tree.topology(), particles, &radii, colliders, reach, h)?;
+        positions.extend_from_slice(&p);
+        radii.extend_from_slice(&r);
+    }
     particles_to_levelset(tree, FREE_SURFACE, &positions, Some(&radii), &opts)
         .map_err(|e| FlipError::stage("surface", e))?;
     let (topo, free, liquid) = tree.split_pair::<f32, f32>(FREE_SURFACE, LIQUID)?;
@@ -550,6 +559,90 @@ pub(super) fn surface(
     // centred in the walls let resting water drift (0.5 m/s against 0.1 m/s in tests/flip.rs).
     map_box(tree, bounds, |x, d| x.max(d))?;
     Ok(())
+}
+
+/// Mirror images of the particles within `reach` of a collider, reflected through its
+/// surface (`x − 2 d ∇d`, the gradient by central differences 0.1 `h` wide), so that the
+/// averaged spheres see the liquid continue into a submerged collider as they do into the
+/// walls. Without them the kernel's mean moves away from the solid and leaves a film of "air"
+/// around it: the pressure then holds `p = 0` a fraction of a voxel from the solid under the
+/// full depth of water, and the faces beside that film took 9–11 m/s around a ball moving at
+/// 3 m/s in `graphs/deep_pool_drop.json`. An image is kept only where the collider is still
+/// solid `reach` past it, so no image reaches through a thin solid to its other side.
+/// `colliders` pairs each collider with a bound `L` of how fast its distance changes: a
+/// tile whose centre is more than `reach + L · (half-diagonal)` away has no particle within
+/// reach and is skipped. `radii` are the particles' own (the images keep them). In particle
+/// order, colliders in order within a particle: the same spheres at any thread count.
+fn collider_images(
+    topo: &Topology,
+    particles: &Particles,
+    radii: &[f32],
+    colliders: &[(Placed<'_>, f64)],
+    reach: f32,
+    h: f64,
+) -> Result<(Vec<Vec3>, Vec<f32>), FlipError> {
+    let reach = reach as f64;
+    let e = 0.1 * h;
+    let spec = *topo.spec();
+    let tiles: Vec<TileId> = (0..topo.num_levels())
+        .flat_map(|l| (0..topo.tiles_at(l) as u32).map(move |i| TileId::new(l, i)))
+        .collect();
+    let per_tile: Vec<(Vec<Vec3>, Vec<f32>)> = tiles
+        .par_iter()
+        .map(|&id| {
+            let range = particles
+                .tile_range(topo, id)
+                .map_err(|e| FlipError::stage("surface", e))?;
+            let mut out = (Vec::new(), Vec::new());
+            if range.is_empty() {
+                return Ok(out);
+            }
+            let hl = topo.voxel_size(id.level);
+            let centre =
+                spec.voxel_centre(id.level, topo.tile_origin_voxel(id)?) + DVec3::splat(2.0 * hl);
+            let half_diagonal = 2.5 * hl * 3f64.sqrt();
+            let near: Vec<&Placed<'_>> = colliders
+                .iter()
+                .filter(|(c, l)| {
+                    let d = c.distance(centre);
+                    d - l * half_diagonal < reach && d + l * half_diagonal > 0.0
+                })
+                .map(|(c, _)| c)
+                .collect();
+            if near.is_empty() {
+                return Ok(out);
+            }
+            let positions = &particles.positions()[range.clone()];
+            for (p, &r) in positions.iter().zip(&radii[range]) {
+                let x = p.as_dvec3();
+                for c in &near {
+                    let d = c.distance(x);
+                    if !(d >= 0.0 && d < reach) {
+                        continue;
+                    }
+                    let g = DVec3::new(
+                        c.distance(x + DVec3::X * e) - c.distance(x - DVec3::X * e),
+                        c.distance(x + DVec3::Y * e) - c.distance(x - DVec3::Y * e),
+                        c.distance(x + DVec3::Z * e) - c.distance(x - DVec3::Z * e),
+                    );
+                    let n = g.normalize_or_zero();
+                    if n == DVec3::ZERO || c.distance(x - (2.0 * d + reach) * n) >= 0.0 {
+                        continue;
+                    }
+                    out.0.push((x - 2.0 * d * n).as_vec3());
+                    out.1.push(r);
+                }
+            }
+            Ok(out)
+        })
+        .collect::<Result<_, FlipError>>()?;
+    let n = per_tile.iter().map(|t| t.0.len()).sum();
+    let (mut p, mut r) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    for (tp, tr) in per_tile {
+        p.extend(tp);
+        r.extend(tr);
+    }
+    Ok((p, r))
 }
 
 /// Applies `f(value, signed distance to the box)` to every voxel of [`LIQUID`].
@@ -731,7 +824,7 @@ impl LiquidState {
         }
         drop(seed_velocity);
         tree.fill(|p| walls(p) as f32, SOLID)?;
-        surface(&mut tree, &particles, &params, &b)?;
+        surface(&mut tree, &particles, &params, &b, &[])?;
         let velocity = grid_velocity(&tree, &particles, &params)?;
         let last = FrameReport {
             particles: particles.len(),
@@ -956,6 +1049,8 @@ impl LiquidState {
             solids,
             &ReseedOptions {
                 solid_lipschitz: lipschitz,
+                // Clumps the level set calls air (behind moving colliders) are thinned too.
+                thin_dry: true,
                 ..self.params.reseed
             },
         )
@@ -1005,7 +1100,7 @@ impl LiquidState {
         }
         if changed > 0 {
             self.tree.fill(|p| walls(p) as f32, SOLID)?;
-            surface(&mut self.tree, &self.particles, &self.params, &b)?;
+            surface(&mut self.tree, &self.particles, &self.params, &b, &[])?;
             self.velocity = grid_velocity(&self.tree, &self.particles, &self.params)?;
         }
         Ok(changed)

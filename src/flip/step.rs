@@ -345,8 +345,19 @@ impl LiquidState {
         }
 
         // The surface of the particles where they are now.
+        let wetted: Vec<(Placed<'_>, f64)> = effects
+            .colliders
+            .iter()
+            .filter_map(|c| Some((c.at(t1), c.lipschitz()?)))
+            .collect();
         timed(&mut times.surface, || {
-            surface(&mut self.tree, &self.particles, &params, &self.bounds)
+            surface(
+                &mut self.tree,
+                &self.particles,
+                &params,
+                &self.bounds,
+                &wetted,
+            )
         })?;
 
         let topo = self.tree.topology();
@@ -371,6 +382,19 @@ impl LiquidState {
         // Solids: the wall and collider distance, and the colliders' velocity on faces.
         let t0 = Instant::now();
         self.tree.fill(|p| solids.distance(p) as f32, SOLID)?;
+        if !wetted.is_empty() {
+            // The liquid ends at the colliders as it does at the walls (the surface continued
+            // into them only for the averaged spheres): volumes and the pressure's liquid
+            // voxels stay outside the solids.
+            let (topo, solid, liquid) = self.tree.split_pair::<f32, f32>(SOLID, LIQUID)?;
+            for l in 0..topo.num_levels() {
+                liquid
+                    .level_mut(l)
+                    .par_iter_mut()
+                    .zip(solid.level(l).par_iter())
+                    .for_each(|(b, s)| b.iter_mut().zip(s).for_each(|(x, &d)| *x = x.max(-d)));
+            }
+        }
         let solid_velocity = if effects.colliders.is_empty() {
             None
         } else {

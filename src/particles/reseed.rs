@@ -55,6 +55,13 @@ pub struct ReseedOptions {
     /// or wholly inside one (its sub-cells are given up without drawing candidates): the same
     /// particles and statistics, fewer SDF evaluations. `None`: every candidate is tested.
     pub solid_lipschitz: Option<f64>,
+    /// Also thin the leaf voxels of the finest level that the liquid test calls dry (default
+    /// false). More than `max` particles in a finest voxel is a clump, not spray: particles
+    /// that converged where the grid velocity is not divergence-free, in a voxel the clump's
+    /// own mean leaves outside the level set, so that without this nothing ever thins it
+    /// (hundreds per voxel behind a ball moving through deep water). A coarser dry voxel may
+    /// hold a splash that left the fine band and is left alone.
+    pub thin_dry: bool,
 }
 
 impl Default for ReseedOptions {
@@ -66,6 +73,7 @@ impl Default for ReseedOptions {
             seed: 0x5eed,
             attempts: 4,
             solid_lipschitz: None,
+            thin_dry: false,
         }
     }
 }
@@ -156,7 +164,8 @@ fn subcell(p: DVec3, centre: DVec3) -> usize {
 /// liquid points outside the `solids`, with the velocity of the grid interpolant of `velocity`
 /// (and its gradient for APIC particles); a voxel holding more than `max` loses particles down
 /// to `target`, always from its most crowded sub-cell (the last particle in storage order).
-/// Non-liquid voxels are left alone. The particles stay blocked.
+/// Non-liquid voxels are left alone, but for [`ReseedOptions::thin_dry`]. The particles stay
+/// blocked.
 pub fn reseed(
     particles: &mut Particles,
     topo: &Topology,
@@ -205,6 +214,7 @@ pub fn reseed(
         .flat_map(|l| topo.level_tiles(l))
         .collect();
     let pos = &particles.positions;
+    let finest = topo.num_levels().saturating_sub(1);
     let plans: Vec<TilePlan> = tiles
         .par_iter()
         .map_init(
@@ -224,6 +234,7 @@ pub fn reseed(
                 let origin = topo.tile_origin_voxel(id).unwrap_or_default();
                 let h = spec.voxel_size(id.level);
                 let liquid_block = channel.and_then(|(_, c)| c.block(id).ok());
+                let thin_dry = opts.thin_dry && id.level == finest;
                 for v in 0..TILE_VOXELS {
                     let r = b.voxel(id, v);
                     let n = r.len();
@@ -240,7 +251,8 @@ pub fn reseed(
                             }
                         };
                     let target = opts.target as usize;
-                    if is_liquid && n > opts.max as usize {
+                    let thinned = is_liquid || (thin_dry && mask >> v & 1 == 0);
+                    if thinned && n > opts.max as usize {
                         // Thin from the most crowded sub-cell, last particle first.
                         let mut lists: [Vec<u32>; 8] = Default::default();
                         for i in r.clone() {
