@@ -218,6 +218,79 @@ fn reseed_solid_skip_gives_the_tested_particles() {
     assert!(reseed(&mut p, topo, &u, &Liquid::Everywhere, &[&wall], &bad).is_err());
 }
 
+/// A level set's per-tile insets replace the scalar one tile by tile: with every voxel too
+/// shallow for the scalar inset, only the tile given a small inset of its own is filled, and
+/// only in its voxels deep enough for that inset. Insets of the wrong shape are refused.
+#[test]
+fn tile_insets_decide_the_depth_tile_by_tile() {
+    let mut t = tree();
+    t.add_channel(floe::tree::ChannelSpec::new(
+        "phi",
+        1.0f32,
+        floe::tree::Restriction::Mean,
+        floe::math::Interp::Linear,
+    ))
+    .unwrap();
+    t.fill(|x| (x.y - 3.0) as f32, "phi").unwrap(); // liquid below y = 3
+    let topo = t.topology();
+    let spec = *topo.spec();
+    // The one level-1 tile whose leaf voxels lie both above and below y = 2.9.
+    let chosen = topo
+        .level_tiles(1)
+        .find(|&id| {
+            let o = topo.tile_origin_voxel(id).unwrap();
+            let mask = topo.child_mask(id).unwrap();
+            let ys: Vec<f64> = (0..125)
+                .filter(|v| mask >> v & 1 == 0)
+                .map(|v| spec.voxel_centre(1, o + floe::math::voxel_local(v)).y)
+                .collect();
+            ys.iter().any(|&y| y < 2.9) && ys.iter().any(|&y| y > 2.9)
+        })
+        .expect("a level-1 tile across y = 2.9");
+    let mut insets: Vec<Vec<f32>> = (0..topo.num_levels())
+        .map(|l| vec![100.0; topo.tiles_at(l)])
+        .collect();
+    insets[1][chosen.index as usize] = 0.1;
+    let mut p = Particles::new();
+    p.reblock(topo).unwrap();
+    let u = FaceChannel::new("u", topo, 0.0);
+    let liquid = Liquid::ChannelInset {
+        tree: &t,
+        name: "phi",
+        inset: 100.0,
+        tile_insets: Some(&insets),
+    };
+    let stats = reseed(&mut p, topo, &u, &liquid, &[], &ReseedOptions::default()).unwrap();
+    assert!(stats.added > 0);
+    for id in all_tiles(topo) {
+        let o = topo.tile_origin_voxel(id).unwrap();
+        let mask = topo.child_mask(id).unwrap();
+        for v in (0..125u8).filter(|v| mask >> v & 1 == 0) {
+            let y = spec
+                .voxel_centre(id.level, o + floe::math::voxel_local(v as usize))
+                .y;
+            let n = p.voxel_range(topo, id, v).unwrap().len();
+            let want = if id == chosen && y - 3.0 < -0.1 { 8 } else { 0 };
+            assert_eq!(
+                n, want,
+                "level {} tile {} voxel {v} (y = {y})",
+                id.level, id.index
+            );
+        }
+    }
+    insets[1].pop();
+    let liquid = Liquid::ChannelInset {
+        tree: &t,
+        name: "phi",
+        inset: 100.0,
+        tile_insets: Some(&insets),
+    };
+    let mut q = Particles::new();
+    q.reblock(topo).unwrap();
+    let e = reseed(&mut q, topo, &u, &liquid, &[], &ReseedOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("'phi'"), "{e}");
+}
+
 /// `thin_dry` thins the finest level's dry voxels above the band to the target and leaves
 /// dry voxels within the band, and dry voxels of coarser levels, as they were.
 #[test]

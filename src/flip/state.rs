@@ -931,11 +931,15 @@ impl LiquidState {
     /// Brings particles and velocity to the tree after a restructure from `old_topo`:
     /// re-blocks the particles, resamples the grid velocity, and reseeds and thins the leaf
     /// voxels that are liquid by more than `inset` in the (prolonged) level set, so voxels that
-    /// just became finer get their particle density before the surface is rebuilt.
+    /// just became finer get their particle density before the surface is rebuilt. With
+    /// `step = Some(dt)` (the level set is a step of `dt` through the grid velocity out of
+    /// date) each tile takes its [`Self::local_insets`] instead, `inset` where no local bound
+    /// holds.
     pub(super) fn refit(
         &mut self,
         old_topo: &Topology,
         inset: f64,
+        step: Option<f64>,
         solids: &[Sdf<'_>],
         lipschitz: Option<f64>,
     ) -> Result<crate::particles::ReseedStats, FlipError> {
@@ -944,7 +948,42 @@ impl LiquidState {
             .reblock(topo)
             .map_err(|e| FlipError::stage("reblock", e))?;
         self.velocity = resample(old_topo, &self.velocity, topo)?;
-        self.reseed(inset, solids, lipschitz, FREE_SURFACE)
+        let insets = step.map(|dt| self.local_insets(dt, inset));
+        self.reseed(inset, insets.as_deref(), solids, lipschitz, FREE_SURFACE)
+    }
+
+    /// Per level and tile, how deep below the level set a step of `dt` ago a leaf voxel must
+    /// lie to be liquid still: `dt · b + h` (`h` the finest voxel), `b` the speed bound of the
+    /// grid velocity within three of the tile's voxels around it
+    /// ([`crate::particles::tile_speed_bounds`]), where `dt · b` is within those three voxels
+    /// (no surface point can have come from farther); `global` elsewhere. With the largest
+    /// grid speed for every tile, one fast face (a splash, a spike at the ghost-fluid
+    /// boundary) kept tiles just refined near a slow surface from being filled: their voxels
+    /// stayed at the coarser level's density, the averaged spheres left holes there, and the
+    /// holes' `p = 0` made the next spikes (docs/liquid-step.md, "Submerged colliders").
+    pub(super) fn local_insets(&self, dt: f64, global: f64) -> Vec<Vec<f32>> {
+        const REACH: i64 = 3;
+        let topo = self.tree.topology();
+        let h = topo.voxel_size(self.tree.spec().levels - 1);
+        let bounds = crate::particles::tile_speed_bounds(topo, &self.velocity, REACH + 1);
+        bounds
+            .iter()
+            .enumerate()
+            .map(|(l, level)| {
+                let hl = topo.voxel_size(l as u8);
+                level
+                    .iter()
+                    .map(|&b| {
+                        let d = dt * b;
+                        if d.is_finite() && d <= REACH as f64 * hl {
+                            (d + h).min(global) as f32
+                        } else {
+                            global as f32
+                        }
+                    })
+                    .collect()
+            })
+            .collect()
     }
 
     /// Keeps the pressure of a projection in [`PRESSURE`] for the next step's initial guess.
@@ -1030,6 +1069,7 @@ impl LiquidState {
     pub(super) fn reseed(
         &mut self,
         inset: f64,
+        tile_insets: Option<&[Vec<f32>]>,
         solids: &[Sdf<'_>],
         lipschitz: Option<f64>,
         channel: &str,
@@ -1040,6 +1080,7 @@ impl LiquidState {
             tree: &self.tree,
             name: channel,
             inset: inset as f32,
+            tile_insets,
         };
         reseed(
             &mut self.particles,
@@ -1096,7 +1137,7 @@ impl LiquidState {
                 break;
             }
             changed += 1;
-            self.refit(&old, 0.0, &solids, WALLS_LIPSCHITZ)?;
+            self.refit(&old, 0.0, None, &solids, WALLS_LIPSCHITZ)?;
         }
         if changed > 0 {
             self.tree.fill(|p| walls(p) as f32, SOLID)?;

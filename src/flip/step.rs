@@ -327,9 +327,10 @@ impl LiquidState {
         times.refine += t0.elapsed().as_secs_f64();
         let t0 = Instant::now();
         let rs = if r.refined + r.coarsened + r.graded > 0 {
-            self.refit(&old_topo, slack, &solid_sdf, lipschitz)?
+            self.refit(&old_topo, slack, Some(dt), &solid_sdf, lipschitz)?
         } else {
-            self.reseed(slack, &solid_sdf, lipschitz, FREE_SURFACE)?
+            let insets = self.local_insets(dt, slack);
+            self.reseed(slack, Some(&insets), &solid_sdf, lipschitz, FREE_SURFACE)?
         };
         drop(old_topo);
         report.added += rs.added;
@@ -555,7 +556,7 @@ impl LiquidState {
         // spray step after step.
         self.velocity = u;
         let t0 = Instant::now();
-        let rs = self.reseed(h_of(&self.tree), &solid_sdf, lipschitz, FREE_SURFACE)?;
+        let rs = self.reseed(h_of(&self.tree), None, &solid_sdf, lipschitz, FREE_SURFACE)?;
         report.added += rs.added;
         report.deleted += rs.deleted;
         times.reseed += t0.elapsed().as_secs_f64();

@@ -302,6 +302,26 @@ pub fn advect(
     })
 }
 
+/// Per level and tile, a bound on the speed of every sample of `velocity`'s interpolant
+/// within `radius - 1` voxels (at the tile's level) of the tile, `radius` ≥ 1: the per-axis
+/// maxima over the 27 same-level neighbours with every finer block under them and over every
+/// coarser tile near (the sampler's reach at a resolution jump), combined as
+/// [`max_face_speed`] combines them. A point that moves with the interpolant and ends a step
+/// of `dt` in the tile, where `dt` times the bound is at most `radius - 1` voxels, started
+/// within `dt` times the bound of where it ends (it cannot have crossed the region any
+/// faster).
+pub fn tile_speed_bounds(topo: &Topology, velocity: &FaceChannel, radius: i64) -> Vec<Vec<f64>> {
+    let maxima = FaceMaxima::new(topo, velocity);
+    (0..topo.num_levels())
+        .map(|l| {
+            (0..topo.tiles_at(l) as u32)
+                .into_par_iter()
+                .map(|i| jump_bound(topo, &maxima, TileId::new(l, i), radius.max(1)))
+                .collect()
+        })
+        .collect()
+}
+
 /// Per level and tile, the largest |face value| per axis over the tile's block (`own`), and
 /// over the block and every block under it at the finer levels (`subtree`).
 struct FaceMaxima {

@@ -42,7 +42,7 @@ mod sample;
 mod storage;
 mod transfer;
 
-pub use advect::{advect, AdvectOptions, AdvectStats, Scheme, Sdf};
+pub use advect::{advect, tile_speed_bounds, AdvectOptions, AdvectStats, Scheme, Sdf};
 pub use reblock::{Locator, ReblockStats};
 pub use reseed::{reseed, Liquid, ReseedOptions, ReseedStats};
 pub use sample::{FaceField, FaceSampler};

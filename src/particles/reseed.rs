@@ -24,12 +24,15 @@ pub enum Liquid<'a> {
     Channel { tree: &'a TileTree, name: &'a str },
     /// As `Channel`, but a voxel counts as liquid only where its value is below `-inset`
     /// (world units): for a level set that may be up to `inset` out of date, so voxels the
-    /// liquid may just have left are not refilled. New particles are kept where the sample
-    /// is negative.
+    /// liquid may just have left are not refilled. With `tile_insets` (per level, per tile
+    /// of the topology) each tile's own inset replaces `inset`, for a level set whose surface
+    /// moved by different amounts in different places. New particles are kept where the
+    /// sample is negative.
     ChannelInset {
         tree: &'a TileTree,
         name: &'a str,
         inset: f32,
+        tile_insets: Option<&'a [Vec<f32>]>,
     },
 }
 
@@ -207,6 +210,24 @@ pub fn reseed(
         }
         _ => None,
     };
+    if let Liquid::ChannelInset {
+        tile_insets: Some(t),
+        name,
+        ..
+    } = liquid
+    {
+        let shape: Vec<usize> = (0..topo.num_levels()).map(|l| topo.tiles_at(l)).collect();
+        let given: Vec<usize> = t.iter().map(|l| l.len()).collect();
+        if shape != given {
+            return Err(bad(
+                "liquid",
+                format!(
+                    "the insets of channel '{name}' hold {given:?} tiles per level, the \
+                     topology {shape:?}"
+                ),
+            ));
+        }
+    }
     let affine = particles.affine().is_some();
     let spec = *topo.spec();
     let n_old = particles.len();
@@ -246,7 +267,12 @@ pub fn reseed(
                             Liquid::Everywhere => true,
                             Liquid::Sdf(f) => f(centre) < 0.0,
                             Liquid::Channel { .. } => liquid_block.is_some_and(|blk| blk[v] < 0.0),
-                            Liquid::ChannelInset { inset, .. } => {
+                            Liquid::ChannelInset {
+                                inset, tile_insets, ..
+                            } => {
+                                let inset = tile_insets
+                                    .and_then(|t| t.get(id.level as usize)?.get(id.index as usize))
+                                    .unwrap_or(inset);
                                 liquid_block.is_some_and(|blk| blk[v] < -inset)
                             }
                         };
