@@ -315,6 +315,47 @@ fn splash_across_a_resolution_jump_stays_bounded() {
     assert!(vmax < 6.0, "max speed {vmax}");
 }
 
+/// An emitter much smaller than the coarse voxels of an empty tree (a 2 cm nozzle among
+/// level-0 voxels of 0.25 m, as in `graphs/honey_coil.json`) refines the voxels it reaches
+/// and emits: before, it covered no leaf voxel's centre and emitted nothing, ever.
+#[test]
+fn a_small_emitter_in_an_empty_coarse_tree_refines_and_emits() {
+    let bounds = Aabb::new(DVec3::ZERO, DVec3::splat(0.4));
+    let mut s = liquid(bounds, 0.01, 3, true, None);
+    assert_eq!(s.particles.len(), 0);
+    let nozzle = placed(
+        Primitive::Sphere { radius: 0.02 },
+        DVec3::new(0.2, 0.35, 0.2),
+        DVec3::ZERO,
+    );
+    let emitters = [Emitter {
+        shape: nozzle.clone(),
+        velocity: DVec3::new(0.0, -0.5, 0.0),
+    }];
+    let effects = Effects {
+        emitters: &emitters,
+        ..Effects::default()
+    };
+    run(&mut s, 4, 24.0, &effects);
+    let n = s.particles.len();
+    // The sphere holds about 34 finest voxels of 8 particles each.
+    assert!(n > 100, "{n} particles emitted");
+    let topo = s.tree.topology();
+    let finest = topo.num_levels() - 1;
+    assert!(
+        topo.tiles_at(finest) > 0,
+        "the emitter's voxels are refined to the finest level"
+    );
+    // Emitted particles start inside the nozzle and move down at 0.5 m/s and faster (gravity).
+    let below = s
+        .particles
+        .positions()
+        .iter()
+        .filter(|p| p.y < 0.33)
+        .count();
+    assert!(below > 0, "the stream leaves the nozzle");
+}
+
 #[test]
 fn empty_domain_and_single_particle() {
     let bounds = Aabb::new(DVec3::ZERO, DVec3::splat(0.5));

@@ -36,7 +36,7 @@ use crate::pde::{
     PressureProblem,
 };
 use crate::tree::face::{face_centre, face_local, FaceChannel};
-use crate::tree::TileTree;
+use crate::tree::{Action, TileTree};
 use rayon::prelude::*;
 
 /// A continuous source: every step, the leaf voxels inside `shape` are filled up to the
@@ -320,7 +320,17 @@ impl LiquidState {
         ensure_collider_channel(&mut self.tree, &criterion)?;
         self.fill_collider_channels(&criterion, effects.colliders, t1)?;
         let old_topo = self.tree.topology().clone();
-        let vote = self.vote_at(effects.refine, t1);
+        let user = self.vote_at(effects.refine, t1);
+        let emitting = EmitterVote {
+            emitters: effects.emitters.iter().map(|e| e.shape.at(t1)).collect(),
+            user: user.map(|(v, _)| v),
+            h0: self.tree.topology().voxel_size(0),
+        };
+        let vote = if effects.emitters.is_empty() {
+            user
+        } else {
+            Some((&emitting as &dyn VoxelVote, t1))
+        };
         let r = refine_tree_with(&mut self.tree, &criterion, vote)
             .map_err(|e| FlipError::stage("refine", e))?;
         self.criterion.liquid_slack = 0.0;
@@ -647,6 +657,42 @@ impl LiquidState {
                         *u = vf;
                     }
                 });
+        }
+        Ok(())
+    }
+}
+
+/// The refinement vote of a step with emitters: every leaf voxel an emitter reaches (its
+/// distance at the centre below the voxel's half-diagonal) refines, down to the finest level,
+/// over the user's vote (if any) and the criterion. An emitter fills the leaf voxels whose
+/// centres it covers, so a small nozzle over coarse, empty voxels (`graphs/honey_coil.json`: a
+/// 2 cm sphere among voxels of 0.25 m) emitted nothing, ever: no liquid, no surface band, no
+/// refinement.
+struct EmitterVote<'a> {
+    emitters: Vec<Placed<'a>>,
+    user: Option<&'a dyn VoxelVote>,
+    /// The level-0 voxel size (each level is 5× finer).
+    h0: f64,
+}
+
+impl VoxelVote for EmitterVote<'_> {
+    fn vote(
+        &self,
+        time: f64,
+        pos: &[Vec3],
+        level: &[u8],
+        sdf: &[f32],
+        out: &mut [Action],
+    ) -> Result<(), String> {
+        if let Some(u) = self.user {
+            u.vote(time, pos, level, sdf, out)?;
+        }
+        for ((p, &l), o) in pos.iter().zip(level).zip(out.iter_mut()) {
+            let reach = 0.5 * 3f64.sqrt() * self.h0 / 5f64.powi(l as i32);
+            let x = p.as_dvec3();
+            if self.emitters.iter().any(|e| e.distance(x) < reach) {
+                *o = Action::Refine;
+            }
         }
         Ok(())
     }
