@@ -126,6 +126,17 @@ pub enum Interp {
     Quadratic,
 }
 
+/// The central differences `f(x + e·axis) − f(x − e·axis)` per axis: twice `e` times the
+/// gradient of `f` at `x` (callers scale or normalise; left undivided so each keeps its bits).
+#[inline]
+pub fn central_differences(f: impl Fn(DVec3) -> f64, x: DVec3, e: f64) -> DVec3 {
+    DVec3::new(
+        f(x + DVec3::X * e) - f(x - DVec3::X * e),
+        f(x + DVec3::Y * e) - f(x - DVec3::Y * e),
+        f(x + DVec3::Z * e) - f(x - DVec3::Z * e),
+    )
+}
+
 /// Linear weights for the two voxel centres around a point at fraction `t ∈ [0, 1)`.
 #[inline]
 pub fn linear_weights(t: f64) -> [f64; 2] {

@@ -13,7 +13,9 @@ use crate::levelset::{
     mirror_through_walls, particles_to_levelset, redistance, CoarseSpheres, Collider,
     ParticleOptions, Placed, RedistanceOptions,
 };
-use crate::math::{voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE, TILE_VOXELS};
+use crate::math::{
+    central_differences, voxel_local, Aabb, DVec3, I64Vec3, Interp, Vec3, TILE, TILE_VOXELS,
+};
 use crate::particles::{
     p2g, reseed, AdvectOptions, FaceField, Liquid, Particles, ReseedOptions, Sdf,
 };
@@ -585,7 +587,7 @@ fn collider_images(
     let e = 0.1 * h;
     let spec = *topo.spec();
     let tiles: Vec<TileId> = (0..topo.num_levels())
-        .flat_map(|l| (0..topo.tiles_at(l) as u32).map(move |i| TileId::new(l, i)))
+        .flat_map(|l| topo.level_tiles(l))
         .collect();
     let per_tile: Vec<(Vec<Vec3>, Vec<f32>)> = tiles
         .par_iter()
@@ -620,12 +622,7 @@ fn collider_images(
                     if !(d >= 0.0 && d < reach) {
                         continue;
                     }
-                    let g = DVec3::new(
-                        c.distance(x + DVec3::X * e) - c.distance(x - DVec3::X * e),
-                        c.distance(x + DVec3::Y * e) - c.distance(x - DVec3::Y * e),
-                        c.distance(x + DVec3::Z * e) - c.distance(x - DVec3::Z * e),
-                    );
-                    let n = g.normalize_or_zero();
+                    let n = central_differences(|p| c.distance(p), x, e).normalize_or_zero();
                     if n == DVec3::ZERO || c.distance(x - (2.0 * d + reach) * n) >= 0.0 {
                         continue;
                     }
@@ -1163,7 +1160,7 @@ impl LiquidState {
 
 /// Updates every voxel (level of detail included) of the f32 channel `dst` from the same
 /// voxel of `src` with `op(dst, src)`.
-fn merge_into(
+pub(super) fn merge_into(
     tree: &mut TileTree,
     src: &str,
     dst: &str,

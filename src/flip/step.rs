@@ -20,9 +20,9 @@ use super::refine::{refine_tree_with, ColliderRefine, VoxelVote};
 /// solids in finest voxels.
 const SPRAY_DISTANCE: f32 = 1.0;
 use super::state::{
-    collider_channel, ensure_collider_channel, surface, volume_expansion, wall_distance,
-    with_colliders, FrameReport, LiquidState, StageTimes, TransferKind, COLLIDER, EXPANSION,
-    FREE_SURFACE, LIQUID, PRESSURE, SOLID, WALLS_LIPSCHITZ,
+    collider_channel, ensure_collider_channel, merge_into, surface, volume_expansion,
+    wall_distance, with_colliders, FrameReport, LiquidState, StageTimes, TransferKind, COLLIDER,
+    EXPANSION, FREE_SURFACE, LIQUID, PRESSURE, SOLID, WALLS_LIPSCHITZ,
 };
 use super::FlipError;
 use crate::levelset::{Collider, Placed};
@@ -397,14 +397,7 @@ impl LiquidState {
             // The liquid ends at the colliders as it does at the walls (the surface continued
             // into them only for the averaged spheres): volumes and the pressure's liquid
             // voxels stay outside the solids.
-            let (topo, solid, liquid) = self.tree.split_pair::<f32, f32>(SOLID, LIQUID)?;
-            for l in 0..topo.num_levels() {
-                liquid
-                    .level_mut(l)
-                    .par_iter_mut()
-                    .zip(solid.level(l).par_iter())
-                    .for_each(|(b, s)| b.iter_mut().zip(s).for_each(|(x, &d)| *x = x.max(-d)));
-            }
+            merge_into(&mut self.tree, SOLID, LIQUID, |x, d| *x = x.max(-d))?;
         }
         let solid_velocity = if effects.colliders.is_empty() {
             None

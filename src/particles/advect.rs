@@ -4,7 +4,7 @@ use super::sample::{FaceField, TileCache};
 use super::storage::{split_lengths, Particles};
 use super::transfer::max_face_speed;
 use super::ParticleError;
-use crate::math::{floor_div3, DVec3, I64Vec3, TILE};
+use crate::math::{central_differences, floor_div3, DVec3, I64Vec3, TILE};
 use crate::tree::face::FaceChannel;
 use crate::tree::{TileId, Topology, NONE};
 use rayon::prelude::*;
@@ -435,11 +435,7 @@ fn collider_test(x: DVec3, colliders: &[Sdf<'_>], margin: f64, h: f64) -> Result
     let mut y = x;
     // Curved or non-Euclidean SDFs may need a few steps.
     for _ in 0..8 {
-        let g = DVec3::new(
-            union(colliders, y + DVec3::X * e) - union(colliders, y - DVec3::X * e),
-            union(colliders, y + DVec3::Y * e) - union(colliders, y - DVec3::Y * e),
-            union(colliders, y + DVec3::Z * e) - union(colliders, y - DVec3::Z * e),
-        ) / (2.0 * e);
+        let g = central_differences(|p| union(colliders, p), y, e) / (2.0 * e);
         let len = g.length();
         if len.is_nan() || len <= 1e-12 {
             break;
